@@ -1,0 +1,212 @@
+"""What every dataset shares: sample assembly, resizing with K, augmentation, DataModule.
+
+A dataset subclasses :class:`FrameSequenceDataset` and implements four loaders for its
+on-disk layout; this module turns them into the sample dict of :mod:`endosfm3d.batch`.
+"""
+
+from __future__ import annotations
+
+import logging
+from abc import ABC, abstractmethod
+from collections.abc import Sequence
+
+import cv2
+import lightning as L
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from torch.utils.data import DataLoader, Dataset
+from torchvision.transforms import ColorJitter
+from torchvision.transforms import functional as TF
+
+from endosfm3d import batch as keys
+from endosfm3d.geometry.camera import intrinsics_pyramid, scale_intrinsics
+
+log = logging.getLogger(__name__)
+
+# diag(-1, 1, 1, 1): mirrors x in a camera frame; a flipped pose is FLIP @ T @ FLIP.
+_FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
+
+
+class DatasetLayoutError(FileNotFoundError):
+    """The files on disk do not match the layout a dataset expects."""
+
+
+def read_image(path) -> Tensor:
+    """Read an 8-bit colour image as float RGB (3, H, W) in [0, 1]; errors name the file."""
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DatasetLayoutError(f"cannot read image {path} (missing or corrupt)")
+    image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
+
+
+def resize_image(image: Tensor, height: int, width: int) -> Tensor:
+    """Area-averaged down- / bilinear up-sampling of a (C, h, w) image."""
+    if image.shape[-2:] == (height, width):
+        return image
+    mode = "area" if image.shape[-2] > height else "bilinear"
+    kwargs = {} if mode == "area" else {"align_corners": False}
+    return F.interpolate(image[None], size=(height, width), mode=mode, **kwargs)[0]
+
+
+def resize_depth(depth: Tensor, height: int, width: int) -> Tensor:
+    """Nearest-neighbour resize of (1, h, w) depth so invalid zeros never blend in."""
+    if depth.shape[-2:] == (height, width):
+        return depth
+    return F.interpolate(depth[None], size=(height, width), mode="nearest")[0]
+
+
+class FrameSequenceDataset(Dataset, ABC):
+    """Samples of a target frame and its neighbours from frame sequences.
+
+    Args:
+        height, width: network input size; frames are resized and K scaled to match.
+        frame_ids: offsets of the frames in a sample, target (0) first.
+        num_scales: pyramid levels of K / inv_K in the sample.
+        augment: colour jitter (one draw for all frames of a sample) and horizontal flip.
+        flip_prob: probability of a horizontal flip when augmenting.
+        jitter: ColorJitter strengths (brightness, contrast, saturation, hue); the peers'
+            values by default.
+        depth_gt_size: (H, W) to resize GT depth to, or None to keep its native size
+            (what the evaluation protocols need).
+    """
+
+    def __init__(
+        self,
+        height: int,
+        width: int,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        num_scales: int = 4,
+        augment: bool = False,
+        flip_prob: float = 0.5,
+        jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
+        depth_gt_size: tuple[int, int] | None = None,
+    ):
+        if frame_ids[0] != 0:
+            raise ValueError(f"frame_ids must start with the target 0, got {list(frame_ids)}")
+        self.height, self.width = height, width
+        self.frame_ids = tuple(frame_ids)
+        self.num_scales = num_scales
+        self.augment = augment
+        self.flip_prob = flip_prob
+        self.jitter = ColorJitter(*jitter)
+        self.depth_gt_size = depth_gt_size
+
+    @abstractmethod
+    def __len__(self) -> int: ...
+
+    @abstractmethod
+    def load_color(self, index: int, offset: int) -> Tensor:
+        """Frame ``offset`` away from sample ``index``'s target, (3, h, w) in [0, 1]."""
+
+    @abstractmethod
+    def native_intrinsics(self, index: int) -> Tensor:
+        """K (3, 3) of sample ``index`` in pixels of the native frame size."""
+
+    def load_depth(self, index: int) -> Tensor | None:
+        """GT depth of the target, (1, h, w) in mm with 0 for invalid; None if unknown."""
+        return None
+
+    def load_pose(self, index: int, offset: int) -> Tensor | None:
+        """GT camera-to-world pose (4, 4) of a frame; None if unknown."""
+        return None
+
+    def __getitem__(self, index: int) -> dict:
+        frames = [self.load_color(index, offset) for offset in self.frame_ids]
+        native_h, native_w = frames[0].shape[-2:]
+        frames = torch.stack([resize_image(f, self.height, self.width) for f in frames])
+        K = scale_intrinsics(
+            self.native_intrinsics(index).float(), self.width / native_w, self.height / native_h
+        )
+        depth = self.load_depth(index)
+        poses = [self.load_pose(index, offset) for offset in self.frame_ids]
+
+        frames_aug = frames
+        if self.augment:
+            if torch.rand(()) < self.flip_prob:
+                frames = frames.flip(-1)
+                K = K.clone()
+                K[0, 2] = self.width - K[0, 2]
+                depth = None if depth is None else depth.flip(-1)
+                poses = [None if p is None else _FLIP @ p @ _FLIP for p in poses]
+            frames_aug = self._jitter(frames)
+
+        Ks, inv_Ks = intrinsics_pyramid(K, self.num_scales)
+        sample = {
+            keys.FRAMES: frames,
+            keys.FRAMES_AUG: frames_aug,
+            keys.K: Ks,
+            keys.INV_K: inv_Ks,
+            keys.INDEX: torch.tensor(index),
+        }
+        if depth is not None:
+            size = self.depth_gt_size or (self.height, self.width)
+            sample[keys.DEPTH_GT] = resize_depth(depth.float(), *size)
+        if all(p is not None for p in poses):
+            sample[keys.POSE_GT] = torch.stack(poses).float()
+        return sample
+
+    def _jitter(self, frames: Tensor) -> Tensor:
+        """Apply one random colour jitter to every frame of the sample."""
+        order, b, c, s, h = ColorJitter.get_params(
+            self.jitter.brightness, self.jitter.contrast, self.jitter.saturation, self.jitter.hue
+        )
+        out = frames
+        for fn_id in order:
+            if fn_id == 0 and b is not None:
+                out = TF.adjust_brightness(out, b)
+            elif fn_id == 1 and c is not None:
+                out = TF.adjust_contrast(out, c)
+            elif fn_id == 2 and s is not None:
+                out = TF.adjust_saturation(out, s)
+            elif fn_id == 3 and h is not None:
+                out = TF.adjust_hue(out, h)
+        return out.clamp(0, 1)
+
+
+class SfMDataModule(L.LightningDataModule):
+    """Serves train / val / test splits of one dataset; subclasses build the datasets.
+
+    Args:
+        batch_size: training batch size (validation and test use ``eval_batch_size``).
+        num_workers: DataLoader workers.
+        eval_batch_size: batch size for validation and test.
+    """
+
+    def __init__(self, batch_size: int = 12, num_workers: int = 0, eval_batch_size: int | None = None):
+        super().__init__()
+        self.batch_size = batch_size
+        self.eval_batch_size = eval_batch_size or batch_size
+        self.num_workers = num_workers
+        self.datasets: dict[str, Dataset] = {}
+
+    def make_dataset(self, split: str) -> Dataset:
+        """The dataset of ``split`` in {"train", "val", "test"}."""
+        raise NotImplementedError
+
+    def dataset(self, split: str) -> Dataset:
+        if split not in self.datasets:
+            self.datasets[split] = self.make_dataset(split)
+            log.info("%s %s split: %d samples", type(self).__name__, split, len(self.datasets[split]))
+        return self.datasets[split]
+
+    def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:
+        return DataLoader(
+            self.dataset(split),
+            batch_size=batch_size,
+            shuffle=shuffle,
+            num_workers=self.num_workers,
+            drop_last=shuffle,
+            persistent_workers=self.num_workers > 0,
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        return self._loader("train", True, self.batch_size)
+
+    def val_dataloader(self) -> DataLoader:
+        return self._loader("val", False, self.eval_batch_size)
+
+    def test_dataloader(self) -> DataLoader:
+        return self._loader("test", False, self.eval_batch_size)

@@ -1,0 +1,47 @@
+"""Pure geometry over tensors: cameras, rigid motion and image warping."""
+
+from endosfm3d.geometry.camera import (
+    backproject,
+    disp_to_depth,
+    intrinsics_from_normalized,
+    intrinsics_pyramid,
+    make_intrinsics,
+    pixel_grid,
+    project,
+    scale_intrinsics,
+)
+from endosfm3d.geometry.pose import (
+    compose,
+    invert_pose,
+    pose_from_axis_angle,
+    relative_pose,
+    transform_points,
+)
+from endosfm3d.geometry.warp import (
+    flow_from_pixels,
+    reproject,
+    sample,
+    warp_by_flow,
+    warp_image,
+)
+
+__all__ = [
+    "backproject",
+    "compose",
+    "disp_to_depth",
+    "flow_from_pixels",
+    "intrinsics_from_normalized",
+    "intrinsics_pyramid",
+    "invert_pose",
+    "make_intrinsics",
+    "pixel_grid",
+    "pose_from_axis_angle",
+    "project",
+    "relative_pose",
+    "reproject",
+    "sample",
+    "scale_intrinsics",
+    "transform_points",
+    "warp_by_flow",
+    "warp_image",
+]
