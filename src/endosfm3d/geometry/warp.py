@@ -18,8 +18,6 @@ from endosfm3d.geometry.camera import backproject, pixel_grid, project
 from endosfm3d.geometry.pose import transform_points
 
 
-
-
 def sample(image: Tensor, pixels: Tensor, padding_mode: str = "border") -> Tensor:
     """Bilinearly sample ``image`` at continuous pixel coordinates.
 

@@ -1,0 +1,18 @@
+defaults:
+  - metrics
+  - _self_
+
+model_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: "best-{epoch:03d}"
+  monitor: val/abs_rel
+  mode: min
+  save_last: true
+  save_top_k: 1
+  auto_insert_metric_name: false
+progress_bar:
+  _target_: lightning.pytorch.callbacks.RichProgressBar
+lr_monitor:
+  _target_: lightning.pytorch.callbacks.LearningRateMonitor
+  logging_interval: epoch

@@ -1,0 +1,23 @@
+defaults:
+  - depth: resnet18
+  - adapter: none
+  - pose: resnet
+  - intrinsics: fixed
+  - flow: none
+  - _self_
+
+_target_: endosfm3d.lit_module.SfMLitModule
+loss: ${loss}
+frame_ids: ${data.frame_ids}
+min_depth: 0.1
+max_depth: 150.0
+alternating: true
+optimizer:
+  _target_: torch.optim.Adam
+  _partial_: true
+  lr: 1.0e-4
+scheduler:
+  _target_: torch.optim.lr_scheduler.StepLR
+  _partial_: true
+  step_size: 10
+  gamma: 0.1

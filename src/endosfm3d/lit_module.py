@@ -1,0 +1,341 @@
+"""SfMLitModule: wires depth, pose-intrinsics and flow nets -> geometry -> losses -> logging.
+
+One training step (AF-SfMLearner's alternating scheme when a flow model is present):
+
+1. *flow step*: the optical-flow ("position") net registers each source onto the target;
+   its photometric and smoothness losses update the flow optimiser only.
+2. *main step*: depth, pose(-intrinsics) and the appearance-flow ("transform") net. The
+   registrations and occlusion masks of step 1 are reused, detached, rather than recomputed:
+   they are what AF-SfMLearner's second pass feeds the transform net, less one forward pass.
+
+Without a flow model (``model/flow=none``) only the main step runs, Monodepth2-style.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+from omegaconf import DictConfig, OmegaConf
+from torch import Tensor, nn
+
+from endosfm3d.batch import Batch, SfMOutput
+from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle, warp_image
+from endosfm3d.losses import (
+    LossConfig,
+    edge_aware_smoothness,
+    masked_mean,
+    min_reprojection,
+    photometric_error,
+)
+
+log = logging.getLogger(__name__)
+
+INTRINSICS_SOURCES = ("fixed", "predicted")
+CONFIG_KEY = "endosfm3d_config"
+
+
+class SfMLitModule(L.LightningModule):
+    """Self-supervised depth, motion and intrinsics from monocular video.
+
+    Args:
+        depth: depth net; ``forward(images) -> list`` of sigmoid disparities per scale.
+        pose: pose-intrinsics net; ``forward(a, b)`` -> axis_angle, translation, K.
+        intrinsics: "fixed" warps with the dataset's K; "predicted" with the head's K.
+        adapter: applied to the depth net once (``adapter.apply(depth)``); None trains all.
+        flow: optional AF-SfMLearner appearance-flow model (position + transform nets).
+        loss: loss weights, see :class:`endosfm3d.losses.LossConfig`.
+        optimizer: partial optimiser for the main step (``params -> Optimizer``).
+        flow_optimizer: partial optimiser for the flow step (defaults to ``optimizer``).
+        scheduler: partial LR scheduler applied to every optimiser, stepped per epoch.
+        alternating: AF-SfMLearner's two optimiser steps; False trains everything jointly.
+        frame_ids: frame offsets of a sample, target first.
+        min_depth, max_depth: range of ``disp_to_depth``.
+    """
+
+    def __init__(
+        self,
+        depth: nn.Module,
+        pose: nn.Module,
+        intrinsics: str = "fixed",
+        adapter=None,
+        flow: nn.Module | None = None,
+        loss: LossConfig | DictConfig | dict | None = None,
+        optimizer: Callable | None = None,
+        flow_optimizer: Callable | None = None,
+        scheduler: Callable | None = None,
+        alternating: bool = True,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        min_depth: float = 0.1,
+        max_depth: float = 150.0,
+    ):
+        super().__init__()
+        if intrinsics not in INTRINSICS_SOURCES:
+            raise ValueError(f"model.intrinsics must be one of {INTRINSICS_SOURCES}, got {intrinsics!r}")
+        if adapter is not None:
+            adapter.apply(depth)
+        self.depth = depth
+        self.pose = pose
+        self.flow = flow
+        self.intrinsics = intrinsics
+        if isinstance(loss, DictConfig):
+            loss = OmegaConf.to_container(loss)
+        self.loss_cfg = loss if isinstance(loss, LossConfig) else LossConfig(**(loss or {}))
+        self.optimizer_factory = optimizer or (lambda params: torch.optim.Adam(params, lr=1e-4))
+        self.flow_optimizer_factory = flow_optimizer or self.optimizer_factory
+        self.scheduler_factory = scheduler
+        self.alternating = alternating and flow is not None
+        self.frame_ids = tuple(frame_ids)
+        self.min_depth, self.max_depth = min_depth, max_depth
+        self.run_config: dict | None = None
+        self.automatic_optimization = False
+
+    # ----------------------------------------------------------------- networks -> geometry
+    def predict_depth(self, images: Tensor) -> tuple[list[Tensor], list[Tensor]]:
+        """Disparities per scale and full-resolution depths per scale.
+
+        Args:
+            images: (B, 3, H, W) in [0, 1].
+        """
+        disparities = self.depth(images)
+        size = images.shape[-2:]
+        depths = []
+        for disp in disparities:
+            disp_full = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
+            depths.append(disp_to_depth(disp_full, self.min_depth, self.max_depth)[1])
+        return disparities, depths
+
+    def predict_motion(self, target: Tensor, source: Tensor, offset: int):
+        """``T_source_from_target`` (B, 4, 4) and the predicted K (B, 3, 3) for one pair.
+
+        The earlier frame always goes first into the pose net and the motion of the later
+        one is inverted, as Monodepth2 does, so the net sees pairs in temporal order.
+        """
+        if offset < 0:
+            out = self.pose(source, target)
+        else:
+            out = self.pose(target, source)
+        T = pose_from_axis_angle(out.axis_angle, out.translation, invert=offset < 0)
+        return T, out.K
+
+    def forward(self, batch: Batch, registrations: dict | None = None) -> SfMOutput:
+        """Depth, motion, K and warped sources for a batch (the main step's forward)."""
+        disparities, depths = self.predict_depth(batch.frames_aug[:, 0])
+        out = SfMOutput(disparities=disparities, depths=depths)
+        K_preds = []
+        for i, offset in enumerate(self.frame_ids[1:], start=1):
+            T, K_pred = self.predict_motion(batch.frames_aug[:, 0], batch.frames_aug[:, i], offset)
+            K_preds.append(K_pred)
+            K = K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
+            out.poses[offset] = T
+            for s, depth in enumerate(depths):
+                warped, valid = warp_image(batch.frames[:, i], depth, T, K)
+                out.warped[(offset, s)] = warped
+                out.extras[("valid", offset, s)] = valid
+        out.K_pred = torch.stack(K_preds).mean(0)
+        out.K = out.K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
+        return out
+
+    # ----------------------------------------------------------------------------- losses
+    def flow_step_outputs(self, batch: Batch) -> dict:
+        """Registrations, flows and occlusion masks of every source, and the flow loss."""
+        from endosfm3d.geometry import warp_by_flow
+        from endosfm3d.losses.appearance import flow_smoothness
+        from endosfm3d.models.flow.occlusion import occlusion_mask
+
+        target = batch.frames[:, 0]
+        results = {"loss": target.new_zeros(())}
+        size = target.shape[-2:]
+        num_scales = 0
+        for i, offset in enumerate(self.frame_ids[1:], start=1):
+            flows = self.flow.position(batch.frames_aug[:, 0], batch.frames_aug[:, i])
+            num_scales = len(flows)
+            for s, flow in enumerate(flows):
+                flow_full = self.flow.to_full_resolution(flow, size)
+                registration = warp_by_flow(batch.frames[:, i], flow_full)
+                mask = occlusion_mask(flow_full, self.flow.occlusion_threshold)
+                error = photometric_error(registration, target, self.loss_cfg.ssim_alpha)
+                results["loss"] = results["loss"] + masked_mean(error, mask) + (
+                    self.loss_cfg.position_smoothness * flow_smoothness(flow_full, target)
+                )
+                results[(offset, s)] = (registration, mask)
+        results["loss"] = results["loss"] / (num_scales * (len(self.frame_ids) - 1))
+        return results
+
+    def main_loss(self, batch: Batch, out: SfMOutput, flow_results: dict | None) -> dict[str, Tensor]:
+        """The depth/pose(/transform) objective, averaged over scales; returns named terms."""
+        cfg = self.loss_cfg
+        target = batch.frames[:, 0]
+        terms: dict[str, Tensor] = {}
+        total_photo = target.new_zeros(())
+        total_smooth = target.new_zeros(())
+        total_tc = target.new_zeros(())
+        total_ts = target.new_zeros(())
+        num_scales = len(out.depths)
+        sources = self.frame_ids[1:]
+        for s in range(num_scales):
+            errors, identity_errors, masks = [], [], []
+            for i, offset in enumerate(sources, start=1):
+                warped = out.warped[(offset, s)]
+                reference = target
+                mask = None
+                if flow_results is not None:
+                    registration, mask = flow_results[(offset, s)]
+                    registration = registration.detach()
+                    transform = self.flow.transform(registration, target)[s]
+                    transform = self.flow.to_full_resolution(transform, target.shape[-2:])
+                    reference = (target + transform * mask).clamp(0, 1)
+                    total_tc = total_tc + self._transform_constraint(reference, registration, mask)
+                    total_ts = total_ts + self._residual_smoothness(transform, target, registration, mask)
+                    out.extras[("refined", offset, s)] = reference
+                    out.extras[("occlusion", offset, s)] = mask
+                errors.append(photometric_error(warped, reference, cfg.ssim_alpha))
+                masks.append(mask)
+                if cfg.automask:
+                    identity_errors.append(photometric_error(batch.frames[:, i], target, cfg.ssim_alpha))
+            if cfg.min_reprojection or cfg.automask:
+                error, automask = min_reprojection(errors, identity_errors if cfg.automask else None)
+                photo = masked_mean(error, automask if cfg.automask else None)
+            else:
+                photo = sum(masked_mean(e, m) for e, m in zip(errors, masks)) / len(errors)
+            disp = out.disparities[s]
+            image_s = F.interpolate(target, size=disp.shape[-2:], mode="area")
+            total_photo = total_photo + photo
+            total_smooth = total_smooth + edge_aware_smoothness(disp, image_s) / (2**s)
+        terms["photometric"] = total_photo / num_scales
+        terms["disparity_smoothness"] = total_smooth / num_scales
+        loss = terms["photometric"] + cfg.disparity_smoothness * terms["disparity_smoothness"]
+        if flow_results is not None:
+            denom = num_scales * len(sources)
+            terms["transform_constraint"] = total_tc / denom
+            terms["transform_smoothness"] = total_ts / denom
+            loss = (
+                loss
+                + cfg.transform_constraint * terms["transform_constraint"]
+                + cfg.transform_smoothness * terms["transform_smoothness"]
+            )
+        terms["loss"] = loss
+        return terms
+
+    @staticmethod
+    def _transform_constraint(refined, registration, mask):
+        from endosfm3d.losses.appearance import transform_constraint
+
+        return transform_constraint(refined, registration, mask)
+
+    @staticmethod
+    def _residual_smoothness(transform, target, registration, mask):
+        from endosfm3d.losses.appearance import residual_smoothness
+
+        return residual_smoothness(transform, target, registration, mask)
+
+    # ---------------------------------------------------------------------- Lightning hooks
+    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        b = Batch.from_dict(batch)
+        optimizers = self.optimizers()
+        optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
+        flow_results = None
+        if self.flow is not None:
+            flow_results = self.flow_step_outputs(b)
+            if self.alternating:
+                self._step(optimizers[1], flow_results["loss"], "flow")
+                flow_results = {k: (v[0].detach(), v[1].detach()) if isinstance(k, tuple) else v
+                                for k, v in flow_results.items()}
+        out = self(b)
+        terms = self.main_loss(b, out, flow_results)
+        loss = terms["loss"]
+        if flow_results is not None and not self.alternating:
+            loss = loss + flow_results["loss"]
+            terms["flow"] = flow_results["loss"]
+        self._step(optimizers[0], loss, "main")
+        logged = {f"train/{k}": v.detach() for k, v in terms.items()}
+        if flow_results is not None:
+            logged["train/flow"] = flow_results["loss"].detach()
+        self.log_dict(logged, prog_bar=False, batch_size=b.frames.shape[0])
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b.frames.shape[0])
+        if out.K_pred is not None:
+            self._log_intrinsics("train", out.K_pred, b)
+        self.last_train_output = (b, out)
+        return loss.detach()
+
+    def _step(self, optimizer, loss: Tensor, name: str) -> None:
+        if not torch.isfinite(loss):
+            raise FloatingPointError(
+                f"non-finite {name} loss {loss.item()} at step {self.global_step}; "
+                "lower the learning rate or check the input data"
+            )
+        optimizer.zero_grad(set_to_none=True)
+        self.manual_backward(loss)
+        optimizer.step()
+
+    def on_train_epoch_end(self) -> None:
+        schedulers = self.lr_schedulers()
+        if schedulers is None:
+            return
+        for scheduler in schedulers if isinstance(schedulers, list) else [schedulers]:
+            scheduler.step()
+
+    def _log_intrinsics(self, stage: str, K: Tensor, b: Batch) -> None:
+        K = K.detach()
+        bs = K.shape[0]
+        for name, (r, c) in {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}.items():
+            self.log(f"{stage}/K_{name}", K[:, r, c].mean(), batch_size=bs)
+            self.log(f"{stage}/K_{name}_gt", b.K[:, 0, r, c].mean(), batch_size=bs)
+
+    def validation_step(self, batch: dict, batch_idx: int) -> dict:
+        return self._eval_step(batch, "val")
+
+    def test_step(self, batch: dict, batch_idx: int) -> dict:
+        return self._eval_step(batch, "test")
+
+    def _eval_step(self, batch: dict, stage: str) -> dict:
+        b = Batch.from_dict(batch)
+        b.frames_aug = b.frames
+        flow_results = self.flow_step_outputs(b) if self.flow is not None else None
+        out = self(b)
+        terms = self.main_loss(b, out, flow_results)
+        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, batch_size=b.frames.shape[0])
+        self.log(f"{stage}/photometric", terms["photometric"], batch_size=b.frames.shape[0])
+        return {"batch": b, "output": out}
+
+    def configure_optimizers(self):
+        flow_params = set()
+        optimizers = []
+        if self.flow is not None and self.alternating:
+            position = [p for p in self.flow.position.parameters() if p.requires_grad]
+            flow_params = {id(p) for p in position}
+            main = [p for p in self.parameters() if p.requires_grad and id(p) not in flow_params]
+            optimizers = [self.optimizer_factory(main), self.flow_optimizer_factory(position)]
+        else:
+            optimizers = [self.optimizer_factory([p for p in self.parameters() if p.requires_grad])]
+        if self.scheduler_factory is None:
+            return optimizers
+        return optimizers, [self.scheduler_factory(opt) for opt in optimizers]
+
+    def on_save_checkpoint(self, checkpoint: dict) -> None:
+        if self.run_config is not None:
+            checkpoint[CONFIG_KEY] = self.run_config
+
+
+def load_model(ckpt_path: str, map_location="cpu") -> tuple[SfMLitModule, dict]:
+    """Rebuild a trained model from a checkpoint alone (it stores the resolved config).
+
+    Returns:
+        the model in eval mode and the run's resolved config.
+    """
+    from hydra.utils import instantiate
+
+    checkpoint = torch.load(ckpt_path, map_location=map_location, weights_only=False)
+    if CONFIG_KEY not in checkpoint or "state_dict" not in checkpoint:
+        raise ValueError(
+            f"{ckpt_path} is not an endosfm3d training checkpoint (no '{CONFIG_KEY}' / 'state_dict')"
+        )
+    config = checkpoint[CONFIG_KEY]
+    model_cfg = OmegaConf.create(config["model"])
+    model = instantiate(model_cfg, _convert_="partial")
+    model.load_state_dict(checkpoint["state_dict"], strict=True)
+    model.run_config = config
+    return model.eval(), config
