@@ -3,10 +3,14 @@
 One training step (AF-SfMLearner's alternating scheme when a flow model is present):
 
 1. *flow step*: the optical-flow ("position") net registers each source onto the target;
-   its photometric and smoothness losses update the flow optimiser only.
-2. *main step*: depth, pose(-intrinsics) and the appearance-flow ("transform") net. The
-   registrations and occlusion masks of step 1 are reused, detached, rather than recomputed:
-   they are what AF-SfMLearner's second pass feeds the transform net, less one forward pass.
+   its photometric (against the detached refined target) and smoothness losses update the
+   flow optimiser only.
+2. *main step*: depth, pose(-intrinsics) and the appearance-flow ("transform") net against
+   the refined target, with the transform constraint (L_ax) and residual smoothness (L_rs).
+
+Both steps come from one forward pass: the transform net sees the registration detached,
+so the two objectives share no parameter and AF-SfMLearner's second forward pass would
+only recompute the same tensors.
 
 Without a flow model (``model/flow=none``) only the main step runs, Monodepth2-style.
 """
@@ -31,6 +35,8 @@ from endosfm3d.losses import (
     min_reprojection,
     photometric_error,
 )
+from endosfm3d.losses.appearance import flow_smoothness, residual_smoothness, transform_constraint
+from endosfm3d.models.flow import AppearanceFlowOutput
 
 log = logging.getLogger(__name__)
 
@@ -140,125 +146,100 @@ class SfMLitModule(L.LightningModule):
         return out
 
     # ----------------------------------------------------------------------------- losses
-    def flow_step_outputs(self, batch: Batch) -> dict:
-        """Registrations, flows and occlusion masks of every source, and the flow loss."""
-        from endosfm3d.geometry import warp_by_flow
-        from endosfm3d.losses.appearance import flow_smoothness
-        from endosfm3d.models.flow.occlusion import occlusion_mask
+    def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
+        """The appearance-flow branch for every source frame."""
+        return {
+            offset: self.flow(batch.frames[:, 0], batch.frames[:, i], batch.frames_aug[:, 0], batch.frames_aug[:, i])
+            for i, offset in enumerate(self.frame_ids[1:], start=1)
+        }
 
+    def flow_loss(self, batch: Batch, flow_out: dict[int, AppearanceFlowOutput]) -> Tensor:
+        """AF-SfMLearner's position objective: registrations vs the (detached) refined target."""
         target = batch.frames[:, 0]
-        results = {"loss": target.new_zeros(())}
-        size = target.shape[-2:]
-        num_scales = 0
-        for i, offset in enumerate(self.frame_ids[1:], start=1):
-            flows = self.flow.position(batch.frames_aug[:, 0], batch.frames_aug[:, i])
-            num_scales = len(flows)
-            for s, flow in enumerate(flows):
-                flow_full = self.flow.to_full_resolution(flow, size)
-                registration = warp_by_flow(batch.frames[:, i], flow_full)
-                mask = occlusion_mask(flow_full, self.flow.occlusion_threshold)
-                error = photometric_error(registration, target, self.loss_cfg.ssim_alpha)
-                results["loss"] = results["loss"] + masked_mean(error, mask) + (
-                    self.loss_cfg.position_smoothness * flow_smoothness(flow_full, target)
+        total = target.new_zeros(())
+        num_scales = self.flow.num_scales
+        for s in range(num_scales):
+            image_s = F.interpolate(target, scale_factor=0.5**s, mode="area") if s else target
+            for out in flow_out.values():
+                error = photometric_error(out.registrations[s], out.refined[s].detach(), self.loss_cfg.ssim_alpha)
+                total = total + masked_mean(error, out.visibility) / len(flow_out)
+                total = total + self.loss_cfg.position_smoothness * (
+                    flow_smoothness(out.flows[s], image_s) / len(flow_out) / 2**s
                 )
-                results[(offset, s)] = (registration, mask)
-        results["loss"] = results["loss"] / (num_scales * (len(self.frame_ids) - 1))
-        return results
+        return total / num_scales
 
-    def main_loss(self, batch: Batch, out: SfMOutput, flow_results: dict | None) -> dict[str, Tensor]:
-        """The depth/pose(/transform) objective, averaged over scales; returns named terms."""
+    def main_loss(
+        self, batch: Batch, out: SfMOutput, flow_out: dict[int, AppearanceFlowOutput] | None
+    ) -> dict[str, Tensor]:
+        """The depth / pose(-intrinsics) / transform objective averaged over scales, by term."""
         cfg = self.loss_cfg
         target = batch.frames[:, 0]
-        terms: dict[str, Tensor] = {}
-        total_photo = target.new_zeros(())
-        total_smooth = target.new_zeros(())
-        total_tc = target.new_zeros(())
-        total_ts = target.new_zeros(())
+        sources = list(enumerate(self.frame_ids[1:], start=1))
         num_scales = len(out.depths)
-        sources = self.frame_ids[1:]
+        sums = {"photometric": 0.0, "disparity_smoothness": 0.0}
+        if flow_out is not None:
+            sums |= {"transform_constraint": 0.0, "transform_smoothness": 0.0}
+            for out_f in flow_out.values():
+                # L_ax against the finest registration, L_rs per scale (AF-SfMLearner)
+                for s in range(num_scales):
+                    sums["transform_constraint"] += transform_constraint(
+                        out_f.refined[s], out_f.registrations[0], out_f.visibility
+                    ) / len(sources)
+                    sums["transform_smoothness"] += residual_smoothness(
+                        out_f.transforms[s], target, out_f.registrations[s], out_f.visibility
+                    ) / len(sources)
         for s in range(num_scales):
-            errors, identity_errors, masks = [], [], []
-            for i, offset in enumerate(sources, start=1):
-                warped = out.warped[(offset, s)]
-                reference = target
-                mask = None
-                if flow_results is not None:
-                    registration, mask = flow_results[(offset, s)]
-                    registration = registration.detach()
-                    transform = self.flow.transform(registration, target)[s]
-                    transform = self.flow.to_full_resolution(transform, target.shape[-2:])
-                    reference = (target + transform * mask).clamp(0, 1)
-                    total_tc = total_tc + self._transform_constraint(reference, registration, mask)
-                    total_ts = total_ts + self._residual_smoothness(transform, target, registration, mask)
-                    out.extras[("refined", offset, s)] = reference
-                    out.extras[("occlusion", offset, s)] = mask
-                errors.append(photometric_error(warped, reference, cfg.ssim_alpha))
+            errors, masks, identity_errors = [], [], []
+            for i, offset in sources:
+                reference, mask = target, None
+                if flow_out is not None:
+                    reference, mask = flow_out[offset].refined[s], flow_out[offset].visibility
+                errors.append(photometric_error(out.warped[(offset, s)], reference, cfg.ssim_alpha))
                 masks.append(mask)
                 if cfg.automask:
                     identity_errors.append(photometric_error(batch.frames[:, i], target, cfg.ssim_alpha))
             if cfg.min_reprojection or cfg.automask:
-                error, automask = min_reprojection(errors, identity_errors if cfg.automask else None)
-                photo = masked_mean(error, automask if cfg.automask else None)
+                error, automask = min_reprojection(errors, identity_errors or None)
+                sums["photometric"] += masked_mean(error, automask if cfg.automask else None)
             else:
-                photo = sum(masked_mean(e, m) for e, m in zip(errors, masks)) / len(errors)
+                sums["photometric"] += sum(masked_mean(e, m) for e, m in zip(errors, masks)) / len(errors)
             disp = out.disparities[s]
             image_s = F.interpolate(target, size=disp.shape[-2:], mode="area")
-            total_photo = total_photo + photo
-            total_smooth = total_smooth + edge_aware_smoothness(disp, image_s) / (2**s)
-        terms["photometric"] = total_photo / num_scales
-        terms["disparity_smoothness"] = total_smooth / num_scales
-        loss = terms["photometric"] + cfg.disparity_smoothness * terms["disparity_smoothness"]
-        if flow_results is not None:
-            denom = num_scales * len(sources)
-            terms["transform_constraint"] = total_tc / denom
-            terms["transform_smoothness"] = total_ts / denom
-            loss = (
-                loss
-                + cfg.transform_constraint * terms["transform_constraint"]
-                + cfg.transform_smoothness * terms["transform_smoothness"]
-            )
-        terms["loss"] = loss
+            sums["disparity_smoothness"] += edge_aware_smoothness(disp, image_s) / 2**s
+        terms = {k: v / num_scales for k, v in sums.items()}
+        weights = {
+            "photometric": 1.0,
+            "disparity_smoothness": cfg.disparity_smoothness,
+            "transform_constraint": cfg.transform_constraint,
+            "transform_smoothness": cfg.transform_smoothness,
+        }
+        terms["loss"] = sum(weights[k] * v for k, v in terms.items())
         return terms
-
-    @staticmethod
-    def _transform_constraint(refined, registration, mask):
-        from endosfm3d.losses.appearance import transform_constraint
-
-        return transform_constraint(refined, registration, mask)
-
-    @staticmethod
-    def _residual_smoothness(transform, target, registration, mask):
-        from endosfm3d.losses.appearance import residual_smoothness
-
-        return residual_smoothness(transform, target, registration, mask)
 
     # ---------------------------------------------------------------------- Lightning hooks
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
         b = Batch.from_dict(batch)
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
-        flow_results = None
-        if self.flow is not None:
-            flow_results = self.flow_step_outputs(b)
-            if self.alternating:
-                self._step(optimizers[1], flow_results["loss"], "flow")
-                flow_results = {k: (v[0].detach(), v[1].detach()) if isinstance(k, tuple) else v
-                                for k, v in flow_results.items()}
         out = self(b)
-        terms = self.main_loss(b, out, flow_results)
+        flow_out = self.run_flow(b) if self.flow is not None else None
+        terms = self.main_loss(b, out, flow_out)
         loss = terms["loss"]
-        if flow_results is not None and not self.alternating:
-            loss = loss + flow_results["loss"]
-            terms["flow"] = flow_results["loss"]
+        if flow_out is not None:
+            terms["flow"] = self.flow_loss(b, flow_out)
+            # the two objectives share no parameter (the transform net sees the registration
+            # detached), so one forward serves both optimiser steps
+            if self.alternating:
+                self._step(optimizers[1], terms["flow"], "flow")
+            else:
+                loss = loss + terms["flow"]
         self._step(optimizers[0], loss, "main")
-        logged = {f"train/{k}": v.detach() for k, v in terms.items()}
-        if flow_results is not None:
-            logged["train/flow"] = flow_results["loss"].detach()
-        self.log_dict(logged, prog_bar=False, batch_size=b.frames.shape[0])
-        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=b.frames.shape[0])
-        if out.K_pred is not None:
+        bs = b.frames.shape[0]
+        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items() if k != "loss"}, batch_size=bs)
+        self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
+        if self.intrinsics == "predicted":
             self._log_intrinsics("train", out.K_pred, b)
-        self.last_train_output = (b, out)
+        self.last_train_output = (b, out, flow_out)
         return loss.detach()
 
     def _step(self, optimizer, loss: Tensor, name: str) -> None:
@@ -294,12 +275,13 @@ class SfMLitModule(L.LightningModule):
     def _eval_step(self, batch: dict, stage: str) -> dict:
         b = Batch.from_dict(batch)
         b.frames_aug = b.frames
-        flow_results = self.flow_step_outputs(b) if self.flow is not None else None
         out = self(b)
-        terms = self.main_loss(b, out, flow_results)
-        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, batch_size=b.frames.shape[0])
-        self.log(f"{stage}/photometric", terms["photometric"], batch_size=b.frames.shape[0])
-        return {"batch": b, "output": out}
+        flow_out = self.run_flow(b) if self.flow is not None else None
+        terms = self.main_loss(b, out, flow_out)
+        bs = b.frames.shape[0]
+        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, batch_size=bs)
+        self.log(f"{stage}/photometric", terms["photometric"], batch_size=bs)
+        return {"batch": b, "output": out, "flow": flow_out}
 
     def configure_optimizers(self):
         flow_params = set()

@@ -102,7 +102,8 @@ def train(cfg: DictConfig) -> dict:
 def _print_summary(results: dict, output_dir: Path) -> None:
     before = results.get("val_before", {})
     after = results.get("val_after", {})
-    keys = [k for k in ("val/abs_rel", "val/rmse", "val/a1", "val/ate", "val/fx_err", "val/loss") if k in after]
+    shown = ("val/abs_rel", "val/rmse", "val/a1", "val/ate_snippet", "val/fx_err", "val/loss")
+    keys = [k for k in shown if k in after]
     lines = [f"{'metric':<14}{'before':>12}{'after':>12}"]
     for k in keys:
         b = before.get(k, math.nan)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import lightning as L
@@ -69,8 +70,9 @@ class FrameSequenceDataset(Dataset, ABC):
         flip_prob: probability of a horizontal flip when augmenting.
         jitter: ColorJitter strengths (brightness, contrast, saturation, hue); the peers'
             values by default.
-        depth_gt_size: (H, W) to resize GT depth to, or None to keep its native size
-            (what the evaluation protocols need).
+        depth_gt_size: (H, W) to resize GT depth to (nearest), or None for the network
+            input size (height, width). The evaluation protocols read native GT through
+            ``load_depth`` instead.
     """
 
     def __init__(
@@ -166,6 +168,31 @@ class FrameSequenceDataset(Dataset, ABC):
         return out.clamp(0, 1)
 
 
+@dataclass
+class Trajectory:
+    """A test trajectory for the pose protocol.
+
+    Attributes:
+        name: e.g. "sequence1" (SCARED trajectory 1) or a synthetic sequence id.
+        dataset: a dataset with ``frame_ids=(0, 1)``: sample k holds frames k and k + 1.
+        gt_relative: (N - 1, 4, 4) GT relative poses, ``gt_relative[k]`` = pose of frame
+            k + 1 in frame k's camera (the :mod:`endosfm3d.metrics.pose` convention).
+        K: (3, 3) the sequence's GT intrinsics at the dataset's resolution, if known.
+    """
+
+    name: str
+    dataset: FrameSequenceDataset
+    gt_relative: Tensor
+    K: Tensor | None = None
+
+    def __post_init__(self):
+        if len(self.gt_relative) != len(self.dataset):
+            raise ValueError(
+                f"trajectory {self.name}: {len(self.gt_relative)} GT relative poses but "
+                f"{len(self.dataset)} frame pairs"
+            )
+
+
 class SfMDataModule(L.LightningDataModule):
     """Serves train / val / test splits of one dataset; subclasses build the datasets.
 
@@ -185,6 +212,10 @@ class SfMDataModule(L.LightningDataModule):
     def make_dataset(self, split: str) -> Dataset:
         """The dataset of ``split`` in {"train", "val", "test"}."""
         raise NotImplementedError
+
+    def trajectories(self) -> list[Trajectory]:
+        """Test trajectories with GT poses for the pose protocol; none by default."""
+        return []
 
     def dataset(self, split: str) -> Dataset:
         if split not in self.datasets:

@@ -1,0 +1,28 @@
+PYTHON ?= python
+DATASET ?= synthetic
+CKPT ?=
+SWEEP_DIR ?=
+
+.PHONY: install train eval test test-full lint clean
+
+install:  ## editable install with the dev tools
+	$(PYTHON) -m pip install -e ".[dev]"
+
+train:  ## the quick-start job: train on built-in synthetic data, print AbsRel before/after
+	$(PYTHON) -m endosfm3d.train +experiment=quickstart
+
+eval:  ## full test protocol of DATASET for checkpoint CKPT, e.g. make eval DATASET=c3vd CKPT=... ARGS=data.root=...
+	$(PYTHON) -m endosfm3d.eval data=$(DATASET) ckpt_path=$(CKPT) $(ARGS)
+
+test:  ## default suite (CPU, < 15 min on 2 cores)
+	$(PYTHON) -m pytest -q
+
+test-full:  ## everything, slow tests included
+	$(PYTHON) -m pytest -q -m "slow or not slow"
+
+lint:
+	$(PYTHON) -m ruff check src tests experiments
+
+clean:
+	rm -rf runs outputs multirun lightning_logs wandb .pytest_cache .ruff_cache
+	find . -name __pycache__ -type d -prune -exec rm -rf {} +

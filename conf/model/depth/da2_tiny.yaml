@@ -1,0 +1,5 @@
+_target_: endosfm3d.models.depth.depth_anything.DepthAnythingDepthNet
+encoder: tiny
+weights: null
+imagenet_norm: false
+official_pos_embed: true

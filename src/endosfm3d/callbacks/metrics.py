@@ -1,0 +1,176 @@
+"""Callbacks that score validation / test batches with the metrics of :mod:`endosfm3d.metrics`.
+
+Each reads what ``SfMLitModule.validation_step`` returns (``{"batch", "output"}``) and logs
+``{stage}/<metric>`` once per epoch, so checkpoint selection and the paper tables use the
+same numbers. Batches without the ground truth a callback needs are skipped and counted.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import lightning as L
+import torch
+import torch.nn.functional as F
+
+from endosfm3d.batch import Batch, SfMOutput
+from endosfm3d.geometry import invert_pose, relative_pose
+from endosfm3d.metrics import (
+    DEPTH_COLUMNS,
+    INTRINSICS_COLUMNS,
+    DepthMetrics,
+    IntrinsicsMetrics,
+    rotation_angles,
+    snippet_ate,
+)
+
+log = logging.getLogger(__name__)
+
+
+class _StageMetricCallback(L.Callback):
+    """Resets per epoch, feeds batches of validation and test, logs at epoch end."""
+
+    def reset(self, device: torch.device) -> None:
+        raise NotImplementedError
+
+    def update(self, batch: Batch, output: SfMOutput, pl_module) -> bool:
+        """Add one batch; False if it lacks the ground truth needed."""
+        raise NotImplementedError
+
+    def results(self) -> dict[str, torch.Tensor]:
+        raise NotImplementedError
+
+    def _start(self, pl_module) -> None:
+        self.reset(pl_module.device)
+        self.batches = 0
+        self.skipped = 0
+
+    def _batch(self, outputs, pl_module) -> None:
+        if not isinstance(outputs, dict) or "batch" not in outputs:
+            return
+        self.batches += 1
+        if not self.update(outputs["batch"], outputs["output"], pl_module):
+            self.skipped += 1
+
+    def _end(self, pl_module, stage: str) -> None:
+        if self.batches == self.skipped:
+            return
+        if self.skipped:
+            log.info("%s: %d of %d %s batches lacked ground truth", type(self).__name__,
+                     self.skipped, self.batches, stage)
+        values = {f"{stage}/{k}": v.float() for k, v in self.results().items()}
+        pl_module.log_dict(values, sync_dist=True)
+
+    def on_validation_epoch_start(self, trainer, pl_module):
+        self._start(pl_module)
+
+    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+        self._batch(outputs, pl_module)
+
+    def on_validation_epoch_end(self, trainer, pl_module):
+        self._end(pl_module, "val")
+
+    def on_test_epoch_start(self, trainer, pl_module):
+        self._start(pl_module)
+
+    def on_test_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+        self._batch(outputs, pl_module)
+
+    def on_test_epoch_end(self, trainer, pl_module):
+        self._end(pl_module, "test")
+
+
+class DepthMetricsCallback(_StageMetricCallback):
+    """AbsRel, SqRel, RMSE, RMSElog, a1-a3 of the full-resolution depth, per-image aligned.
+
+    Args:
+        alignment: "median" (community protocol), "mean_inverse", "lstsq_scale_shift", "none".
+        min_depth, max_depth: valid GT range and clamp of the aligned prediction.
+        crop: optional (top, left, bottom, right) evaluation box.
+    """
+
+    def __init__(self, alignment: str = "median", min_depth: float = 1e-3, max_depth: float = 150.0,
+                 crop=None):
+        self.kwargs = dict(alignment=alignment, min_depth=min_depth, max_depth=max_depth, crop=crop)
+
+    def reset(self, device):
+        self.metric = DepthMetrics(**self.kwargs).to(device)
+
+    def update(self, batch, output, pl_module):
+        if batch.depth_gt is None:
+            return False
+        pred = output.depths[0]
+        if pred.shape[-2:] != batch.depth_gt.shape[-2:]:
+            # the protocol resizes disparity, not depth, to the GT resolution
+            disp = F.interpolate(1.0 / pred, size=batch.depth_gt.shape[-2:], mode="bilinear",
+                                 align_corners=False)
+            pred = 1.0 / disp
+        self.metric.update(pred.detach(), batch.depth_gt)
+        return True
+
+    def results(self):
+        values = self.metric.compute()
+        return {k: values[k] for k in (*DEPTH_COLUMNS, "scale_median", "skipped")}
+
+
+class IntrinsicsMetricsCallback(_StageMetricCallback):
+    """Per-frame percentage error of the predicted fx, fy, cx, cy against the dataset's K.
+
+    Only runs when the model predicts intrinsics; logged as ``{stage}/{fx,fy,cx,cy}_err``.
+    """
+
+    def reset(self, device):
+        self.metric = IntrinsicsMetrics().to(device)
+        self.offset = 0
+
+    def update(self, batch, output, pl_module):
+        if getattr(pl_module, "intrinsics", "fixed") != "predicted" or output.K_pred is None:
+            return False
+        n = output.K_pred.shape[0]
+        # each frame is its own "sequence": a per-frame error, valid for zooming video too
+        ids = torch.arange(self.offset, self.offset + n, device=output.K_pred.device)
+        self.offset += n
+        self.metric.update(output.K_pred.detach(), batch.K[:, 0], ids)
+        return True
+
+    def results(self):
+        values = self.metric.compute()
+        return {f"{k}_err": values[k] for k in INTRINSICS_COLUMNS}
+
+
+class SnippetPoseCallback(_StageMetricCallback):
+    """ATE and rotation error of each sample's own frames (a snippet of len(frame_ids)).
+
+    The camera centres of frames (-1, 0, +1) in the target frame, predicted and GT, are
+    aligned and scored with :func:`endosfm3d.metrics.snippet_ate`, the 5-frame protocol's
+    formula on the sample's 3-frame snippet; logged as ``ate_snippet`` and ``rot_err``
+    (radians, mean over source frames). The full 5-frame protocol runs in ``endosfm3d.eval``.
+    """
+
+    def reset(self, device):
+        self.ates: list[float] = []
+        self.rot: list[float] = []
+
+    def update(self, batch, output, pl_module):
+        if batch.pose_gt is None or not output.poses:
+            return False
+        frame_ids = list(pl_module.frame_ids)
+        order = sorted(range(len(frame_ids)), key=lambda i: frame_ids[i])
+        for b in range(batch.pose_gt.shape[0]):
+            gt_xyz, pred_xyz = [], []
+            for i in order:
+                offset = frame_ids[i]
+                if offset == 0:
+                    gt_xyz.append(torch.zeros(3, dtype=torch.float64))
+                    pred_xyz.append(torch.zeros(3, dtype=torch.float64))
+                    continue
+                gt = relative_pose(batch.pose_gt[b, 0], batch.pose_gt[b, i]).double()
+                pred = invert_pose(output.poses[offset][b]).detach().double()
+                gt_xyz.append(gt[:3, 3].cpu())
+                pred_xyz.append(pred[:3, 3].cpu())
+                self.rot.append(rotation_angles(gt[None].cpu(), pred[None].cpu()).item())
+            self.ates.append(snippet_ate(torch.stack(gt_xyz), torch.stack(pred_xyz)).item())
+        return True
+
+    def results(self):
+        return {"ate_snippet": torch.tensor(self.ates).mean(), "rot_err": torch.tensor(self.rot).mean()}

@@ -1,0 +1,111 @@
+import pytest
+import torch
+
+from endosfm3d.geometry import make_intrinsics
+from endosfm3d.metrics import INTRINSICS_COLUMNS, IntrinsicsMetrics, intrinsics_error
+
+
+def K(fx, fy, cx, cy):
+    values = torch.tensor([fx, fy, cx, cy], dtype=torch.float64)
+    return make_intrinsics(*values)
+
+
+def test_intrinsics_error_hand_computed():
+    errors = intrinsics_error(K(110, 190, 55, 40), K(100, 200, 50, 50))
+    assert tuple(errors) == INTRINSICS_COLUMNS
+    expected = {"fx": 10.0, "fy": 5.0, "cx": 10.0, "cy": 20.0}
+    for name, value in expected.items():
+        assert errors[name].item() == pytest.approx(value, abs=1e-12), name
+
+
+def test_intrinsics_error_rescale_focal_hand_computed():
+    errors = intrinsics_error(K(110, 190, 55, 40), K(100, 200, 50, 50), rescale_focal=True)
+    s = (100 / 110 + 200 / 190) / 2
+    expected = {
+        "fx": 100 * abs(s * 110 - 100) / 100,
+        "fy": 100 * abs(s * 190 - 200) / 200,
+        "cx": 100 * abs(s * 55 - 50) / 50,
+        "cy": 100 * abs(s * 40 - 50) / 50,
+    }
+    for name, value in expected.items():
+        assert errors[name].item() == pytest.approx(value, abs=1e-12), name
+
+
+def test_intrinsics_error_batched_and_exact():
+    K_gt = torch.stack([K(100, 200, 50, 50), K(300, 300, 160, 128)])
+    errors = intrinsics_error(K_gt.clone(), K_gt)
+    assert all(v.shape == (2,) and torch.all(v == 0) for v in errors.values())
+    with pytest.raises(ValueError, match=r"\(\.\.\., 3, 3\)"):
+        intrinsics_error(torch.eye(4), torch.eye(4))
+
+
+def sequences():
+    """Sequence 0: fx predictions 100, 110, 130 (gt 100); sequence 1: fx 120 (gt 100)."""
+    gt = K(100, 100, 50, 50)
+    preds = [K(100, 100, 50, 50), K(110, 100, 50, 50), K(130, 100, 50, 50), K(120, 100, 50, 40)]
+    return torch.stack(preds), gt.expand(4, 3, 3), torch.tensor([0, 0, 0, 7])
+
+
+def test_intrinsics_metrics_per_sequence_and_weighted():
+    K_pred, K_gt, ids = sequences()
+    metric = IntrinsicsMetrics()
+    metric.update(K_pred, K_gt, ids)
+    per_sequence = metric.compute_per_sequence()
+    assert set(per_sequence) == {0, 7}
+    first = per_sequence[0]
+    assert first["fx_estimate"].item() == pytest.approx(110.0)
+    assert first["fx"].item() == pytest.approx(10.0)
+    assert first["fx_per_frame"].item() == pytest.approx(40 / 3)
+    assert first["fx_std"].item() == pytest.approx(
+        torch.tensor([100.0, 110, 130]).std(correction=0)
+    )
+    assert first["num_frames"].item() == 3
+    assert per_sequence[7]["cy"].item() == pytest.approx(20.0)
+
+    out = metric.compute()
+    assert out["fx"].item() == pytest.approx((3 * 10 + 1 * 20) / 4)
+    assert out["fx_per_frame"].item() == pytest.approx((0 + 10 + 30 + 20) / 4)
+    assert out["cy"].item() == pytest.approx(20 / 4)
+    assert out["fy"].item() == pytest.approx(0.0) and out["cx"].item() == pytest.approx(0.0)
+    assert out["num_sequences"].item() == 2 and out["num_frames"].item() == 4
+
+
+def test_intrinsics_metrics_rescale_focal():
+    K_pred, K_gt, ids = sequences()
+    metric = IntrinsicsMetrics(rescale_focal=True)
+    metric.update(K_pred[3:], K_gt[3:], ids[3:])
+    # fx 120, fy 100 against 100, 100: s = (100/120 + 1) / 2 = 11/12
+    s = 11 / 12
+    out = metric.compute()
+    assert out["fx"].item() == pytest.approx(abs(s * 120 - 100))
+    assert out["fy"].item() == pytest.approx(abs(s * 100 - 100))
+    assert out["cy"].item() == pytest.approx(100 * abs(s * 40 - 50) / 50)
+
+
+def test_intrinsics_metrics_accumulate_like_one_update():
+    K_pred, K_gt, ids = sequences()
+    once = IntrinsicsMetrics()
+    once.update(K_pred, K_gt, ids)
+    split = IntrinsicsMetrics()
+    for i in (2, 0, 3, 1):
+        split.update(K_pred[i : i + 1], K_gt[i : i + 1], ids[i : i + 1])
+    expected = once.compute()
+    for key, value in split.compute().items():
+        assert torch.allclose(value.double(), expected[key].double()), key
+
+
+@pytest.mark.filterwarnings("ignore:The ``compute`` method")
+def test_intrinsics_metrics_input_errors():
+    K_pred, K_gt, ids = sequences()
+    metric = IntrinsicsMetrics()
+    with pytest.raises(ValueError, match="sequence_ids"):
+        metric.update(K_pred, K_gt, ids.double())
+    with pytest.raises(ValueError, match=r"\(B, 3, 3\)"):
+        metric.update(K_pred[0], K_gt[0], ids[:1])
+    varying = K_gt.clone()
+    varying[1, 0, 0] = 90
+    metric.update(K_pred, varying, ids)
+    with pytest.raises(ValueError, match="sequence 0"):
+        metric.compute()
+    with pytest.raises(RuntimeError, match="before any update"):
+        IntrinsicsMetrics().compute()
