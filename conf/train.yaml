@@ -9,7 +9,6 @@ defaults:
   - paths: default
   - hydra: default
   - _self_
-  - experiment: null
 
 task_name: train
 seed: 0

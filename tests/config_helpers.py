@@ -20,7 +20,11 @@ TINY_OVERRIDES = [
     "data.num_workers=0",
     "trainer=cpu",
     "logger=csv",
-    "+trainer.enable_progress_bar=false",
+    "data.frames_per_sequence=6",
+    "data.num_train_sequences=2",
+    "data.num_val_sequences=1",
+    "data.num_test_sequences=1",
+    "~callbacks.progress_bar",
 ]
 
 
@@ -28,7 +32,7 @@ def compose_train(overrides: list[str], tmp_path: Path) -> DictConfig:
     """The training config with ``overrides`` applied, writing under ``tmp_path``."""
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose("train", overrides=TINY_OVERRIDES + overrides, return_hydra_config=True)
+        cfg = compose("train", overrides=TINY_OVERRIDES + overrides)
     with open_dict(cfg):
         cfg.paths.output_dir = str(tmp_path)
         cfg.paths.log_dir = str(tmp_path)

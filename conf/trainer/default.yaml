@@ -8,3 +8,9 @@ log_every_n_steps: 10
 check_val_every_n_epoch: 1
 deterministic: false
 num_sanity_val_steps: 0
+max_steps: -1
+limit_train_batches: 1.0
+limit_val_batches: 1.0
+limit_test_batches: 1.0
+fast_dev_run: false
+enable_progress_bar: true

@@ -1,0 +1,196 @@
+"""Dataset and DataModule over rendered synthetic sequences."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from torch import Tensor
+
+from endosfm3d.data.base import FrameSequenceDataset, SfMDataModule, read_image
+from endosfm3d.data.synthetic.renderer import SequenceConfig
+from endosfm3d.data.synthetic.storage import (
+    INTRINSICS_FILE,
+    POSES_FILE,
+    ensure_sequence,
+    frame_name,
+    read_depth,
+    read_intrinsics,
+    read_meta,
+    read_poses,
+)
+
+SPLITS = ("train", "val", "test")
+# seeds of one split are base * 3 + split id, shifted past every sequence index
+_SEQUENCES_PER_SPLIT = 2**20
+
+
+def sequence_seed(seed: int, split: str, index: int) -> int:
+    """Seed of sequence ``index`` of ``split``; distinct for every (seed, split, index)."""
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; expected one of {SPLITS}")
+    if not 0 <= index < _SEQUENCES_PER_SPLIT or seed < 0:
+        raise ValueError(
+            f"need seed >= 0 and 0 <= index < {_SEQUENCES_PER_SPLIT}, got {seed}, {index}"
+        )
+    return (seed * len(SPLITS) + SPLITS.index(split)) * _SEQUENCES_PER_SPLIT + index
+
+
+class SyntheticDataset(FrameSequenceDataset):
+    """Samples of rendered sequences in the synthetic on-disk layout.
+
+    Only targets whose neighbours at every offset of ``frame_ids`` exist are sampled.
+
+    Args:
+        sequence_dirs: folders written by :func:`~endosfm3d.data.synthetic.write_sequence`.
+        height, width, frame_ids, num_scales, augment, **kwargs: see
+            :class:`~endosfm3d.data.base.FrameSequenceDataset`.
+    """
+
+    def __init__(
+        self,
+        sequence_dirs: Sequence[Path | str],
+        height: int,
+        width: int,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        num_scales: int = 4,
+        augment: bool = False,
+        **kwargs,
+    ):
+        super().__init__(height, width, frame_ids, num_scales, augment, **kwargs)
+        self.roots = [Path(d) for d in sequence_dirs]
+        self.poses: list[Tensor] = []
+        self.intrinsics: list[Tensor] = []
+        self.samples: list[tuple[int, int]] = []
+        for number, root in enumerate(self.roots):
+            num_frames = read_meta(root)["num_frames"]
+            self.poses.append(read_poses(root / POSES_FILE))
+            self.intrinsics.append(read_intrinsics(root / INTRINSICS_FILE))
+            for name, table in (("poses", self.poses[-1]), ("intrinsics", self.intrinsics[-1])):
+                if len(table) != num_frames:
+                    raise ValueError(f"{root}: {len(table)} {name} for {num_frames} frames")
+            self.samples += [
+                (number, frame)
+                for frame in range(num_frames)
+                if all(0 <= frame + offset < num_frames for offset in self.frame_ids)
+            ]
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def _frame(self, index: int, offset: int) -> tuple[int, int]:
+        sequence, frame = self.samples[index]
+        return sequence, frame + offset
+
+    def load_color(self, index: int, offset: int) -> Tensor:
+        sequence, frame = self._frame(index, offset)
+        return read_image(self.roots[sequence] / "images" / frame_name(frame))
+
+    def native_intrinsics(self, index: int) -> Tensor:
+        sequence, frame = self.samples[index]
+        return self.intrinsics[sequence][frame]
+
+    def load_depth(self, index: int) -> Tensor:
+        sequence, frame = self.samples[index]
+        return read_depth(self.roots[sequence] / "depth" / frame_name(frame))
+
+    def load_pose(self, index: int, offset: int) -> Tensor:
+        sequence, frame = self._frame(index, offset)
+        return self.poses[sequence][frame]
+
+
+class SyntheticDataModule(SfMDataModule):
+    """Train / val / test splits of procedurally rendered endoscopy, cached on disk.
+
+    Every split draws its sequences from its own seeds (see :func:`sequence_seed`), so no
+    sequence is shared between splits; sequence i of a split shows ``scenes[i % len]``.
+
+    Args:
+        scenes: scene names ("colon", "abdomen") to cycle through.
+        num_train_sequences, num_val_sequences, num_test_sequences: sequences per split.
+        frames_per_sequence: frames of every sequence.
+        height, width: render size (also the network input size).
+        intrinsics: "fixed", "offcentre" or "zoom" (see :class:`SequenceConfig`).
+        specular: render the specular lobe.
+        vignetting: render radial vignetting.
+        seed: base seed of all splits.
+        frame_ids: offsets of the frames in a sample, target (0) first.
+        num_scales: pyramid levels of K in a sample.
+        augment: colour jitter and flips on the training split.
+        batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
+        cache_dir: where rendered sequences are kept (default ~/.cache/endosfm3d/synthetic).
+    """
+
+    def __init__(
+        self,
+        scenes: Sequence[str] | str = ("colon", "abdomen"),
+        num_train_sequences: int = 4,
+        num_val_sequences: int = 2,
+        num_test_sequences: int = 2,
+        frames_per_sequence: int = 40,
+        height: int = 128,
+        width: int = 160,
+        intrinsics: str = "fixed",
+        specular: bool = True,
+        vignetting: bool = True,
+        seed: int = 0,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        num_scales: int = 4,
+        augment: bool = True,
+        batch_size: int = 8,
+        num_workers: int = 0,
+        eval_batch_size: int | None = None,
+        cache_dir: str | None = None,
+    ):
+        super().__init__(batch_size, num_workers, eval_batch_size)
+        self.scenes = (scenes,) if isinstance(scenes, str) else tuple(scenes)
+        if not self.scenes:
+            raise ValueError("scenes must name at least one scene")
+        self.num_sequences = {
+            "train": num_train_sequences,
+            "val": num_val_sequences,
+            "test": num_test_sequences,
+        }
+        self.frames_per_sequence = frames_per_sequence
+        self.height, self.width = height, width
+        self.intrinsics = intrinsics
+        self.specular, self.vignetting = specular, vignetting
+        self.seed = seed
+        self.frame_ids = tuple(frame_ids)
+        self.num_scales = num_scales
+        self.augment = augment
+        self.cache_dir = cache_dir
+        # fail on bad arguments at construction rather than at the first dataloader
+        self.sequence_configs("train")
+
+    def sequence_configs(self, split: str) -> list[SequenceConfig]:
+        """Configs of the sequences of ``split`` (validates every argument)."""
+        return [
+            SequenceConfig(
+                scene=self.scenes[index % len(self.scenes)],
+                num_frames=self.frames_per_sequence,
+                height=self.height,
+                width=self.width,
+                intrinsics=self.intrinsics,
+                specular=self.specular,
+                vignetting=self.vignetting,
+                seed=sequence_seed(self.seed, split, index),
+            )
+            for index in range(self.num_sequences[split])
+        ]
+
+    def prepare_data(self) -> None:
+        for split in SPLITS:
+            for config in self.sequence_configs(split):
+                ensure_sequence(config, self.cache_dir)
+
+    def make_dataset(self, split: str) -> SyntheticDataset:
+        roots = [ensure_sequence(c, self.cache_dir) for c in self.sequence_configs(split)]
+        return SyntheticDataset(
+            roots,
+            self.height,
+            self.width,
+            frame_ids=self.frame_ids,
+            num_scales=self.num_scales,
+            augment=self.augment and split == "train",
+        )
