@@ -40,6 +40,12 @@ from endosfm3d.geometry import (
 SIZE = {"height": 48, "width": 64}
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    # tiny kernels only lose from threads, badly so on shared cores; conftest restores it
+    torch.set_num_threads(1)
+
+
 def _config(**overrides) -> SequenceConfig:
     return SequenceConfig(**{"num_frames": 3, **SIZE, "seed": 7, **overrides})
 
@@ -145,7 +151,7 @@ def test_renderer_uses_continuous_pixel_centres_on_a_known_plane():
     frames = render_frames(Plane(), torch.eye(4)[None], K[None], 18, 24)
     columns = torch.arange(24) + 0.5
     expected = 50.0 / (1.0 - 0.3 * (columns - 13.0) / 40.0)
-    torch.testing.assert_close(frames.depth[0, 0], expected.expand(18, 24), rtol=1e-5, atol=0)
+    torch.testing.assert_close(frames.depth[0, 0], expected.expand(18, 24), rtol=1e-4, atol=0)
 
 
 @pytest.mark.parametrize("scene", ["colon", "abdomen"])

@@ -31,7 +31,7 @@ TRACE_TOLERANCE = 1e-3
 MAX_TRACE_STEPS = 24
 MARCH_STEP = 0.5
 ACCELERATION_REACH = 1.0
-CONE_BLOCK = 8
+CONE_BLOCK = 4
 CONE_STOP = 0.25
 # frames are rendered in batches of about this many rays
 RAYS_PER_BATCH = 2**18
