@@ -26,7 +26,8 @@ max_depth: 150.0
 # multi-view consistency: relative depth tolerance and neighbours that must agree (0 = off)
 consistency_tol: 0.05
 consistency_views: 1
-voxel_size: 0.5
+# point-cloud voxel (depth units); null: 0.5 % of the median depth
+voxel_size: null
 max_points: 1000000
 outlier_neighbours: 16
 # statistical outlier removal threshold in standard deviations; null disables
@@ -42,6 +43,7 @@ refine_batch_size: 4
 refine_pool: 64
 # TSDF mesh via Open3D (pip install 'endosfm3d[mesh]')
 mesh: false
+# null: twice the point-cloud voxel
 mesh_voxel_size: null
 preview_frames: 6
 binary_ply: true

@@ -18,6 +18,7 @@ Without a flow model (``model/flow=none``) only the main step runs, Monodepth2-s
 from __future__ import annotations
 
 import logging
+import warnings
 from collections.abc import Callable, Sequence
 
 import lightning as L
@@ -36,6 +37,7 @@ from endosfm3d.losses import (
     photometric_error,
 )
 from endosfm3d.losses.appearance import flow_smoothness, residual_smoothness, transform_constraint
+from endosfm3d.models.depth.depth_anything import RandomWeightsWarning
 from endosfm3d.models.flow import AppearanceFlowOutput
 
 log = logging.getLogger(__name__)
@@ -317,7 +319,13 @@ def load_model(ckpt_path: str, map_location="cpu") -> tuple[SfMLitModule, dict]:
         )
     config = checkpoint[CONFIG_KEY]
     model_cfg = OmegaConf.create(config["model"])
-    model = instantiate(model_cfg, _convert_="partial")
+    # the state dict holds every weight: skip re-reading pretrained files that may not exist here
+    for node in (model_cfg.get("depth"), model_cfg.get("pose"), *(model_cfg.get("flow") or {}).values()):
+        if isinstance(node, DictConfig) and "weights" in node:
+            node.weights = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RandomWeightsWarning)
+        model = instantiate(model_cfg, _convert_="partial")
     model.load_state_dict(checkpoint["state_dict"], strict=True)
     model.run_config = config
     return model.eval(), config

@@ -157,19 +157,23 @@ class SnippetPoseCallback(_StageMetricCallback):
         frame_ids = list(pl_module.frame_ids)
         order = sorted(range(len(frame_ids)), key=lambda i: frame_ids[i])
         for b in range(batch.pose_gt.shape[0]):
-            gt_xyz, pred_xyz = [], []
+            # each frame's pose in the target camera, GT and predicted
+            gt_in_target, pred_in_target = [], []
             for i in order:
                 offset = frame_ids[i]
                 if offset == 0:
-                    gt_xyz.append(torch.zeros(3, dtype=torch.float64))
-                    pred_xyz.append(torch.zeros(3, dtype=torch.float64))
+                    gt_in_target.append(torch.eye(4, dtype=torch.float64))
+                    pred_in_target.append(torch.eye(4, dtype=torch.float64))
                     continue
-                gt = relative_pose(batch.pose_gt[b, 0], batch.pose_gt[b, i]).double()
-                pred = invert_pose(output.poses[offset][b]).detach().double()
-                gt_xyz.append(gt[:3, 3].cpu())
-                pred_xyz.append(pred[:3, 3].cpu())
-                self.rot.append(rotation_angles(gt[None].cpu(), pred[None].cpu()).item())
-            self.ates.append(snippet_ate(torch.stack(gt_xyz), torch.stack(pred_xyz)).item())
+                gt = relative_pose(batch.pose_gt[b, 0], batch.pose_gt[b, i]).double().cpu()
+                pred = invert_pose(output.poses[offset][b]).detach().double().cpu()
+                gt_in_target.append(gt)
+                pred_in_target.append(pred)
+                self.rot.append(rotation_angles(gt[None], pred[None]).item())
+            # positions relative to the snippet's first frame, as the 5-frame protocol has them
+            gt_xyz = relative_pose(gt_in_target[0], torch.stack(gt_in_target))[:, :3, 3]
+            pred_xyz = relative_pose(pred_in_target[0], torch.stack(pred_in_target))[:, :3, 3]
+            self.ates.append(snippet_ate(gt_xyz, pred_xyz).item())
         return True
 
     def results(self):

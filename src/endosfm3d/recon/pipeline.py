@@ -1,0 +1,489 @@
+"""The reconstruction pipeline: video -> depth maps, intrinsics, trajectory, point cloud.
+
+:func:`reconstruct` streams the selected frames twice and keeps only small per-frame
+results in memory:
+
+1. (optional) test-time refinement on a pool of frame samples (:mod:`endosfm3d.recon.refine`);
+2. inference in batches: depth of every frame (written at once as 16-bit PNG and as a
+   colour map), the relative motion of consecutive frames (and of frames two apart for
+   the consistency check), and the per-pair K;
+3. trajectory: chained relative poses, optionally checked against the skip-one
+   predictions (:mod:`endosfm3d.recon.trajectory`);
+4. fusion: the depth PNGs are read back with the frames' colours, filtered by multi-view
+   consistency and accumulated in a voxel grid (:mod:`endosfm3d.recon.fusion`); optional
+   TSDF mesh;
+5. the preview sheet and the JSON summaries.
+
+Everything is written into a temporary folder next to ``out_dir`` that replaces it at the
+end; on any error it is removed and nothing is left behind.
+
+Output folder:
+
+=========================== ============================================================
+``depth/NNNNNN.png``        uint16 depth, 0.01 mm per count (:data:`io.DEPTH_UNIT_MM`),
+                            0 = invalid; at the network's input size; NNNNNN = frame index
+``depth_color/NNNNNN.png``  colour-mapped depth (inverse depth, fixed scale per video)
+``mask.png``                the endoscope mask used (255 = tissue), network input size
+``intrinsics.json``         K used, per-pair predictions, robust per-sequence estimate
+``trajectory_tum.txt``      ``timestamp tx ty tz qx qy qz qw`` camera-to-world per frame
+``trajectory_c2w.txt``      the same poses as 16 row-major numbers per line
+``cloud.ply``               fused coloured point cloud
+``mesh.ply``                TSDF mesh (``mesh=True``, needs Open3D)
+``preview.png``             frames, depths, top view of the trajectory, cloud rendering
+``reconstruction.json``     options, units, frame selection, timings, refinement and
+                            trajectory-consistency reports, cloud statistics
+=========================== ============================================================
+
+Units: depth, trajectory and cloud share the depth network's units (mm under the
+``disp_to_depth`` convention); monocular SfM recovers them only up to an unknown scale.
+The trajectory and the cloud are expressed in the first selected frame's camera
+(x right, y down, z forward).
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+import uuid
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm import tqdm
+
+from endosfm3d.data.base import resize_image
+from endosfm3d.data.folder import folder_intrinsics
+from endosfm3d.geometry import invert_pose, scale_intrinsics
+from endosfm3d.metrics.pose import accumulate_trajectory
+from endosfm3d.models.pose.intrinsics_estimate import aggregate_intrinsics
+from endosfm3d.recon import io
+from endosfm3d.recon.fusion import (
+    TSDFMesh,
+    VoxelCloud,
+    consistent_pixels,
+    frame_points,
+    remove_statistical_outliers,
+    require_open3d,
+)
+from endosfm3d.recon.predictor import Predictor, resolve_device
+from endosfm3d.recon.preview import colorize_depth, depth_range, write_preview
+from endosfm3d.recon.refine import refine
+from endosfm3d.recon.source import (
+    MASK_SAMPLES,
+    FrameSource,
+    detect_endoscope_mask,
+    read_mask,
+    select_frames,
+)
+from endosfm3d.recon.trajectory import consistent_relative_poses
+
+log = logging.getLogger(__name__)
+
+MASK_CHOICES = ("auto", "none")
+# automatic voxel size: this fraction of the median depth of the first inference batch
+AUTO_VOXEL_FRACTION = 0.005
+
+
+@dataclass
+class ReconstructOptions:
+    """Settings of :func:`reconstruct` (``conf/reconstruct.yaml`` documents each).
+
+    Attributes:
+        size: (H, W) the predictor expects; frames are resized to it. None: native size.
+        stride, start, end: frame selection (:func:`endosfm3d.recon.source.select_frames`).
+        batch_size: frames per inference batch.
+        K: (fx, fy, cx, cy) in pixels of the input frames; used instead of predictions.
+        mask: "auto" (detected), "none", or a mask image path.
+        mask_threshold: brightness threshold of the mask detection.
+        min_depth, max_depth: depths outside the open interval are invalid.
+        consistency_tol, consistency_views: multi-view check (0 views disables it).
+        voxel_size, max_points: voxel grid of the cloud (depth units); voxel_size None is
+            ``AUTO_VOXEL_FRACTION`` of the median depth (monocular depth has no fixed scale).
+        outlier_neighbours, outlier_std: statistical outlier removal (std None disables).
+        trajectory_refine: skip-one consistency check of the relative poses.
+        rot_tol_deg, trans_tol: its agreement tolerances.
+        refine_steps, refine_lr, refine_batch_size, refine_pool: test-time refinement.
+        mesh, mesh_voxel_size: TSDF mesh (Open3D) and its voxel size (default 2 voxels).
+        preview_frames: frames in the preview strip.
+        device: "auto", "cpu" or "cuda" (where the frames go; the predictor owns its model).
+        overwrite: replace an existing output folder.
+        binary_ply: binary (else ascii) PLY.
+        seed: refinement batch draws.
+        progress: tqdm progress bars.
+    """
+
+    size: tuple[int, int] | None = None
+    stride: int = 1
+    start: int | str | None = None
+    end: int | str | None = None
+    batch_size: int = 8
+    K: Sequence[float] | None = None
+    mask: str = "auto"
+    mask_threshold: float = 0.08
+    min_depth: float = 0.1
+    max_depth: float = 150.0
+    consistency_tol: float = 0.05
+    consistency_views: int = 1
+    voxel_size: float | None = None
+    max_points: int = 1_000_000
+    outlier_neighbours: int = 16
+    outlier_std: float | None = 2.0
+    trajectory_refine: bool = False
+    rot_tol_deg: float = 2.0
+    trans_tol: float = 0.5
+    refine_steps: int = 0
+    refine_lr: float = 1e-4
+    refine_batch_size: int = 4
+    refine_pool: int = 64
+    mesh: bool = False
+    mesh_voxel_size: float | None = None
+    preview_frames: int = 6
+    device: str = "auto"
+    overwrite: bool = False
+    binary_ply: bool = True
+    seed: int = 0
+    progress: bool = True
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
+def check_output(out_dir: str | os.PathLike, overwrite: bool, protected: Sequence = ()) -> Path:
+    """Fail before any work if ``out_dir`` cannot be (re)placed.
+
+    Args:
+        out_dir: the output folder.
+        overwrite: an existing folder may be replaced.
+        protected: paths (input, checkpoint) that must not lie inside ``out_dir``.
+    """
+    out_dir = Path(out_dir)
+    for path in protected:
+        if path is not None and _inside(Path(path), out_dir):
+            raise ValueError(f"out={out_dir} contains {path}, which the run reads; choose another folder")
+    if out_dir.exists():
+        if not out_dir.is_dir():
+            raise FileExistsError(f"out={out_dir} exists and is not a folder")
+        if not overwrite:
+            raise FileExistsError(f"out={out_dir} already exists; pass overwrite=true to replace it")
+    return out_dir
+
+
+@contextmanager
+def staged_output(out_dir: Path, overwrite: bool) -> Iterator[Path]:
+    """A fresh temporary folder next to ``out_dir`` that becomes ``out_dir`` on success.
+
+    On error the temporary folder, and any parent folders created for it, are removed.
+    """
+    out_dir = Path(out_dir).absolute()
+    missing = [p for p in [out_dir.parent, *out_dir.parent.parents] if not p.exists()]
+    stage = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
+    stage.mkdir(parents=True)
+    try:
+        yield stage
+        check_output(out_dir, overwrite)
+        if out_dir.exists():
+            old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
+            out_dir.rename(old)
+            try:
+                stage.rename(out_dir)
+            except OSError:
+                old.rename(out_dir)
+                raise
+            shutil.rmtree(old)
+        else:
+            stage.rename(out_dir)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        if missing:
+            shutil.rmtree(missing[-1], ignore_errors=True)
+        raise
+
+
+def _K_dict(K: Tensor) -> dict[str, float]:
+    return {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])}
+
+
+def _resize_mask(mask: Tensor, size: tuple[int, int]) -> Tensor:
+    if tuple(mask.shape) == tuple(size):
+        return mask
+    return F.interpolate(mask[None, None].float(), size=size, mode="nearest")[0, 0] > 0.5
+
+
+def build_mask(source: FrameSource, indices: list[int], size: tuple[int, int], options: ReconstructOptions) -> Tensor:
+    """The (H, W) bool mask at the network size: detected, given, or all true."""
+    if options.mask == "none":
+        return torch.ones(size, dtype=torch.bool)
+    if options.mask == "auto":
+        positions = np.unique(np.linspace(0, len(indices) - 1, min(len(indices), MASK_SAMPLES)).round().astype(int))
+        mask = detect_endoscope_mask((source[indices[p]] for p in positions), options.mask_threshold)
+    else:
+        mask = read_mask(options.mask)
+        if tuple(mask.shape) not in (tuple(source.native_size), tuple(size)):
+            raise ValueError(
+                f"mask {options.mask} is {tuple(mask.shape)}; expected the frame size "
+                f"{tuple(source.native_size)} or the network size {tuple(size)}"
+            )
+    return _resize_mask(mask, size)
+
+
+def _check_options(options: ReconstructOptions, predictor) -> None:
+    if options.mask not in MASK_CHOICES and not Path(options.mask).is_file():
+        raise FileNotFoundError(f"mask={options.mask!r} is neither one of {MASK_CHOICES} nor an image file")
+    if options.K is not None and len(options.K) != 4:
+        raise ValueError(f"K must be [fx, fy, cx, cy] in pixels of the input video, got {list(options.K)}")
+    if options.batch_size < 1:
+        raise ValueError(f"batch_size must be >= 1, got {options.batch_size}")
+    if not 0 < options.min_depth < options.max_depth:
+        raise ValueError(f"need 0 < min_depth < max_depth, got {options.min_depth}, {options.max_depth}")
+    if options.refine_steps > 0 and not hasattr(predictor, "refining"):
+        raise TypeError(f"refine_steps > 0 needs a predictor with refining() / refinement_loss(); "
+                        f"{type(predictor).__name__} has none")
+    if options.mesh:
+        require_open3d()
+
+
+def reconstruct(
+    source: FrameSource,
+    predictor: Predictor,
+    out_dir: str | os.PathLike,
+    options: ReconstructOptions | None = None,
+    protected: Sequence = (),
+) -> dict:
+    """Reconstruct one video into ``out_dir`` (layout in the module docs).
+
+    Args:
+        source: the frames (:class:`FrameSource` or anything with ``path``, ``fps``,
+            ``native_size``, ``timestamp(i)``, ``len`` and ``[i] -> (3, H, W)``).
+        predictor: depth and motion (:class:`Predictor`), e.g. a
+            :class:`~endosfm3d.recon.predictor.NetworkPredictor` or ground truth.
+        out_dir: output folder.
+        options: settings.
+        protected: more paths the run reads (e.g. the checkpoint), kept out of ``out_dir``.
+
+    Returns:
+        the summary also written to ``reconstruction.json``.
+    """
+    options = options or ReconstructOptions()
+    out_dir = check_output(out_dir, options.overwrite, [source.path, *protected])
+    _check_options(options, predictor)
+    indices = select_frames(len(source), options.start, options.end, options.stride, source.fps)
+    if len(indices) < 2:
+        raise ValueError(f"the selection has {len(indices)} frame; reconstruction needs at least 2")
+    device = resolve_device(options.device)
+    native_h, native_w = source.native_size
+    height, width = options.size or source.native_size
+    sx, sy = width / native_w, height / native_h
+    if options.K is not None:
+        K_native, K_origin = folder_intrinsics(native_h, native_w, options.K), "user"
+    else:
+        K_native, K_origin = folder_intrinsics(native_h, native_w), "default"
+    mask = build_mask(source, indices, (height, width), options).to(device)
+
+    def read(position: int) -> Tensor:
+        return resize_image(source[indices[position]], height, width)
+
+    summary: dict = {"input": str(source.path), "options": asdict(options)}
+    with staged_output(out_dir, options.overwrite) as stage:
+        if options.refine_steps > 0:
+            started = time.perf_counter()
+            report = refine(
+                predictor, read, len(indices), scale_intrinsics(K_native, sx, sy), options.refine_steps,
+                fixed_K=options.K is not None, lr=options.refine_lr, batch_size=options.refine_batch_size,
+                pool_size=options.refine_pool, device=device, seed=options.seed, progress=options.progress,
+            )
+            summary["refinement"] = report.to_dict() | {"seconds": time.perf_counter() - started}
+        inference = _infer(predictor, read, indices, mask, stage, options, device)
+        summary["inference"] = inference.timing
+
+        K_pairs = scale_intrinsics(inference.K_pairs, 1 / sx, 1 / sy)
+        intrinsics = {
+            "units": "pixels of the input frames, continuous coordinates (centre of column j at u = j + 0.5)",
+            "input_size": [native_h, native_w],
+            "model_size": [height, width],
+            "per_pair": [],
+            "sequence_estimate": None,
+        }
+        if predictor.predicts_intrinsics:
+            K_estimate, spread = aggregate_intrinsics(K_pairs)
+            intrinsics["per_pair"] = [
+                {"frames": [indices[k], indices[k + 1]], **_K_dict(K)} for k, K in enumerate(K_pairs)
+            ]
+            intrinsics["sequence_estimate"] = _K_dict(K_estimate) | {
+                "method": "median over the frame pairs",
+                "spread": spread,
+                "spread_units": "p_mad_std = 1.4826 x median absolute deviation, p_iqr = 75th - 25th percentile",
+            }
+            if options.K is None:
+                K_native, K_origin = K_estimate, "predicted"
+        if K_origin == "default":
+            log.warning("no K given and the model does not predict K: using fx = fy = 0.8 W, centred")
+        K_model = scale_intrinsics(K_native, sx, sy)
+        intrinsics |= {"source": K_origin, "K": _K_dict(K_native), "K_model": _K_dict(K_model)}
+        io.write_json(stage / "intrinsics.json", intrinsics)
+
+        rel = invert_pose(inference.T_next_from_this.double())
+        if options.trajectory_refine:
+            rel, report = consistent_relative_poses(
+                rel, invert_pose(inference.T_skip.double()), options.rot_tol_deg, options.trans_tol
+            )
+            summary["trajectory_consistency"] = report.to_dict()
+        c2w = accumulate_trajectory(rel)
+        timestamps = [source.timestamp(i) for i in indices]
+        io.write_tum(stage / "trajectory_tum.txt", timestamps, c2w)
+        io.write_matrices(stage / "trajectory_c2w.txt", c2w)
+
+        voxel_size = options.voxel_size or AUTO_VOXEL_FRACTION * inference.median_depth
+        points, colours, cloud_info = _fuse(read, len(indices), stage, indices, c2w, K_model, voxel_size, options)
+        io.write_ply(stage / "cloud.ply", points, colours, binary=options.binary_ply)
+        summary["cloud"] = cloud_info
+
+        labels = [f"frame {indices[p]}" for p in inference.preview_positions]
+        write_preview(
+            stage / "preview.png", inference.preview_frames, inference.preview_depths, labels, c2w,
+            points, colours, inference.depth_limits,
+            title=f"{Path(source.path).name}: {len(indices)} frames, K {K_origin}",
+        )
+        cv2.imwrite(str(stage / "mask.png"), mask.cpu().numpy().astype(np.uint8) * 255)
+        summary |= {
+            "frames": {"count": len(indices), "first": indices[0], "last": indices[-1],
+                       "stride": options.stride, "fps": source.fps},
+            "units": {
+                "depth_png": f"{io.DEPTH_UNIT_MM} mm per count, 0 = invalid",
+                "geometry": "depth-network units (mm under disp_to_depth), up to the unknown "
+                            "monocular scale; frame: first selected camera, x right, y down, z forward",
+                "timestamps": "seconds" if source.fps else "frame index",
+            },
+            "intrinsics_source": K_origin,
+        }
+        io.write_json(stage / "reconstruction.json", summary)
+    log.info("reconstruction written to %s", out_dir)
+    return summary
+
+
+@dataclass
+class _Inference:
+    T_next_from_this: Tensor
+    T_skip: Tensor
+    K_pairs: Tensor
+    preview_positions: list[int]
+    preview_frames: list[Tensor]
+    preview_depths: list[Tensor]
+    depth_limits: tuple[float, float]
+    median_depth: float
+    timing: dict
+
+
+def _frame_name(index: int) -> str:
+    return f"{index:06d}.png"
+
+
+@torch.no_grad()
+def _infer(predictor, read, indices, mask, stage: Path, options: ReconstructOptions, device) -> _Inference:
+    """Depth maps to disk; relative motion, K and preview thumbnails in memory."""
+    (stage / "depth").mkdir()
+    (stage / "depth_color").mkdir()
+    n = len(indices)
+    preview = sorted(set(np.linspace(0, n - 1, min(options.preview_frames, n)).round().astype(int).tolist()))
+    motions, skips, Ks = [], [], []
+    frames_shown, depths_shown = [], []
+    limits = median_depth = None
+    tail = None
+    started = time.perf_counter()
+    bar = tqdm(total=n, desc="depth + motion", unit="frame", disable=not options.progress)
+    for start in range(0, n, options.batch_size):
+        positions = list(range(start, min(start + options.batch_size, n)))
+        images = torch.stack([read(p) for p in positions]).to(device)
+        depth = predictor.depth(images).float()
+        valid = (depth > options.min_depth) & (depth < options.max_depth) & mask
+        depth = torch.where(valid, depth, torch.zeros_like(depth))
+        if limits is None:
+            limits = depth_range(depth)
+            valid_depths = depth[depth > 0]
+            median_depth = float(valid_depths.median()) if len(valid_depths) else options.max_depth
+        for p, d in zip(positions, depth):
+            io.write_depth_png(stage / "depth" / _frame_name(indices[p]), d)
+            colour = colorize_depth(d, *limits)
+            cv2.imwrite(str(stage / "depth_color" / _frame_name(indices[p])), colour[..., ::-1])
+            if p in preview:
+                frames_shown.append(images[p - start].cpu())
+                depths_shown.append(d.cpu())
+        sequence = images if tail is None else torch.cat([tail, images])
+        carried = len(sequence) - len(images)
+        second = torch.arange(max(carried, 1), len(sequence))
+        if len(second):
+            T, K = predictor.motion(sequence[second - 1], sequence[second])
+            motions.append(T.double().cpu())
+            Ks.append(K.float().cpu())
+        second = torch.arange(max(carried, 2), len(sequence))
+        if options.trajectory_refine and len(second):
+            skips.append(predictor.motion(sequence[second - 2], sequence[second])[0].double().cpu())
+        tail = sequence[-2:]
+        bar.update(len(positions))
+    bar.close()
+    seconds = time.perf_counter() - started
+    empty = torch.zeros(0, 4, 4, dtype=torch.float64)
+    return _Inference(
+        T_next_from_this=torch.cat(motions),
+        T_skip=torch.cat(skips) if skips else empty,
+        K_pairs=torch.cat(Ks),
+        preview_positions=preview,
+        preview_frames=frames_shown,
+        preview_depths=depths_shown,
+        depth_limits=limits,
+        median_depth=median_depth,
+        timing={"seconds": seconds, "frames_per_second": n / seconds, "device": str(device)},
+    )
+
+
+def _fuse(read, n: int, stage: Path, indices, c2w: Tensor, K: Tensor, voxel_size: float,
+          options: ReconstructOptions):
+    """Read the depth maps back, filter, accumulate; returns points, colours and statistics."""
+    cloud = VoxelCloud(voxel_size, options.max_points)
+    mesh = None
+    if options.mesh:
+        mesh = TSDFMesh(options.mesh_voxel_size or 2 * voxel_size, max_depth=options.max_depth)
+    depths: dict[int, Tensor] = {}
+
+    def depth_at(position: int) -> Tensor:
+        if position not in depths:
+            depths[position] = io.read_depth_png(stage / "depth" / _frame_name(indices[position]))
+        return depths[position]
+
+    K = K.float()
+    kept = total = 0
+    for p in tqdm(range(n), desc="fusion", disable=not options.progress):
+        neighbours = [q for q in (p - 1, p + 1) if 0 <= q < n] if options.consistency_views > 0 else []
+        depth = depth_at(p)
+        keep = consistent_pixels(
+            depth, c2w[p], K, [depth_at(q) for q in neighbours], [c2w[q] for q in neighbours],
+            options.consistency_tol, options.consistency_views,
+        )
+        image = read(p)
+        points, colours = frame_points(depth, image, c2w[p], K, keep)
+        cloud.add(points, colours)
+        if mesh is not None:
+            mesh.integrate(image, depth * keep, c2w[p], K)
+        total += int((depth > 0).sum())
+        kept += int(keep.sum())
+        depths.pop(p - 1, None)
+    points, colours, _ = cloud.result()
+    info = {"valid_pixels": total, "consistent_pixels": kept, "voxels": len(points),
+            "voxel_size": cloud.voxel_size}
+    if options.outlier_std is not None:
+        inlier = remove_statistical_outliers(points, options.outlier_neighbours, options.outlier_std)
+        points, colours = points[inlier], colours[inlier]
+        info["outliers_removed"] = int((~inlier).sum())
+    info["points"] = len(points)
+    if mesh is not None:
+        info["mesh_vertices"] = mesh.write(stage / "mesh.ply")
+    return points, colours, info

@@ -1,0 +1,119 @@
+"""What reconstruction needs from a model, and the implementation for trained networks.
+
+:func:`endosfm3d.recon.reconstruct` only calls the :class:`Predictor` methods, so tests
+inject ground truth (an "oracle" predictor) in place of the networks. Test-time
+refinement additionally needs :meth:`NetworkPredictor.refining` and
+:meth:`NetworkPredictor.refinement_loss`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+from typing import Protocol
+
+import torch
+from torch import Tensor, nn
+
+from endosfm3d.batch import Batch
+from endosfm3d.lit_module import SfMLitModule
+
+
+class Predictor(Protocol):
+    """Depth and motion for frames at one resolution.
+
+    Attributes:
+        predicts_intrinsics: whether the K returned by :meth:`motion` is an estimate worth
+            using (False: it is ignored and the given or default K is used).
+    """
+
+    predicts_intrinsics: bool
+
+    def depth(self, images: Tensor) -> Tensor:
+        """Images (B, 3, H, W) in [0, 1] -> z-depth (B, 1, H, W); 0 or less = invalid."""
+
+    def motion(self, first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+        """Frame pairs (B, 3, H, W) -> ``T_second_from_first`` (B, 4, 4) and K (B, 3, 3)."""
+
+
+def resolve_device(device: str | torch.device = "auto") -> torch.device:
+    """The torch device for ``device``: "auto" picks CUDA when available, else the CPU."""
+    if str(device) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(device)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("device=cuda requested but CUDA is not available; use device=auto or cpu")
+    return device
+
+
+class NetworkPredictor:
+    """A trained :class:`SfMLitModule` behind the :class:`Predictor` interface.
+
+    Inference runs under bf16 autocast on CUDA devices that support it (fp32 otherwise);
+    outputs are float32.
+
+    Args:
+        model: the model (moved to ``device`` and put in eval mode).
+        device: where to run it.
+    """
+
+    def __init__(self, model: SfMLitModule, device: torch.device | str = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.predicts_intrinsics = model.intrinsics == "predicted"
+        self.frame_ids = tuple(model.frame_ids)
+        self.autocast = self.device.type == "cuda" and torch.cuda.is_bf16_supported()
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.autocast)
+
+    def depth(self, images: Tensor) -> Tensor:
+        with self._autocast():
+            return self.model.predict_depth(images)[1][0].float()
+
+    def motion(self, first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+        with self._autocast():
+            T, K = self.model.predict_motion(first, second, offset=1)
+        return T.float(), K.float()
+
+    def trainable_parameters(self) -> list[nn.Parameter]:
+        """What test-time refinement optimises: the pose(-intrinsics) net, and the depth
+        net's trainable parameters when an adapter froze the rest (a depth net without
+        adapter stays frozen: refining all its weights on one video overfits)."""
+        params = [p for p in self.model.pose.parameters() if p.requires_grad]
+        depth_params = list(self.model.depth.parameters())
+        if not all(p.requires_grad for p in depth_params):
+            params += [p for p in depth_params if p.requires_grad]
+        return params
+
+    @contextmanager
+    def refining(self, fixed_K: bool = False) -> Iterator[list[nn.Parameter]]:
+        """Inside, only :meth:`trainable_parameters` require grad (yielded) and the model
+        stays in eval mode (batch-norm statistics of a few frames would be noise).
+
+        Args:
+            fixed_K: warp with the batch's K even if the model predicts K (the user gave K).
+        """
+        trainable = self.trainable_parameters()
+        chosen = {id(p) for p in trainable}
+        saved = [(p, p.requires_grad) for p in self.model.parameters()]
+        intrinsics = self.model.intrinsics
+        try:
+            for p, _ in saved:
+                p.requires_grad_(id(p) in chosen)
+            if fixed_K:
+                self.model.intrinsics = "fixed"
+            yield trainable
+        finally:
+            for p, flag in saved:
+                p.requires_grad_(flag)
+            self.model.intrinsics = intrinsics
+
+    def refinement_loss(self, batch: dict) -> Tensor:
+        """The model's own training objective (``main_loss``) on a batch dict in the
+        :mod:`endosfm3d.batch` layout."""
+        b = Batch.from_dict(batch)
+        with self._autocast():
+            out = self.model(b)
+            flow_out = self.model.run_flow(b) if self.model.flow is not None else None
+            return self.model.main_loss(b, out, flow_out)["loss"].float()

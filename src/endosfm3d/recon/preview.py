@@ -1,0 +1,126 @@
+"""A PNG sheet to judge a reconstruction without a 3D viewer, and depth colour maps.
+
+Drawn with matplotlib's Agg canvas on a figure object (no pyplot state, no display).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import matplotlib
+import numpy as np
+import torch
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from torch import Tensor
+
+DEPTH_COLORMAP = "turbo"
+CLOUD_POINTS_SHOWN = 40_000
+
+
+def depth_range(depths: Tensor, low: float = 2.0, high: float = 98.0) -> tuple[float, float]:
+    """Robust (near, far) of the valid (> 0) depths for the colour scale."""
+    valid = depths[depths > 0].float()
+    if not len(valid):
+        return 1.0, 2.0
+    sampled = valid[torch.randperm(len(valid), generator=torch.Generator().manual_seed(0))[:100_000]]
+    near, far = torch.quantile(sampled, torch.tensor([low / 100, high / 100])).tolist()
+    return near, max(far, near * 1.001)
+
+
+def colorize_depth(depth: Tensor, near: float, far: float) -> np.ndarray:
+    """(1, H, W) depth -> (H, W, 3) uint8 RGB, near bright, by inverse depth; invalid black.
+
+    Inverse depth spreads the colours over the near tissue, where the detail is.
+    """
+    d = depth[0].float().cpu().numpy()
+    valid = d > 0
+    inv = np.where(valid, 1.0 / np.maximum(d, 1e-6), 0.0)
+    t = np.clip((inv - 1.0 / far) / (1.0 / near - 1.0 / far), 0.0, 1.0)
+    rgb = matplotlib.colormaps[DEPTH_COLORMAP](t)[..., :3]
+    rgb[~valid] = 0.0
+    return (rgb * 255.0).round().astype(np.uint8)
+
+
+def _view_rotation(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
+    """Rotation taking first-camera coordinates (x right, y down, z forward) to a view
+    looking along the camera's forward axis from above-behind (elevation) and the side."""
+    e, a = math.radians(elevation_deg), math.radians(azimuth_deg)
+    yaw = np.array([[math.cos(a), 0, -math.sin(a)], [0, 1, 0], [math.sin(a), 0, math.cos(a)]])
+    pitch = np.array([[1, 0, 0], [0, math.cos(e), math.sin(e)], [0, -math.sin(e), math.cos(e)]])
+    return pitch @ yaw
+
+
+def write_preview(
+    path: str | Path,
+    frames: list[Tensor],
+    depths: list[Tensor],
+    labels: list[str],
+    trajectory: Tensor,
+    points: Tensor,
+    colours: Tensor,
+    depth_limits: tuple[float, float],
+    title: str = "",
+) -> None:
+    """The sheet: a strip of frames over their depths, a top view of the trajectory over
+    the cloud, and an oblique rendering of the cloud.
+
+    Args:
+        frames: (3, H, W) images in [0, 1].
+        depths: their (1, H, W) depths.
+        labels: one caption per frame.
+        trajectory: (N, 4, 4) camera-to-world poses in the first camera's frame.
+        points, colours: (M, 3) cloud in the same frame and RGB in [0, 1].
+        depth_limits: (near, far) of the depth colour scale.
+    """
+    columns = max(len(frames), 2)
+    figure = Figure(figsize=(2.4 * columns, 2.0 * 2 + 4.8), dpi=100)
+    FigureCanvasAgg(figure)
+    grid = figure.add_gridspec(3, columns, height_ratios=[1, 1, 2.4])
+    for i, (frame, depth, label) in enumerate(zip(frames, depths, labels)):
+        top = figure.add_subplot(grid[0, i])
+        top.imshow(frame.permute(1, 2, 0).clamp(0, 1).cpu().numpy())
+        top.set_title(label, fontsize=8)
+        bottom = figure.add_subplot(grid[1, i])
+        bottom.imshow(colorize_depth(depth, *depth_limits))
+        for axes in (top, bottom):
+            axes.set_xticks([])
+            axes.set_yticks([])
+    half = columns // 2
+    xyz = points.double().cpu().numpy()
+    rgb = colours.float().clamp(0, 1).cpu().numpy()
+    if len(xyz) > CLOUD_POINTS_SHOWN:
+        chosen = np.random.default_rng(0).choice(len(xyz), CLOUD_POINTS_SHOWN, replace=False)
+        xyz, rgb = xyz[chosen], rgb[chosen]
+    centres = trajectory[:, :3, 3].double().cpu().numpy()
+
+    top_view = figure.add_subplot(grid[2, :half])
+    # seen from above: image x to the right, the camera's forward axis z upwards; draw
+    # low points (large y, the image's down direction) first so the upper surface shows
+    order = np.argsort(-xyz[:, 1])
+    top_view.scatter(xyz[order, 0], xyz[order, 2], c=rgb[order], s=0.5, linewidths=0, rasterized=True)
+    top_view.plot(centres[:, 0], centres[:, 2], "-", color="crimson", lw=1.2, label="camera path")
+    top_view.plot(centres[:1, 0], centres[:1, 2], "o", color="crimson", ms=4, label="first frame")
+    top_view.set_aspect("equal", adjustable="datalim")
+    top_view.set_xlabel("x (first camera, depth units)")
+    top_view.set_ylabel("z (forward)")
+    top_view.set_title("top view: trajectory over the cloud", fontsize=9)
+    top_view.legend(fontsize=7, loc="best")
+
+    oblique = figure.add_subplot(grid[2, half:])
+    if len(xyz):
+        centre = np.median(xyz, 0)
+        view = (xyz - centre) @ _view_rotation(30.0, 35.0).T
+        path_view = (centres - centre) @ _view_rotation(30.0, 35.0).T
+        order = np.argsort(-view[:, 2])
+        oblique.scatter(view[order, 0], -view[order, 1], c=rgb[order], s=0.8, linewidths=0, rasterized=True)
+        oblique.plot(path_view[:, 0], -path_view[:, 1], "-", color="crimson", lw=1.0)
+    oblique.set_aspect("equal", adjustable="datalim")
+    oblique.set_xticks([])
+    oblique.set_yticks([])
+    oblique.set_title(f"point cloud, oblique view ({len(points)} points)", fontsize=9)
+    if title:
+        figure.suptitle(title, fontsize=10)
+    figure.tight_layout()
+    figure.savefig(str(path))

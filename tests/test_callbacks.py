@@ -1,0 +1,71 @@
+"""Metric callbacks score what validation_step returns."""
+
+from types import SimpleNamespace
+
+import torch
+
+from endosfm3d.batch import Batch, SfMOutput
+from endosfm3d.callbacks.metrics import (
+    DepthMetricsCallback,
+    IntrinsicsMetricsCallback,
+    SnippetPoseCallback,
+)
+from endosfm3d.geometry import invert_pose, make_intrinsics, pose_from_axis_angle, relative_pose
+
+
+def _batch(B=2, H=8, W=10):
+    c2w = pose_from_axis_angle(torch.randn(B * 3, 3) * 0.1, torch.randn(B * 3, 3) * 3).view(B, 3, 4, 4)
+    K = make_intrinsics(*[torch.tensor(v) for v in (10.0, 10.0, 5.0, 4.0)]).expand(B, 4, 3, 3)
+    depth = torch.rand(B, 1, H, W) * 40 + 10
+    return Batch(frames=torch.rand(B, 3, 3, H, W), frames_aug=torch.rand(B, 3, 3, H, W), K=K,
+                 inv_K=torch.linalg.inv(K), index=torch.arange(B), depth_gt=depth, pose_gt=c2w)
+
+
+class _Module(SimpleNamespace):
+    def log_dict(self, values, **kwargs):
+        self.logged.update({k: float(v) for k, v in values.items()})
+
+
+def _run(callback, batch, output, **module_attrs):
+    module = _Module(device=torch.device("cpu"), frame_ids=(0, -1, 1), logged={}, **module_attrs)
+    callback.on_validation_epoch_start(None, module)
+    callback.on_validation_batch_end(None, module, {"batch": batch, "output": output}, None, 0)
+    callback.on_validation_epoch_end(None, module)
+    return module.logged
+
+
+def _gt_motion(batch, scale=1.0):
+    poses = {}
+    for i, offset in ((1, -1), (2, 1)):
+        T = invert_pose(relative_pose(batch.pose_gt[:, 0], batch.pose_gt[:, i]))
+        T[:, :3, 3] *= scale
+        poses[offset] = T
+    return poses
+
+
+def test_snippet_ate_zero_for_gt_motion_up_to_scale_and_positive_otherwise():
+    batch = _batch()
+    out = SfMOutput(disparities=[], depths=[batch.depth_gt], poses=_gt_motion(batch, scale=0.01))
+    logged = _run(SnippetPoseCallback(), batch, out)
+    assert logged["val/ate_snippet"] < 1e-6 and logged["val/rot_err"] < 1e-5
+    wrong = SfMOutput(disparities=[], depths=[batch.depth_gt], poses={k: torch.eye(4).expand(2, 4, 4) for k in (-1, 1)})
+    assert _run(SnippetPoseCallback(), batch, wrong)["val/ate_snippet"] > 1e-3
+
+
+def test_depth_callback_median_scaling_and_resize():
+    batch = _batch()
+    out = SfMOutput(disparities=[], depths=[batch.depth_gt * 0.02])
+    logged = _run(DepthMetricsCallback(), batch, out)
+    assert logged["val/abs_rel"] < 1e-6 and logged["val/a1"] == 1.0
+    off = SfMOutput(disparities=[], depths=[batch.depth_gt * (1 + 0.1 * torch.rand_like(batch.depth_gt))])
+    assert _run(DepthMetricsCallback(), batch, off)["val/abs_rel"] > 1e-3
+
+
+def test_intrinsics_callback_percentage_error_only_when_predicted():
+    batch = _batch()
+    K_pred = batch.K[:, 0].clone()
+    K_pred[:, 0, 0] *= 1.1
+    out = SfMOutput(disparities=[], depths=[batch.depth_gt], K_pred=K_pred)
+    logged = _run(IntrinsicsMetricsCallback(), batch, out, intrinsics="predicted")
+    assert abs(logged["val/fx_err"] - 10.0) < 1e-4 and logged["val/cy_err"] == 0.0
+    assert _run(IntrinsicsMetricsCallback(), batch, out, intrinsics="fixed") == {}
