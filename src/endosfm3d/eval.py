@@ -90,7 +90,7 @@ def evaluate_depth(
             images = torch.stack([dataset[i]["frames"][0] for i in indices]).to(device)
             disp = 1.0 / model.predict_depth(images)[1][0]
         else:
-            maps = torch.as_tensor(np.asarray(external[indices[0] : indices[-1] + 1]), dtype=torch.float32)
+            maps = torch.tensor(np.array(external[indices[0] : indices[-1] + 1]), dtype=torch.float32)
             disp = maps if external_kind == "disp" else 1.0 / maps.clamp_min(1e-6)
             disp = disp[:, None].to(device)
         for b, gt in enumerate(gts):

@@ -5,9 +5,10 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
+import torch
 from torch import Tensor
 
-from endosfm3d.data.base import FrameSequenceDataset, SfMDataModule, read_image
+from endosfm3d.data.base import FrameSequenceDataset, SfMDataModule, Trajectory, read_image
 from endosfm3d.data.synthetic.renderer import SequenceConfig
 from endosfm3d.data.synthetic.storage import (
     INTRINSICS_FILE,
@@ -19,6 +20,7 @@ from endosfm3d.data.synthetic.storage import (
     read_meta,
     read_poses,
 )
+from endosfm3d.geometry import relative_pose
 
 SPLITS = ("train", "val", "test")
 # seeds of one split are base * 3 + split id, shifted past every sequence index
@@ -194,3 +196,20 @@ class SyntheticDataModule(SfMDataModule):
             num_scales=self.num_scales,
             augment=self.augment and split == "train",
         )
+
+    def trajectories(self) -> list[Trajectory]:
+        """Every test sequence as a pose-protocol trajectory of consecutive frame pairs.
+
+        ``K`` is the sequence's K when it is constant (fixed / offcentre modes) and None for
+        zooming sequences, whose intrinsics are scored per frame instead.
+        """
+        trajectories = []
+        for index, config in enumerate(self.sequence_configs("test")):
+            root = ensure_sequence(config, self.cache_dir)
+            dataset = SyntheticDataset([root], self.height, self.width, (0, 1), self.num_scales)
+            poses = dataset.poses[0].double()
+            gt_relative = relative_pose(poses[:-1], poses[1:])
+            Ks = dataset.intrinsics[0]
+            K = Ks[0] if torch.allclose(Ks, Ks[:1].expand_as(Ks)) else None
+            trajectories.append(Trajectory(f"test{index}_{config.scene}", dataset, gt_relative, K))
+        return trajectories
