@@ -3,7 +3,7 @@ DATASET ?= synthetic
 CKPT ?=
 SWEEP_DIR ?=
 
-.PHONY: install train eval test test-full lint clean
+.PHONY: install train eval sweep table test test-full lint clean
 
 install:  ## editable install with the dev tools
 	$(PYTHON) -m pip install -e ".[dev]"
@@ -13,6 +13,12 @@ train:  ## the quick-start job: train on built-in synthetic data, print AbsRel b
 
 eval:  ## full test protocol of DATASET for checkpoint CKPT, e.g. make eval DATASET=c3vd CKPT=... ARGS=data.root=...
 	$(PYTHON) -m endosfm3d.eval data=$(DATASET) ckpt_path=$(CKPT) $(ARGS)
+
+sweep:  ## the paper's ablation (2x2x2 x 3 seeds) as one multirun, e.g. make sweep ARGS="data.root=/data/SCARED hydra/launcher=slurm"
+	$(PYTHON) -m endosfm3d.train -m +sweep=ablation $(ARGS)
+
+table:  ## paper-layout table of a sweep folder: make table SWEEP_DIR=runs/train/multirun_...
+	$(PYTHON) -m endosfm3d.table $(SWEEP_DIR) $(ARGS)
 
 test:  ## default suite (CPU, < 15 min on 2 cores)
 	$(PYTHON) -m pytest -q

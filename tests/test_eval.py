@@ -8,11 +8,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
+from config_helpers import CONF_DIR, compose_train
 from hydra import compose, initialize_config_dir
 from omegaconf import open_dict
 
-from config_helpers import CONF_DIR, compose_train
 from endosfm3d.eval import evaluate
 from endosfm3d.train import train
 

@@ -1,5 +1,6 @@
 defaults:
   - metrics
+  - images
   - _self_
 
 model_checkpoint:
@@ -8,9 +9,15 @@ model_checkpoint:
   filename: "best-{epoch:03d}"
   monitor: val/abs_rel
   mode: min
-  save_last: true
   save_top_k: 1
   auto_insert_metric_name: false
+# written at every epoch end (Lightning 2.6 refreshes save_last only when a new best is saved)
+last_checkpoint:
+  _target_: lightning.pytorch.callbacks.ModelCheckpoint
+  dirpath: ${paths.output_dir}/checkpoints
+  filename: last
+  save_top_k: 1
+  enable_version_counter: false
 progress_bar:
   _target_: lightning.pytorch.callbacks.RichProgressBar
 lr_monitor:

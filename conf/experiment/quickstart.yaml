@@ -13,9 +13,11 @@ data:
   height: 96
   width: 128
   batch_size: 6
+  augment: false
 trainer:
   accelerator: cpu
-  max_epochs: 4
+  max_epochs: 12
+  check_val_every_n_epoch: 4
 model:
   optimizer:
     lr: 2.0e-4

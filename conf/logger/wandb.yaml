@@ -4,4 +4,4 @@ wandb:
   save_dir: ${paths.output_dir}
   project: endosfm3d
   name: ${task_name}
-  offline: ${oc.env:WANDB_OFFLINE,true}
+  offline: ${oc.decode:${oc.env:WANDB_OFFLINE,true}}

@@ -44,6 +44,7 @@ log = logging.getLogger(__name__)
 
 INTRINSICS_SOURCES = ("fixed", "predicted")
 CONFIG_KEY = "endosfm3d_config"
+RNG_KEY = "endosfm3d_rng_states"
 
 
 class SfMLitModule(L.LightningModule):
@@ -60,6 +61,8 @@ class SfMLitModule(L.LightningModule):
         flow_optimizer: partial optimiser for the flow step (defaults to ``optimizer``).
         scheduler: partial LR scheduler applied to every optimiser, stepped per epoch.
         alternating: AF-SfMLearner's two optimiser steps; False trains everything jointly.
+        accumulate_grad_batches: optimiser steps every this many batches (the Trainer's option
+            does not apply to manual optimisation).
         frame_ids: frame offsets of a sample, target first.
         min_depth, max_depth: range of ``disp_to_depth``.
     """
@@ -76,6 +79,7 @@ class SfMLitModule(L.LightningModule):
         flow_optimizer: Callable | None = None,
         scheduler: Callable | None = None,
         alternating: bool = True,
+        accumulate_grad_batches: int = 1,
         frame_ids: Sequence[int] = (0, -1, 1),
         min_depth: float = 0.1,
         max_depth: float = 150.0,
@@ -96,6 +100,9 @@ class SfMLitModule(L.LightningModule):
         self.flow_optimizer_factory = flow_optimizer or self.optimizer_factory
         self.scheduler_factory = scheduler
         self.alternating = alternating and flow is not None
+        if accumulate_grad_batches < 1:
+            raise ValueError(f"accumulate_grad_batches must be >= 1, got {accumulate_grad_batches}")
+        self.accumulate_grad_batches = accumulate_grad_batches
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
         self.run_config: dict | None = None
@@ -108,7 +115,7 @@ class SfMLitModule(L.LightningModule):
         Args:
             images: (B, 3, H, W) in [0, 1].
         """
-        disparities = self.depth(images)
+        disparities = [d.float() for d in self.depth(images)]
         size = images.shape[-2:]
         depths = []
         for disp in disparities:
@@ -139,10 +146,13 @@ class SfMLitModule(L.LightningModule):
             K_preds.append(K_pred)
             K = K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
             out.poses[offset] = T
-            for s, depth in enumerate(depths):
-                warped, valid = warp_image(batch.frames[:, i], depth, T, K)
-                out.warped[(offset, s)] = warped
-                out.extras[("valid", offset, s)] = valid
+            # geometry in float32 even under bf16 autocast: bf16 pixel coordinates are off by
+            # up to a pixel past coordinate 256
+            with torch.autocast(batch.frames.device.type, enabled=False):
+                for s, depth in enumerate(depths):
+                    warped, valid = warp_image(batch.frames[:, i].float(), depth, T.float(), K.float())
+                    out.warped[(offset, s)] = warped
+                    out.extras[("valid", offset, s)] = valid
         out.K_pred = torch.stack(K_preds).mean(0)
         out.K = out.K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
         return out
@@ -227,32 +237,36 @@ class SfMLitModule(L.LightningModule):
         flow_out = self.run_flow(b) if self.flow is not None else None
         terms = self.main_loss(b, out, flow_out)
         loss = terms["loss"]
+        step = (batch_idx + 1) % self.accumulate_grad_batches == 0 or self.trainer.is_last_batch
         if flow_out is not None:
             terms["flow"] = self.flow_loss(b, flow_out)
             # the two objectives share no parameter (the transform net sees the registration
             # detached), so one forward serves both optimiser steps
             if self.alternating:
-                self._step(optimizers[1], terms["flow"], "flow")
+                self._step(optimizers[1], terms["flow"], "flow", step)
             else:
                 loss = loss + terms["flow"]
-        self._step(optimizers[0], loss, "main")
+        self._step(optimizers[0], loss, "main", step)
         bs = b.frames.shape[0]
-        self.log_dict({f"train/{k}": v.detach() for k, v in terms.items() if k != "loss"}, batch_size=bs)
+        self.log_dict(
+            {f"train/{k}": v.detach() for k, v in terms.items() if k != "loss"}, prog_bar=True, batch_size=bs
+        )
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
         if self.intrinsics == "predicted":
             self._log_intrinsics("train", out.K_pred, b)
         self.last_train_output = (b, out, flow_out)
         return loss.detach()
 
-    def _step(self, optimizer, loss: Tensor, name: str) -> None:
+    def _step(self, optimizer, loss: Tensor, name: str, step: bool = True) -> None:
         if not torch.isfinite(loss):
             raise FloatingPointError(
                 f"non-finite {name} loss {loss.item()} at step {self.global_step}; "
                 "lower the learning rate or check the input data"
             )
-        optimizer.zero_grad(set_to_none=True)
-        self.manual_backward(loss)
-        optimizer.step()
+        self.manual_backward(loss / self.accumulate_grad_batches)
+        if step:
+            optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
 
     def on_train_epoch_end(self) -> None:
         schedulers = self.lr_schedulers()
@@ -281,8 +295,8 @@ class SfMLitModule(L.LightningModule):
         flow_out = self.run_flow(b) if self.flow is not None else None
         terms = self.main_loss(b, out, flow_out)
         bs = b.frames.shape[0]
-        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, batch_size=bs)
-        self.log(f"{stage}/photometric", terms["photometric"], batch_size=bs)
+        self.log(f"{stage}/loss", terms["loss"], prog_bar=True, batch_size=bs, sync_dist=True)
+        self.log(f"{stage}/photometric", terms["photometric"], batch_size=bs, sync_dist=True)
         return {"batch": b, "output": out, "flow": flow_out}
 
     def configure_optimizers(self):
@@ -302,6 +316,20 @@ class SfMLitModule(L.LightningModule):
     def on_save_checkpoint(self, checkpoint: dict) -> None:
         if self.run_config is not None:
             checkpoint[CONFIG_KEY] = self.run_config
+        # the next epoch's shuffle and augmentation draw from torch's generators: restoring
+        # them makes a run resumed from an epoch-end checkpoint continue bit for bit
+        checkpoint[RNG_KEY] = {
+            "torch": torch.get_rng_state(),
+            "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        }
+
+    def on_load_checkpoint(self, checkpoint: dict) -> None:
+        states = checkpoint.get(RNG_KEY)
+        if states is None:
+            return
+        torch.set_rng_state(states["torch"])
+        if states["cuda"] and len(states["cuda"]) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(states["cuda"])
 
 
 def load_model(ckpt_path: str, map_location="cpu") -> tuple[SfMLitModule, dict]:

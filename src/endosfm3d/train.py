@@ -92,10 +92,17 @@ def train(cfg: DictConfig) -> dict:
     if cfg.get("test_after_training"):
         results["test"] = _scalar_metrics(trainer.test(model, datamodule, verbose=False))
 
-    results["config"] = {"overrides": list(HydraConfig.get().overrides.task)} if HydraConfig.initialized() else {}
-    with open(output_dir / "metrics.json", "w") as f:
-        json.dump(results, f, indent=2)
-    _print_summary(results, output_dir)
+    overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+    results["config"] = {"overrides": overrides}
+    if trainer.is_global_zero:
+        with open(output_dir / "metrics.json", "w") as f:
+            json.dump(results, f, indent=2)
+        _print_summary(results, output_dir)
+    if any(isinstance(lg, L.pytorch.loggers.WandbLogger) for lg in loggers):
+        import wandb
+
+        # a local multirun would otherwise log every job into the first job's W&B run
+        wandb.finish()
     return results
 
 
@@ -108,9 +115,7 @@ def _print_summary(results: dict, output_dir: Path) -> None:
     for k in keys:
         b = before.get(k, math.nan)
         lines.append(f"{k:<14}{b:>12.4f}{after[k]:>12.4f}")
-    log.info("validation (median-scaled depth):\n%s\nrun folder: %s", "\n".join(lines), output_dir)
-    print("\n".join(lines))
-    print(f"run folder: {output_dir}")
+    print("validation (median-scaled depth)\n" + "\n".join(lines) + f"\nrun folder: {output_dir}")
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="train")

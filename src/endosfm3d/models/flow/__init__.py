@@ -99,13 +99,15 @@ class AppearanceFlow(nn.Module):
         target_aug = target if target_aug is None else target_aug
         source_aug = source if source_aug is None else source_aug
         size = tuple(target.shape[-2:])
-        flows = self.position(target_aug, source_aug)
-        registrations = [warp_by_flow(source, upsample_flow(f, size)) for f in flows]
+        # geometry in float32 even under bf16 autocast (bf16 splat indices go out of bounds)
+        flows = [f.float() for f in self.position(target_aug, source_aug)]
         with torch.no_grad():
-            reverse = upsample_flow(self.position(source_aug, target_aug)[0], size)
-        visibility = occlusion_mask(reverse, self.occlusion_threshold)
+            reverse = self.position(source_aug, target_aug)[0].float()
+        with torch.autocast(target.device.type, enabled=False):
+            registrations = [warp_by_flow(source.float(), upsample_flow(f, size)) for f in flows]
+            visibility = occlusion_mask(upsample_flow(reverse, size), self.occlusion_threshold)
         transforms = [
-            F.interpolate(t, size=size, mode="bilinear", align_corners=False)
+            F.interpolate(t.float(), size=size, mode="bilinear", align_corners=False)
             for t in self.transform(registrations[0].detach(), target)
         ]
         refined = [refine_target(target, t, visibility) for t in transforms]
