@@ -58,6 +58,8 @@ EXPERIMENTS = (
 )
 BASELINES = {"da2_vits_plain": ["+experiment=dora_mha_predK", "model/adapter=none"]}
 FRAME_IDS = (0, -1, 1)
+# environment variables that change speed or memory, reported with every result
+TUNING_VARIABLES = ("OMP_", "MKL_", "MALLOC_")
 
 
 def config_overrides(name: str, args: argparse.Namespace) -> list[str]:
@@ -81,6 +83,7 @@ def config_overrides(name: str, args: argparse.Namespace) -> list[str]:
 
 
 def compose_config(name: str, args: argparse.Namespace):
+    """The resolved training config of one benchmarked configuration."""
     with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
         return compose("train", overrides=config_overrides(name, args))
 
@@ -195,16 +198,19 @@ def run_worker(name: str, args: argparse.Namespace) -> dict:
         "params_trainable": params_trainable,
         "params_total": params_total,
         "loadavg_1m": round(os.getloadavg()[0], 2),
-        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY"),
+        "env": {k: v for k, v in os.environ.items() if k.startswith(TUNING_VARIABLES)},
     }
     if device.type == "cuda":
+        result["device_name"] = torch.cuda.get_device_name(device)
         result["peak_cuda_mb"] = round(torch.cuda.max_memory_allocated(device) / 2**20)
     return result
 
 
 def render_data(name: str, args: argparse.Namespace) -> None:
-    """Render the synthetic sequences (the same for every config) once, into the cache, so no
-    benchmark subprocess pays for rendering or counts its memory."""
+    """Render the synthetic sequences (the same for every config) into the cache once.
+
+    No benchmark subprocess then pays for rendering or counts its memory.
+    """
     instantiate(compose_config(name, args).data).prepare_data()
 
 
