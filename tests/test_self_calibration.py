@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import pytest
 import torch
@@ -90,21 +90,28 @@ def render_pairs(scene: str, seed: int = 0) -> FramePairs:
     )
 
 
-def pair_error(pairs: FramePairs, K: Tensor, T: Tensor | None = None, blur: float = 0.0) -> Tensor:
+def blurred(pairs: FramePairs, sigma: float) -> FramePairs:
+    """The pairs with both images Gaussian-blurred by ``sigma`` pixels (0: unchanged)."""
+    if sigma == 0:
+        return pairs
+    size = 2 * math.ceil(3 * sigma) + 1
+
+    def blur(x: Tensor) -> Tensor:
+        return gaussian_blur2d(x, (size, size), (sigma, sigma))
+
+    return replace(pairs, target=blur(pairs.target), source=blur(pairs.source))
+
+
+def pair_error(pairs: FramePairs, K: Tensor, T: Tensor | None = None) -> Tensor:
     """Mean photometric error of the warped sources over valid target pixels.
 
     Args:
         K: (3, 3) intrinsics used for the warp.
         T: (P, 4, 4) motion used for the warp (default: the true one).
-        blur: sigma in pixels of a Gaussian blur applied to both images first (0: none).
     """
-    target, source = pairs.target, pairs.source
-    if blur > 0:
-        size = 2 * math.ceil(3 * blur) + 1
-        target, source = (gaussian_blur2d(x, (size, size), (blur, blur)) for x in (target, source))
     T = pairs.T_source_from_target if T is None else T
-    warped, inside = warp_image(source, pairs.depth, T, K.expand(len(target), 3, 3))
-    return masked_mean(photometric_error(warped, target), inside * (pairs.depth > 0))
+    warped, inside = warp_image(pairs.source, pairs.depth, T, K.expand(len(T), 3, 3))
+    return masked_mean(photometric_error(warped, pairs.target), inside * (pairs.depth > 0))
 
 
 def intrinsics_vector(K: Tensor) -> Tensor:
@@ -155,10 +162,11 @@ def test_photometric_loss_recovers_intrinsics_from_20_percent_off(rendered, star
     log_scale = torch.zeros(4, requires_grad=True)
     optimizer = torch.optim.Adam([log_scale], lr=0.02)
     # coarse to fine: blurred images widen the basin of the loss, sharp ones pin the optimum
-    for blur in (4.0, 2.0, 1.0, 0.0):
+    for sigma in (4.0, 2.0, 1.0, 0.0):
+        level = blurred(pairs, sigma)
         for _ in range(50):
             K = make_intrinsics(*(initial * log_scale.exp()))
-            loss = pair_error(pairs, K, blur=blur)
+            loss = pair_error(level, K)
             optimizer.zero_grad()
             loss.backward()
             optimizer.step()
