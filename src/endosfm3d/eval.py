@@ -29,7 +29,7 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from endosfm3d.data.base import Trajectory
+from endosfm3d.data.base import Trajectory, resize_image
 from endosfm3d.geometry import invert_pose
 from endosfm3d.lit_module import SfMLitModule, load_model
 from endosfm3d.metrics import (
@@ -87,7 +87,10 @@ def evaluate_depth(
         if any(g is None for g in gts):
             raise ValueError(f"test sample {indices} has no GT depth; cannot run the depth protocol")
         if external is None:
-            images = torch.stack([dataset[i]["frames"][0] for i in indices]).to(device)
+            # only the target frame: a full sample would read the GT depth a second time
+            images = torch.stack(
+                [resize_image(dataset.load_color(i, 0), dataset.height, dataset.width) for i in indices]
+            ).to(device)
             disp = 1.0 / model.predict_depth(images)[1][0]
         else:
             maps = torch.tensor(np.array(external[indices[0] : indices[-1] + 1]), dtype=torch.float32)
