@@ -30,6 +30,24 @@ def test_ssim_known_value_constant_images():
     assert torch.allclose(d, torch.full_like(d, (1 - ssim) / 2), atol=1e-9)
 
 
+def test_ssim_matches_hand_computed_window_statistics():
+    torch.manual_seed(0)
+    x, y = torch.rand(1, 2, 5, 6, dtype=torch.float64), torch.rand(1, 2, 5, 6, dtype=torch.float64)
+    c1, c2 = 0.01**2, 0.03**2
+    d = ssim_dissimilarity(x, y)
+    # an interior pixel and a corner, whose window is mirrored (reflection: -1 -> 1)
+    for ch, i, j in ((1, 2, 3), (0, 0, 0)):
+        rows = [abs(r) for r in (i - 1, i, i + 1)]
+        cols = [abs(c) for c in (j - 1, j, j + 1)]
+        wx = torch.stack([x[0, ch, r, c] for r in rows for c in cols])
+        wy = torch.stack([y[0, ch, r, c] for r in rows for c in cols])
+        mx, my = wx.mean(), wy.mean()
+        vx, vy = (wx * wx).mean() - mx**2, (wy * wy).mean() - my**2
+        cov = (wx * wy).mean() - mx * my
+        ssim = (2 * mx * my + c1) * (2 * cov + c2) / ((mx**2 + my**2 + c1) * (vx + vy + c2))
+        assert d[0, ch, i, j].item() == pytest.approx(((1 - ssim) / 2).item(), abs=1e-12)
+
+
 def test_photometric_alpha_mixes_terms():
     x, y = torch.rand(1, 3, 6, 6), torch.rand(1, 3, 6, 6)
     l1 = (x - y).abs().mean(1, keepdim=True)

@@ -48,6 +48,22 @@ class AppearanceFlowOutput:
     transforms: list[Tensor]
     refined: list[Tensor]
 
+    def chunk(self, n: int) -> list[AppearanceFlowOutput]:
+        """Split a batched output into ``n`` outputs along the batch dimension."""
+        def split(tensors: list[Tensor]) -> list[list[Tensor]]:
+            return list(zip(*(t.chunk(n) for t in tensors)))
+
+        return [
+            AppearanceFlowOutput(list(f), list(r), v, list(t), list(c))
+            for f, r, v, t, c in zip(
+                split(self.flows),
+                split(self.registrations),
+                self.visibility.chunk(n),
+                split(self.transforms),
+                split(self.refined),
+            )
+        ]
+
 
 class AppearanceFlow(nn.Module):
     """The position and transform nets with the occlusion mask, run as AF-SfMLearner does.
