@@ -3,7 +3,7 @@ DATASET ?= synthetic
 CKPT ?=
 SWEEP_DIR ?=
 
-.PHONY: install train eval sweep table test test-full lint clean
+.PHONY: install train eval sweep table bench-synthetic test test-full lint clean
 
 install:  ## editable install with the dev tools
 	$(PYTHON) -m pip install -e ".[dev]"
@@ -19,6 +19,9 @@ sweep:  ## the paper's ablation (2x2x2 x 3 seeds) as one multirun, e.g. make swe
 
 table:  ## paper-layout table of a sweep folder: make table SWEEP_DIR=runs/train/multirun_...
 	$(PYTHON) -m endosfm3d.table $(SWEEP_DIR) $(ARGS)
+
+bench-synthetic:  ## synthetic self-calibration benchmark (4 rows x 3 seeds, ~55 min on 2 cores) -> runs/synthetic_bench
+	PYTHON=$(PYTHON) bash experiments/synthetic_bench.sh $(ARGS)
 
 test:  ## default suite (CPU, < 15 min on 2 cores)
 	$(PYTHON) -m pytest -q

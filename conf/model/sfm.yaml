@@ -16,6 +16,7 @@ optimizer:
   _target_: torch.optim.Adam
   _partial_: true
   lr: 1.0e-4
+  fused: true
 scheduler:
   _target_: torch.optim.lr_scheduler.StepLR
   _partial_: true

@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
+from torch.utils.checkpoint import checkpoint
 
 from endosfm3d.batch import Batch, SfMOutput
 from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle, warp_image
@@ -65,9 +66,14 @@ class SfMLitModule(L.LightningModule):
             does not apply to manual optimisation).
         frame_ids: frame offsets of a sample, target first.
         min_depth, max_depth: range of ``disp_to_depth``.
+        lr_multipliers: learning-rate factors by parameter-name prefix, e.g.
+            ``{"pose.intrinsics_head": 10}``; the longest matching prefix wins, others get 1.
         channels_last: run the nets on NHWC tensors (weights and inputs), which oneDNN
             convolves faster on CPU (measured: ResNet flow nets -12 %, DA2 -7 % per forward +
             backward at 256x320); the arithmetic is the same.
+        recompute_photometric: keep only the inputs of each photometric error for backward
+            and recompute its SSIM there (``torch.utils.checkpoint``): the full-resolution
+            SSIM intermediates of every scale and source otherwise dominate peak memory.
     """
 
     def __init__(
@@ -86,7 +92,9 @@ class SfMLitModule(L.LightningModule):
         frame_ids: Sequence[int] = (0, -1, 1),
         min_depth: float = 0.1,
         max_depth: float = 150.0,
+        lr_multipliers: dict[str, float] | None = None,
         channels_last: bool = True,
+        recompute_photometric: bool = True,
     ):
         super().__init__()
         if intrinsics not in INTRINSICS_SOURCES:
@@ -109,8 +117,14 @@ class SfMLitModule(L.LightningModule):
         self.accumulate_grad_batches = accumulate_grad_batches
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
+        self.lr_multipliers = dict(lr_multipliers or {})
+        names = dict(self.named_parameters())
+        for prefix in self.lr_multipliers:
+            if not any(name.startswith(prefix) for name in names):
+                raise ValueError(f"model.lr_multipliers: no parameter name starts with {prefix!r}")
         self.run_config: dict | None = None
         self.automatic_optimization = False
+        self.recompute_photometric = recompute_photometric
         self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
         self.to(memory_format=self.memory_format)
 
@@ -181,6 +195,13 @@ class SfMLitModule(L.LightningModule):
         return out
 
     # ----------------------------------------------------------------------------- losses
+    def photometric(self, pred: Tensor, target: Tensor) -> Tensor:
+        """:func:`photometric_error` with this run's alpha, recomputed in backward if asked."""
+        alpha = self.loss_cfg.ssim_alpha
+        if self.recompute_photometric and torch.is_grad_enabled() and (pred.requires_grad or target.requires_grad):
+            return checkpoint(photometric_error, pred, target, alpha, use_reentrant=False)
+        return photometric_error(pred, target, alpha)
+
     def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
         """The appearance-flow branch for every source frame, in one batched call."""
         sources = range(1, len(self.frame_ids))
@@ -201,7 +222,7 @@ class SfMLitModule(L.LightningModule):
         for s in range(num_scales):
             image_s = F.interpolate(target, scale_factor=0.5**s, mode="area") if s else target
             for out in flow_out.values():
-                error = photometric_error(out.registrations[s], out.refined[s].detach(), self.loss_cfg.ssim_alpha)
+                error = self.photometric(out.registrations[s], out.refined[s].detach())
                 total = total + masked_mean(error, out.visibility) / len(flow_out)
                 total = total + self.loss_cfg.position_smoothness * (
                     flow_smoothness(out.flows[s], image_s) / len(flow_out) / 2**s
@@ -234,10 +255,10 @@ class SfMLitModule(L.LightningModule):
                 reference, mask = target, None
                 if flow_out is not None:
                     reference, mask = flow_out[offset].refined[s], flow_out[offset].visibility
-                errors.append(photometric_error(out.warped[(offset, s)], reference, cfg.ssim_alpha))
+                errors.append(self.photometric(out.warped[(offset, s)], reference))
                 masks.append(mask)
                 if cfg.automask:
-                    identity_errors.append(photometric_error(batch.frames[:, i], target, cfg.ssim_alpha))
+                    identity_errors.append(self.photometric(batch.frames[:, i], target))
             if cfg.min_reprojection or cfg.automask:
                 error, automask = min_reprojection(errors, identity_errors or None)
                 sums["photometric"] += masked_mean(error, automask if cfg.automask else None)
@@ -258,6 +279,8 @@ class SfMLitModule(L.LightningModule):
 
     # ---------------------------------------------------------------------- Lightning hooks
     def training_step(self, batch: dict, batch_idx: int) -> Tensor:
+        # the previous step's tensors were for the callbacks of its batch end: free them first
+        self.last_train_output = None
         b = Batch.from_dict(batch)
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
@@ -327,16 +350,34 @@ class SfMLitModule(L.LightningModule):
         self.log(f"{stage}/photometric", terms["photometric"], batch_size=bs, sync_dist=True)
         return {"batch": b, "output": out, "flow": flow_out}
 
+    def _param_groups(self, params: list[nn.Parameter]) -> list[dict]:
+        """``params`` grouped by their learning-rate multiplier (see ``lr_multipliers``)."""
+        names = {id(p): name for name, p in self.named_parameters()}
+        groups: dict[float, list[nn.Parameter]] = {}
+        for p in params:
+            matches = [k for k in self.lr_multipliers if names[id(p)].startswith(k)]
+            factor = self.lr_multipliers[max(matches, key=len)] if matches else 1.0
+            groups.setdefault(float(factor), []).append(p)
+        return [{"params": ps, "lr_multiplier": f} for f, ps in groups.items()]
+
+    def _optimizer(self, factory: Callable, params: list[nn.Parameter]) -> torch.optim.Optimizer:
+        optimizer = factory(self._param_groups(params))
+        for group in optimizer.param_groups:
+            group["lr"] *= group["lr_multiplier"]
+        return optimizer
+
     def configure_optimizers(self):
-        flow_params = set()
-        optimizers = []
+        trainable = [p for p in self.parameters() if p.requires_grad]
         if self.flow is not None and self.alternating:
-            position = [p for p in self.flow.position.parameters() if p.requires_grad]
-            flow_params = {id(p) for p in position}
-            main = [p for p in self.parameters() if p.requires_grad and id(p) not in flow_params]
-            optimizers = [self.optimizer_factory(main), self.flow_optimizer_factory(position)]
+            position = {id(p) for p in self.flow.position.parameters() if p.requires_grad}
+            main = [p for p in trainable if id(p) not in position]
+            flow = [p for p in trainable if id(p) in position]
+            optimizers = [
+                self._optimizer(self.optimizer_factory, main),
+                self._optimizer(self.flow_optimizer_factory, flow),
+            ]
         else:
-            optimizers = [self.optimizer_factory([p for p in self.parameters() if p.requires_grad])]
+            optimizers = [self._optimizer(self.optimizer_factory, trainable)]
         if self.scheduler_factory is None:
             return optimizers
         return optimizers, [self.scheduler_factory(opt) for opt in optimizers]

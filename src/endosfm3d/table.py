@@ -33,7 +33,7 @@ from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS
 # folder names too)
 IGNORED_OVERRIDES = ("seed", "ckpt_path", "data.root", "data.cache_dir", "paths.*",
                      "trainer.fast_dev_run", "hydra.*")
-HIGHER_IS_BETTER = ("a1", "a2", "a3")
+HIGHER_IS_BETTER = ("a1", "a2", "a3", "fx_corr", "fy_corr")
 PRESETS = {
     "depth": DEPTH_COLUMNS,
     "pose": ("*/ate_mean", "ate_snippet", "rot_err"),
@@ -55,6 +55,8 @@ DISPLAY = {
     "fy_err": ("fy %", r"$f_y$ \%"),
     "cx_err": ("cx %", r"$c_x$ \%"),
     "cy_err": ("cy %", r"$c_y$ \%"),
+    "fx_corr": ("fx r", r"$f_x$ $r$"),
+    "fy_corr": ("fy r", r"$f_y$ $r$"),
 }
 LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
                  "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",

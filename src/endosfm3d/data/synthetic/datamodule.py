@@ -105,14 +105,17 @@ class SyntheticDataModule(SfMDataModule):
     """Train / val / test splits of procedurally rendered endoscopy, cached on disk.
 
     Every split draws its sequences from its own seeds (see :func:`sequence_seed`), so no
-    sequence is shared between splits; sequence i of a split shows ``scenes[i % len]``.
+    sequence is shared between splits; sequence i of a split shows ``scenes[i % len]`` with
+    the intrinsics mode ``intrinsics[i % len]``.
 
     Args:
         scenes: scene names ("colon", "abdomen") to cycle through.
         num_train_sequences, num_val_sequences, num_test_sequences: sequences per split.
         frames_per_sequence: frames of every sequence.
         height, width: render size (also the network input size).
-        intrinsics: "fixed", "offcentre" or "zoom" (see :class:`SequenceConfig`).
+        intrinsics: "fixed", "offcentre" or "zoom" (see :class:`SequenceConfig`), or a list
+            of modes to cycle through: ``[fixed, fixed, zoom, zoom]`` with two scenes gives
+            every (scene, mode) pair.
         specular: render the specular lobe.
         vignetting: render radial vignetting.
         seed: base seed of all splits.
@@ -132,7 +135,7 @@ class SyntheticDataModule(SfMDataModule):
         frames_per_sequence: int = 40,
         height: int = 128,
         width: int = 160,
-        intrinsics: str = "fixed",
+        intrinsics: Sequence[str] | str = "fixed",
         specular: bool = True,
         vignetting: bool = True,
         seed: int = 0,
@@ -155,7 +158,9 @@ class SyntheticDataModule(SfMDataModule):
         }
         self.frames_per_sequence = frames_per_sequence
         self.height, self.width = height, width
-        self.intrinsics = intrinsics
+        self.intrinsics = (intrinsics,) if isinstance(intrinsics, str) else tuple(intrinsics)
+        if not self.intrinsics:
+            raise ValueError("intrinsics must name at least one mode")
         self.specular, self.vignetting = specular, vignetting
         self.seed = seed
         self.frame_ids = tuple(frame_ids)
@@ -173,7 +178,7 @@ class SyntheticDataModule(SfMDataModule):
                 num_frames=self.frames_per_sequence,
                 height=self.height,
                 width=self.width,
-                intrinsics=self.intrinsics,
+                intrinsics=self.intrinsics[index % len(self.intrinsics)],
                 specular=self.specular,
                 vignetting=self.vignetting,
                 seed=sequence_seed(self.seed, split, index),

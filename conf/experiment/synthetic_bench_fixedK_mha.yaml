@@ -1,0 +1,5 @@
+# @package _global_
+defaults:
+  - synthetic_bench
+  - override /model/pose: mha_resnet
+  - override /model/intrinsics: fixed
