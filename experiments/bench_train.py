@@ -2,6 +2,7 @@
 
 python experiments/bench_train.py [--experiments NAME ...] [--iters 5] [--warmup 2]
                                   [--threads 2] [--device cpu|cuda] [--overrides KEY=VALUE ...]
+                                  [--profile]
 
 Every configuration runs in a fresh subprocess (so peak RSS is its own) built by Hydra from
 ``conf/train.yaml`` with ``+experiment=NAME data=synthetic data.height=256 data.width=320``
@@ -20,6 +21,9 @@ and random weights, and prints one JSON line:
 
 Subprocesses run with ``OMP_WAIT_POLICY=PASSIVE`` unless the variable is set: on shared
 cores, spinning OpenMP threads slow every step by an order of magnitude.
+
+``--profile`` also prints, for each configuration, the operators that took the most time in
+the last timed iteration (``torch.profiler``; the profiled iteration is not in the timings).
 
 ``da2_vits_plain`` is the full method with ``model/adapter=none``: plain DA2-S, the baseline
 for merged-adapter inference.
@@ -65,7 +69,7 @@ TUNING_VARIABLES = ("OMP_", "MKL_", "MALLOC_")
 def config_overrides(name: str, args: argparse.Namespace) -> list[str]:
     """Hydra overrides of one benchmarked configuration."""
     chosen = BASELINES.get(name, [f"+experiment={name}"])
-    batches = args.warmup + args.iters
+    batches = args.warmup + args.iters + int(args.profile)
     return [
         *chosen,
         "data=synthetic",
@@ -89,13 +93,20 @@ def compose_config(name: str, args: argparse.Namespace):
 
 
 class StepTimer(L.Callback):
-    """Wall and process CPU time of every training batch, from batch start to batch end."""
+    """Wall and process CPU time of every training batch, from batch start to batch end.
 
-    def __init__(self, device: torch.device):
+    With ``profile_batch`` set, that batch runs under ``torch.profiler`` instead of being
+    timed, and :attr:`profile` holds its operator table.
+    """
+
+    def __init__(self, device: torch.device, profile_batch: int | None = None):
         self.device = device
         self.times: list[float] = []
         self.cpu_times: list[float] = []
         self._start = self._cpu_start = 0.0
+        self.profile_batch = profile_batch
+        self.profile = ""
+        self._profiler = None
 
     def _sync(self) -> None:
         if self.device.type == "cuda":
@@ -103,11 +114,22 @@ class StepTimer(L.Callback):
 
     def on_train_batch_start(self, trainer, pl_module, batch, batch_idx) -> None:
         self._sync()
+        if batch_idx == self.profile_batch:
+            activities = [torch.profiler.ProfilerActivity.CPU]
+            if self.device.type == "cuda":
+                activities.append(torch.profiler.ProfilerActivity.CUDA)
+            self._profiler = torch.profiler.profile(activities=activities)
+            self._profiler.__enter__()
+            return
         self._start = time.perf_counter()
         self._cpu_start = time.process_time()
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx) -> None:
         self._sync()
+        if batch_idx == self.profile_batch:
+            self._profiler.__exit__(None, None, None)
+            self.profile = self._profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=25)
+            return
         self.times.append(time.perf_counter() - self._start)
         self.cpu_times.append(time.process_time() - self._cpu_start)
 
@@ -142,14 +164,15 @@ def run_worker(name: str, args: argparse.Namespace) -> dict:
     params_total = sum(p.numel() for p in model.parameters())
     params_trainable = sum(p.numel() for p in model.parameters() if p.requires_grad)
 
-    timer = StepTimer(device)
+    batches = args.warmup + args.iters
+    timer = StepTimer(device, profile_batch=batches if args.profile else None)
     with tempfile.TemporaryDirectory() as root:
         trainer = L.Trainer(
             accelerator="gpu" if device.type == "cuda" else "cpu",
             devices=1,
             precision=cfg.trainer.precision,
             max_epochs=1,
-            limit_train_batches=args.warmup + args.iters,
+            limit_train_batches=batches + int(args.profile),
             limit_val_batches=0,
             num_sanity_val_steps=0,
             logger=False,
@@ -160,10 +183,10 @@ def run_worker(name: str, args: argparse.Namespace) -> dict:
             default_root_dir=root,
         )
         trainer.fit(model, datamodule)
-    if len(timer.times) != args.warmup + args.iters:
-        raise RuntimeError(
-            f"{name}: timed {len(timer.times)} batches, expected {args.warmup + args.iters}"
-        )
+    if len(timer.times) != batches:
+        raise RuntimeError(f"{name}: timed {len(timer.times)} batches, expected {batches}")
+    if timer.profile:
+        print(f"{name}: operators of one training iteration\n{timer.profile}", file=sys.stderr)
 
     depth_net = model.depth.to(device)
     image = torch.rand(1, 3, args.height, args.width, device=device)
@@ -231,6 +254,7 @@ def main() -> None:
     parser.add_argument(
         "--overrides", nargs="*", default=[], help="extra Hydra overrides for every config"
     )
+    parser.add_argument("--profile", action="store_true", help="print an operator profile per config")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.iters < 1 or args.warmup < 0:
@@ -258,6 +282,8 @@ def main() -> None:
                 f"{name}: failed (exit {done.returncode})\n{done.stderr[-4000:]}", file=sys.stderr
             )
             continue
+        if args.profile:
+            print(done.stderr[done.stderr.find(f"{name}: operators"):], file=sys.stderr)
         print(lines[-1], flush=True)
     if failed:
         sys.exit(f"failed: {', '.join(failed)}")

@@ -159,7 +159,12 @@ class SfMLitModule(L.LightningModule):
     def predict_motions(
         self, target: Tensor, sources: Sequence[Tensor], offsets: Sequence[int]
     ) -> tuple[list[Tensor], list[Tensor]]:
-        """:meth:`predict_motion` of every (target, source) pair in one batched pose-net call."""
+        """:meth:`predict_motion` of every (target, source) pair in one batched pose-net call.
+
+        One call of batch ``len(sources) * B`` instead of one per source: fewer, larger
+        convolutions; in training mode the pose net's batch-norm statistics are then taken over
+        all pairs of the batch.
+        """
         target = self.net_input(target)
         sources = [self.net_input(source) for source in sources]
         first = torch.cat([s if o < 0 else target for s, o in zip(sources, offsets)])
@@ -203,7 +208,8 @@ class SfMLitModule(L.LightningModule):
         return photometric_error(pred, target, alpha)
 
     def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
-        """The appearance-flow branch for every source frame, in one batched call."""
+        """The appearance-flow branch for every source frame, in one batched call (see
+        :meth:`predict_motions`)."""
         sources = range(1, len(self.frame_ids))
         n = len(sources)
 

@@ -28,11 +28,13 @@ import csv
 import json
 import logging
 import math
+import multiprocessing
 import statistics
 import sys
 import time
 import traceback
 from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -253,8 +255,9 @@ def focal_plot(results: list[dict], path: Path) -> Path:
             label = f"{ROWS[r['row']].pose}, predicted K (seed {r['seed']})"
             trace = r["trace"]
             training.plot(trace["step"], trace[name], color=colour, label=label)
-            training.plot(trace["step"], trace[f"{name}_gt"], color="k", ls=":", lw=0.8,
-                          label="truth (batch mean)" if index == 0 else None)
+            if index == 0:
+                training.plot(trace["step"], trace[f"{name}_gt"], color="k", ls=":", lw=0.8,
+                              label=f"truth (batch mean, seed {r['seed']})")
             if r["zoom"]:
                 sequence, series = next(iter(r["zoom"].items()))
                 frames = range(len(series[f"{name}_true"]))
@@ -276,13 +279,26 @@ def focal_plot(results: list[dict], path: Path) -> Path:
     return path
 
 
+def _run_job(row: str, seed: int, out_dir: Path, overrides: Sequence[str], threads: int) -> dict:
+    """:func:`run_one` in a worker process with ``threads`` torch threads."""
+    torch.set_num_threads(threads)
+    torch.set_float32_matmul_precision("high")
+    return run_one(row, seed, out_dir, overrides)
+
+
 def run_benchmark(
     out_dir: Path,
     rows: Sequence[str] = tuple(ROWS),
     seeds: Sequence[int] = SEEDS,
     overrides: Sequence[str] = (),
+    jobs: int = 1,
+    threads: int | None = None,
 ) -> Table:
     """Every missing run, then the table and the plot from every finished run.
+
+    With ``jobs`` > 1 the runs go to that many worker processes with ``threads // jobs`` torch
+    threads each: at this benchmark's small images one process cannot keep two cores busy
+    (measured: 308 s per run on 2 threads, 270 s on 1 thread with a second run beside it).
 
     A failing run is logged (its traceback in ``<run>/error.txt``) and the others go on;
     :class:`RuntimeError` at the end names the failures, after the table of the rest.
@@ -290,29 +306,54 @@ def run_benchmark(
     unknown = [r for r in rows if r not in ROWS]
     if unknown:
         raise ValueError(f"unknown benchmark rows {unknown}; expected some of {list(ROWS)}")
-    jobs = [(row, seed) for row in rows for seed in seeds]
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    threads = threads or torch.get_num_threads()
+    jobs_todo = []
+    for row in rows:
+        for seed in seeds:
+            if (out_dir / row / f"seed={seed}" / RESULTS_FILE).is_file():
+                print(f"{row} seed={seed}: done before, skipped", flush=True)
+            else:
+                jobs_todo.append((row, seed))
     failed = []
     start = time.perf_counter()
-    for number, (row, seed) in enumerate(jobs, start=1):
+
+    def report(number: int, row: str, seed: int, result: dict | None, error: str | None) -> None:
         run_dir = out_dir / row / f"seed={seed}"
-        prefix = f"[{number}/{len(jobs)}] {row} seed={seed}"
-        if (run_dir / RESULTS_FILE).is_file():
-            print(f"{prefix}: done before, skipped", flush=True)
-            continue
-        print(f"{prefix}: running in {run_dir}", flush=True)
-        try:
-            result = run_one(row, seed, out_dir, overrides)
-        except Exception:
+        prefix = f"[{number}/{len(jobs_todo)}] {row} seed={seed}"
+        if error is not None:
             run_dir.mkdir(parents=True, exist_ok=True)
-            (run_dir / "error.txt").write_text(traceback.format_exc())
-            log.exception("%s failed", prefix)
+            (run_dir / "error.txt").write_text(error)
+            log.error("%s failed:\n%s", prefix, error)
             failed.append(str(run_dir))
-            continue
-        elapsed = time.perf_counter() - start
+            return
         shown = ", ".join(f"{k} {v:.3f}" for k, v in result["metrics"].items()
                           if k in ("abs_rel", "ate_snippet", "fx_err", "zoom/fx_corr"))
-        print(f"{prefix}: {result['seconds']:.0f} s ({shown}); {elapsed / 60:.1f} min so far",
-              flush=True)
+        elapsed = (time.perf_counter() - start) / 60
+        print(f"{prefix}: {result['seconds']:.0f} s ({shown}); {elapsed:.1f} min so far", flush=True)
+
+    if jobs == 1:
+        for number, (row, seed) in enumerate(jobs_todo, start=1):
+            print(f"[{number}/{len(jobs_todo)}] {row} seed={seed}: running", flush=True)
+            try:
+                report(number, row, seed, run_one(row, seed, out_dir, overrides), None)
+            except Exception:
+                report(number, row, seed, None, traceback.format_exc())
+    elif jobs_todo:
+        print(f"{len(jobs_todo)} runs on {jobs} processes of {max(1, threads // jobs)} threads", flush=True)
+        context = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(jobs, mp_context=context) as pool:
+            futures = {
+                pool.submit(_run_job, row, seed, out_dir, list(overrides), max(1, threads // jobs)): (row, seed)
+                for row, seed in jobs_todo
+            }
+            for number, future in enumerate(as_completed(futures), start=1):
+                row, seed = futures[future]
+                try:
+                    report(number, row, seed, future.result(), None)
+                except Exception:
+                    report(number, row, seed, None, traceback.format_exc())
     results = load_results(out_dir)
     if not results:
         raise RuntimeError(f"no finished run under {out_dir}; failed: {failed}")
@@ -334,13 +375,15 @@ def main(argv: list[str] | None = None) -> Table:
     parser.add_argument("--out", type=Path, default=Path("runs/synthetic_bench"))
     parser.add_argument("--rows", default=",".join(ROWS), help="comma-separated rows of ROWS")
     parser.add_argument("--seeds", default=",".join(map(str, SEEDS)))
-    parser.add_argument("--threads", type=int, default=2, help="torch threads of the training")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads in all")
+    parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides added to every training run")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     torch.set_float32_matmul_precision("high")
     return run_benchmark(args.out, [r for r in args.rows.split(",") if r],
-                         [int(s) for s in args.seeds.split(",") if s], args.overrides)
+                         [int(s) for s in args.seeds.split(",") if s], args.overrides,
+                         args.jobs, args.threads)
 
 
 if __name__ == "__main__":

@@ -137,3 +137,17 @@ def test_rerun_skips_finished_runs(tiny_benchmark, capsys):
     run_benchmark(out, rows=["predK_resnet"], seeds=(0,), overrides=TINY)
     assert "skipped" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in before} == before
+
+
+def test_parallel_jobs_give_the_serial_results(tiny_benchmark, tmp_path):
+    out, _ = tiny_benchmark
+    rows = ["fixedK_resnet", "predK_resnet"]
+    # two worker processes of one thread each: the serial fixture also ran on one thread
+    run_benchmark(tmp_path, rows=rows, seeds=(0,), overrides=[*TINY, f"data.cache_dir={out / 'cache'}"],
+                  jobs=2, threads=2)
+    for row in rows:
+        serial = json.loads((out / row / "seed=0" / "bench.json").read_text())["metrics"]
+        parallel = json.loads((tmp_path / row / "seed=0" / "bench.json").read_text())["metrics"]
+        assert serial.keys() == parallel.keys()
+        for key, value in serial.items():
+            assert parallel[key] == pytest.approx(value, rel=1e-5, nan_ok=True), key

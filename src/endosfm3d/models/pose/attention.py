@@ -18,9 +18,9 @@ class SpatialMultiHeadAttention(nn.Module):
     Cost: N = h * w tokens give O(N^2) work. For 256x320 inputs layer1 has 64 x 80 = 5120
     tokens. ``kv_stride`` > 1 average-pools the normalised map before the key/value
     projections (N x N / kv_stride**2 attention); the default 1 is the paper's full
-    attention. Measured forward + backward of :class:`PoseIntrinsicsNet` at 256x320, batch
-    2, 2 CPU threads: 0.2 s without attention, 0.9 s with a block after every layer, 0.5 s
-    with that and ``kv_stride=2``.
+    attention. Measured on 2 CPU threads: the fused attention of layer1 at 256x320 (8 heads
+    of 8 channels) takes 0.31 s forward + backward per frame pair, linear in the batch; the
+    blocks of layers 2-4 add under a tenth of that.
 
     Args:
         channels: C of the input; divisible by ``num_heads``.
