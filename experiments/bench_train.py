@@ -23,7 +23,8 @@ Subprocesses run with ``OMP_WAIT_POLICY=PASSIVE`` unless the variable is set: on
 cores, spinning OpenMP threads slow every step by an order of magnitude.
 
 ``--profile`` also prints, for each configuration, the operators that took the most time in
-the last timed iteration (``torch.profiler``; the profiled iteration is not in the timings).
+one extra iteration after the timed ones (``torch.profiler``; not in the timings; sorted by
+device time on CUDA).
 
 ``da2_vits_plain`` is the full method with ``model/adapter=none``: plain DA2-S, the baseline
 for merged-adapter inference.
@@ -128,7 +129,8 @@ class StepTimer(L.Callback):
         self._sync()
         if batch_idx == self.profile_batch:
             self._profiler.__exit__(None, None, None)
-            self.profile = self._profiler.key_averages().table(sort_by="self_cpu_time_total", row_limit=25)
+            key = "self_device_time_total" if self.device.type == "cuda" else "self_cpu_time_total"
+            self.profile = self._profiler.key_averages().table(sort_by=key, row_limit=25)
             return
         self.times.append(time.perf_counter() - self._start)
         self.cpu_times.append(time.process_time() - self._cpu_start)
@@ -189,7 +191,8 @@ def run_worker(name: str, args: argparse.Namespace) -> dict:
         print(f"{name}: operators of one training iteration\n{timer.profile}", file=sys.stderr)
 
     depth_net = model.depth.to(device)
-    image = torch.rand(1, 3, args.height, args.width, device=device)
+    # in the memory format the training feeds it (channels-last by default)
+    image = model.net_input(torch.rand(1, 3, args.height, args.width, device=device))
     unmerged = inference_ms(depth_net, image, args.infer_repeats)
     merged = unmerged
     merge_error = None
@@ -282,8 +285,9 @@ def main() -> None:
                 f"{name}: failed (exit {done.returncode})\n{done.stderr[-4000:]}", file=sys.stderr
             )
             continue
-        if args.profile:
-            print(done.stderr[done.stderr.find(f"{name}: operators"):], file=sys.stderr)
+        start = done.stderr.find(f"{name}: operators")
+        if args.profile and start >= 0:
+            print(done.stderr[start:], file=sys.stderr)
         print(lines[-1], flush=True)
     if failed:
         sys.exit(f"failed: {', '.join(failed)}")

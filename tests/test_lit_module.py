@@ -7,6 +7,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
+from endosfm3d.geometry import pose_from_axis_angle
 
 
 def _model(tmp_path, *overrides):
@@ -38,9 +39,20 @@ def test_lr_multipliers_scale_the_matching_parameters_only(tmp_path):
     assert lrs == pytest.approx(sorted(f * base * cfg.model.scheduler.gamma for f in (1, 2, 10)))
 
 
-def test_lr_multipliers_reject_an_unknown_prefix(tmp_path):
+def test_lr_multipliers_reject_an_unknown_or_partial_module_path(tmp_path):
     with pytest.raises(InstantiationException, match="pose.no_such_head"):
         _model(tmp_path, "+model.lr_multipliers={pose.no_such_head: 10}")
+    # a path names whole modules: "pose.intrinsics_he" is not a prefix of anything's path
+    with pytest.raises(InstantiationException, match="pose.intrinsics_he"):
+        _model(tmp_path, "+model.lr_multipliers={pose.intrinsics_he: 10}")
+
+
+def _batch(cfg, seed=0):
+    torch.manual_seed(seed)
+    frames = torch.rand(2, 3, 3, cfg.data.height, cfg.data.width)
+    K = torch.tensor([[40.0, 0, 32], [0, 40, 24], [0, 0, 1]]).expand(2, 3, 3, 3)
+    return frames, Batch.from_dict({"frames": frames, "frames_aug": frames, "K": K,
+                                    "inv_K": torch.linalg.inv(K), "index": torch.arange(2)})
 
 
 def test_batched_pose_and_flow_calls_equal_per_pair_calls(tmp_path):
@@ -48,19 +60,37 @@ def test_batched_pose_and_flow_calls_equal_per_pair_calls(tmp_path):
     model.eval()  # batch-norm statistics then do not depend on the batch composition
     for block in model.pose.attention.values():
         torch.nn.init.normal_(block.out.weight, 0.0, 0.1)
-    h, w = cfg.data.height, cfg.data.width
-    frames = torch.rand(2, 3, 3, h, w)
-    batch = Batch.from_dict({"frames": frames, "frames_aug": frames, "K": torch.eye(3).expand(2, 3, 3, 3),
-                             "inv_K": torch.eye(3).expand(2, 3, 3, 3), "index": torch.arange(2)})
+    frames, batch = _batch(cfg)
     with torch.no_grad():
         poses, Ks = model.predict_motions(frames[:, 0], [frames[:, 1], frames[:, 2]], [-1, 1])
         flows = model.run_flow(batch)
+        # the earlier frame goes first; the motion of a frame before the target is inverted
+        for index, (first, second, invert) in enumerate(((1, 0, True), (0, 2, False))):
+            direct = model.pose(frames[:, first], frames[:, second])
+            T = pose_from_axis_angle(direct.axis_angle, direct.translation, invert=invert)
+            torch.testing.assert_close(poses[index], T, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(Ks[index], direct.K, rtol=1e-4, atol=1e-3)
         for i, offset in ((1, -1), (2, 1)):
-            T, K = model.predict_motion(frames[:, 0], frames[:, i], offset)
-            torch.testing.assert_close(poses[i - 1], T, rtol=1e-4, atol=1e-5)
-            torch.testing.assert_close(Ks[i - 1], K, rtol=1e-4, atol=1e-3)
             single = model.flow(frames[:, 0], frames[:, i])
             for name in ("flows", "registrations", "transforms", "refined"):
                 for batched, alone in zip(getattr(flows[offset], name), getattr(single, name)):
                     torch.testing.assert_close(batched, alone, rtol=1e-4, atol=1e-4)
             torch.testing.assert_close(flows[offset].visibility, single.visibility)
+
+
+@pytest.mark.parametrize("switch", ["recompute_photometric", "channels_last"])
+def test_execution_switches_keep_loss_and_gradients(tmp_path, switch):
+    results = []
+    for value in (True, False):
+        model, cfg = _model(tmp_path, f"model.{switch}={value}")
+        model.eval()
+        _, batch = _batch(cfg)
+        out = model(batch)
+        loss = model.main_loss(batch, out, model.run_flow(batch))["loss"]
+        loss.backward()
+        results.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (loss_on, grads_on), (loss_off, grads_off) = results
+    torch.testing.assert_close(loss_on, loss_off, rtol=1e-5, atol=1e-6)
+    assert grads_on.keys() == grads_off.keys() and grads_on
+    for name, grad in grads_on.items():
+        torch.testing.assert_close(grad, grads_off[name], rtol=1e-3, atol=1e-5, msg=name)

@@ -12,6 +12,8 @@ frame_ids: ${data.frame_ids}
 min_depth: 0.1
 max_depth: 150.0
 alternating: true
+channels_last: true
+recompute_photometric: true
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true

@@ -26,7 +26,7 @@ import torch
 import torch.nn.functional as F
 from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint
+from torch.utils.checkpoint import checkpoint as activation_checkpoint
 
 from endosfm3d.batch import Batch, SfMOutput
 from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle, warp_image
@@ -48,6 +48,11 @@ CONFIG_KEY = "endosfm3d_config"
 RNG_KEY = "endosfm3d_rng_states"
 
 
+def _under(name: str, path: str) -> bool:
+    """Whether parameter ``name`` is ``path`` or lies under the module ``path``."""
+    return name == path or name.startswith(path + ".")
+
+
 class SfMLitModule(L.LightningModule):
     """Self-supervised depth, motion and intrinsics from monocular video.
 
@@ -66,11 +71,12 @@ class SfMLitModule(L.LightningModule):
             does not apply to manual optimisation).
         frame_ids: frame offsets of a sample, target first.
         min_depth, max_depth: range of ``disp_to_depth``.
-        lr_multipliers: learning-rate factors by parameter-name prefix, e.g.
-            ``{"pose.intrinsics_head": 10}``; the longest matching prefix wins, others get 1.
+        lr_multipliers: learning-rate factors by module path, e.g.
+            ``{"pose.intrinsics_head": 10}`` for every parameter under that module (the
+            longest matching path wins, others get 1).
         channels_last: run the nets on NHWC tensors (weights and inputs), which oneDNN
             convolves faster on CPU (measured: ResNet flow nets -12 %, DA2 -7 % per forward +
-            backward at 256x320); the arithmetic is the same.
+            backward at 256x320); the same results up to float rounding.
         recompute_photometric: keep only the inputs of each photometric error for backward
             and recompute its SSIM there (``torch.utils.checkpoint``): the full-resolution
             SSIM intermediates of every scale and source otherwise dominate peak memory.
@@ -118,10 +124,10 @@ class SfMLitModule(L.LightningModule):
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
         self.lr_multipliers = dict(lr_multipliers or {})
-        names = dict(self.named_parameters())
+        trainable = [name for name, p in self.named_parameters() if p.requires_grad]
         for prefix in self.lr_multipliers:
-            if not any(name.startswith(prefix) for name in names):
-                raise ValueError(f"model.lr_multipliers: no parameter name starts with {prefix!r}")
+            if not any(_under(name, prefix) for name in trainable):
+                raise ValueError(f"model.lr_multipliers: no trainable parameter under {prefix!r}")
         self.run_config: dict | None = None
         self.automatic_optimization = False
         self.recompute_photometric = recompute_photometric
@@ -204,7 +210,7 @@ class SfMLitModule(L.LightningModule):
         """:func:`photometric_error` with this run's alpha, recomputed in backward if asked."""
         alpha = self.loss_cfg.ssim_alpha
         if self.recompute_photometric and torch.is_grad_enabled() and (pred.requires_grad or target.requires_grad):
-            return checkpoint(photometric_error, pred, target, alpha, use_reentrant=False)
+            return activation_checkpoint(photometric_error, pred, target, alpha, use_reentrant=False)
         return photometric_error(pred, target, alpha)
 
     def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
@@ -255,16 +261,16 @@ class SfMLitModule(L.LightningModule):
                     sums["transform_smoothness"] += residual_smoothness(
                         out_f.transforms[s], target, out_f.registrations[s], out_f.visibility
                     ) / len(sources)
+        # the unwarped sources' errors are the same at every scale (all at full resolution)
+        identity_errors = [self.photometric(batch.frames[:, i], target) for i, _ in sources] if cfg.automask else []
         for s in range(num_scales):
-            errors, masks, identity_errors = [], [], []
-            for i, offset in sources:
+            errors, masks = [], []
+            for _, offset in sources:
                 reference, mask = target, None
                 if flow_out is not None:
                     reference, mask = flow_out[offset].refined[s], flow_out[offset].visibility
                 errors.append(self.photometric(out.warped[(offset, s)], reference))
                 masks.append(mask)
-                if cfg.automask:
-                    identity_errors.append(self.photometric(batch.frames[:, i], target))
             if cfg.min_reprojection or cfg.automask:
                 error, automask = min_reprojection(errors, identity_errors or None)
                 sums["photometric"] += masked_mean(error, automask if cfg.automask else None)
@@ -361,7 +367,7 @@ class SfMLitModule(L.LightningModule):
         names = {id(p): name for name, p in self.named_parameters()}
         groups: dict[float, list[nn.Parameter]] = {}
         for p in params:
-            matches = [k for k in self.lr_multipliers if names[id(p)].startswith(k)]
+            matches = [k for k in self.lr_multipliers if _under(names[id(p)], k)]
             factor = self.lr_multipliers[max(matches, key=len)] if matches else 1.0
             groups.setdefault(float(factor), []).append(p)
         return [{"params": ps, "lr_multiplier": f} for f, ps in groups.items()]

@@ -14,8 +14,9 @@ every seed, then scores the held-out test sequences of the benchmark data with
   frame, and the mean per-frame % error, averaged over those sequences.
 
 Every run writes ``DIR/<row>/seed=N/`` (the training run, ``eval/metrics.json`` and
-``bench.json``, its flat results); a rerun skips runs that have ``bench.json`` and trains
-again only runs without a last checkpoint. The table (mean +- std over seeds, by
+``bench.json``, its flat results); a rerun skips runs that have ``bench.json``, scores again
+runs whose training finished (``metrics.json`` and the last checkpoint) and trains the others
+again from scratch in an emptied folder. The table (mean +- std over seeds, by
 :mod:`endosfm3d.table`) goes to ``DIR/table.{md,tex,json,png}`` and the focal plot to
 ``DIR/focal.png``: (a) the predicted vs the true focal of the training batches over the
 steps, (b) the per-frame predicted vs true focal over one zooming test sequence.
@@ -29,6 +30,7 @@ import json
 import logging
 import math
 import multiprocessing
+import shutil
 import statistics
 import sys
 import time
@@ -120,13 +122,14 @@ def _with_output_dir(cfg: DictConfig, output_dir: Path) -> DictConfig:
 
 
 def read_training_trace(run_dir: Path) -> dict[str, list[float]]:
-    """The logged batch means ``train/K_{fx,fy}`` and their GT, by step, from the CSV log.
+    """The logged batch means ``train/K_{fx,fy}`` and their GT, by step, from the newest CSV log.
 
     Returns:
         ``step``, ``fx``, ``fx_gt``, ``fy``, ``fy_gt`` lists (empty for fixed-K runs).
     """
     trace: dict[str, list[float]] = {"step": [], "fx": [], "fx_gt": [], "fy": [], "fy_gt": []}
-    for path in sorted(run_dir.glob("csv/version_*/metrics.csv")):
+    versions = sorted(run_dir.glob("csv/version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+    for path in versions[-1:]:
         with open(path, newline="") as f:
             for line in csv.DictReader(f):
                 if not line.get("train/K_fx"):
@@ -191,6 +194,9 @@ def run_one(row: str, seed: int, out_dir: Path, overrides: Sequence[str] = ()) -
     start = time.perf_counter()
     ckpt = run_dir / "checkpoints" / "last.ckpt"
     if not (ckpt.is_file() and (run_dir / "metrics.json").is_file()):
+        # an unfinished earlier attempt would mix its logs and checkpoints into this run's
+        if run_dir.exists():
+            shutil.rmtree(run_dir)
         overrides = [f"+experiment={ROWS[row].experiment}", f"seed={seed}", *RUN_OVERRIDES, *overrides]
         train(_with_output_dir(compose_config("train", overrides), run_dir))
     eval_cfg = _with_output_dir(compose_config("eval", []), run_dir / "eval")
@@ -213,6 +219,7 @@ def run_one(row: str, seed: int, out_dir: Path, overrides: Sequence[str] = ()) -
         "seconds": time.perf_counter() - start,
     }
     (run_dir / RESULTS_FILE).write_text(json.dumps(results, indent=2) + "\n")
+    (run_dir / "error.txt").unlink(missing_ok=True)
     return results
 
 
@@ -298,7 +305,7 @@ def run_benchmark(
 
     With ``jobs`` > 1 the runs go to that many worker processes with ``threads // jobs`` torch
     threads each: at this benchmark's small images one process cannot keep two cores busy
-    (measured: 308 s per run on 2 threads, 270 s on 1 thread with a second run beside it).
+    (measured: 308 s per run on 2 threads, 250-315 s on 1 thread with a second run beside it).
 
     A failing run is logged (its traceback in ``<run>/error.txt``) and the others go on;
     :class:`RuntimeError` at the end names the failures, after the table of the rest.
@@ -337,7 +344,7 @@ def run_benchmark(
         for number, (row, seed) in enumerate(jobs_todo, start=1):
             print(f"[{number}/{len(jobs_todo)}] {row} seed={seed}: running", flush=True)
             try:
-                report(number, row, seed, run_one(row, seed, out_dir, overrides), None)
+                report(number, row, seed, _run_job(row, seed, out_dir, overrides, threads), None)
             except Exception:
                 report(number, row, seed, None, traceback.format_exc())
     elif jobs_todo:
@@ -379,8 +386,6 @@ def main(argv: list[str] | None = None) -> Table:
     parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides added to every training run")
     args = parser.parse_args(argv)
-    torch.set_num_threads(args.threads)
-    torch.set_float32_matmul_precision("high")
     return run_benchmark(args.out, [r for r in args.rows.split(",") if r],
                          [int(s) for s in args.seeds.split(",") if s], args.overrides,
                          args.jobs, args.threads)

@@ -6,9 +6,9 @@ Reads every ``metrics.json`` under the folder, either written by ``endosfm3d.tra
 ``intrinsics.<trajectory>``). Runs are grouped into rows by their command-line overrides
 (the seed, paths and the overrides every run shares left out), and every cell is the mean
 +- sample standard deviation over the row's seeds; the best mean of each column is bold
-(lowest, except the accuracies a1, a2, a3). Writes ``table.md``, ``table.tex``, ``table.json``
-(full precision) and ``table.png`` (bar plot of the first column) next to the runs, or at
-``--out PREFIX``.
+(lowest, except the accuracies a1, a2, a3 and the correlations fx_corr, fy_corr). Writes
+``table.md``, ``table.tex``, ``table.json`` (full precision) and ``table.png`` (bar plot of
+the first column) next to the runs, or at ``--out PREFIX``.
 
 Columns are chosen with ``--columns``: comma-separated presets (``depth``, ``pose``,
 ``intrinsics``, ``all``), metric names (``abs_rel``, ``sequence1/ate_mean``) or glob patterns

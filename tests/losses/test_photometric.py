@@ -48,6 +48,15 @@ def test_ssim_matches_hand_computed_window_statistics():
         assert d[0, ch, i, j].item() == pytest.approx(((1 - ssim) / 2).item(), abs=1e-12)
 
 
+def test_ssim_under_bf16_autocast_matches_float32():
+    torch.manual_seed(0)
+    x, y = torch.rand(1, 3, 32, 32), torch.rand(1, 3, 32, 32)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        mixed = ssim_dissimilarity(x, y)
+    assert mixed.dtype == torch.float32
+    torch.testing.assert_close(mixed, ssim_dissimilarity(x, y), rtol=0, atol=1e-6)
+
+
 def test_photometric_alpha_mixes_terms():
     x, y = torch.rand(1, 3, 6, 6), torch.rand(1, 3, 6, 6)
     l1 = (x - y).abs().mean(1, keepdim=True)

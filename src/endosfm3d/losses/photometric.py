@@ -11,10 +11,16 @@ _C2 = 0.03**2
 
 
 def _window_means(maps: Tensor) -> Tensor:
-    """Mean over every 3x3 window (no padding) of each channel of (B, C, H, W) maps."""
+    """Mean over every 3x3 window (no padding) of each channel of (B, C, H, W) maps.
+
+    Always in float32 or wider: autocast would run the convolution in bf16, and the
+    variances ``E[x^2] - E[x]^2`` taken from the means would then lose most of their digits.
+    """
+    maps = maps if maps.dtype == torch.float64 else maps.float()
     channels = maps.shape[1]
     box = maps.new_full((channels, 1, 3, 3), 1 / 9)
-    return F.conv2d(maps, box, groups=channels)
+    with torch.autocast(maps.device.type, enabled=False):
+        return F.conv2d(maps, box, groups=channels)
 
 
 def ssim_dissimilarity(x: Tensor, y: Tensor) -> Tensor:
