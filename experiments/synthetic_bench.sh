@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The synthetic self-calibration benchmark: fixed vs predicted K x ResNet vs MHA-ResNet pose
 # (ResNet-18 depth, no flow nets) x 3 seeds on data=synthetic_bench, scored on its held-out
-# test sequences; about 35 min on 2 CPU cores (two runs side by side, one thread each).
+# test sequences; about 32 min on 2 CPU cores (two runs side by side, one thread each).
 # Finished runs are skipped on a rerun.
 #   bash experiments/synthetic_bench.sh [KEY=VALUE ...]   (Hydra overrides for every run)
 # Environment: OUT (default runs/synthetic_bench), SEEDS (0,1,2), ROWS (all), THREADS (2, in
