@@ -137,6 +137,47 @@ def folder_intrinsics(
     return make_intrinsics(*torch.tensor(values, dtype=torch.float32))
 
 
+class FrameReader:
+    """Frames of a folder of images (natural order) or of a video file, by position.
+
+    Every frame must have the size of the first; another size is an error naming the frame.
+
+    Args:
+        path: folder of frames or video file.
+        cache_size: decoded video frames kept in memory.
+
+    Attributes:
+        native_size: (H, W) of the frames.
+    """
+
+    def __init__(self, path: str | os.PathLike, cache_size: int = 8):
+        self.path = Path(path)
+        if self.path.is_dir():
+            self.files = list_frames(self.path)
+            self.video = None
+        elif self.path.is_file():
+            self.files = None
+            self.video = VideoFrames(self.path, cache_size)
+        else:
+            raise DatasetLayoutError(f"{self.path} is neither a folder of frames nor a video file")
+        self.native_size = tuple(self._decode(0).shape[-2:])
+
+    def __len__(self) -> int:
+        return len(self.files) if self.video is None else len(self.video)
+
+    def _decode(self, position: int) -> Tensor:
+        return read_image(self.files[position]) if self.video is None else self.video[position]
+
+    def __getitem__(self, position: int) -> Tensor:
+        """Frame ``position`` as float RGB (3, H, W) in [0, 1]."""
+        image = self._decode(position)
+        if tuple(image.shape[-2:]) != self.native_size:
+            raise DatasetLayoutError(
+                f"frame {position} of {self.path} is {tuple(image.shape[-2:])}, the first is {self.native_size}"
+            )
+        return image
+
+
 class FolderDataset(FrameSequenceDataset):
     """Samples of consecutive frames of a frame folder or a video.
 
@@ -163,23 +204,15 @@ class FolderDataset(FrameSequenceDataset):
         **kwargs,
     ):
         super().__init__(height, width, frame_ids, num_scales, augment, **kwargs)
-        self.path = Path(path)
-        if self.path.is_dir():
-            self.frames = list_frames(self.path)
-            self.video = None
-            num_frames = len(self.frames)
-        elif self.path.is_file():
-            self.frames = None
-            self.video = VideoFrames(self.path, cache_size)
-            num_frames = len(self.video)
-        else:
-            raise DatasetLayoutError(f"{self.path} is neither a folder of frames nor a video file")
+        self.reader = FrameReader(path, cache_size)
+        self.path = self.reader.path
+        num_frames = len(self.reader)
         self.offset_range = (-min(self.frame_ids), num_frames - max(self.frame_ids))
         if self.offset_range[1] <= self.offset_range[0]:
             raise DatasetLayoutError(
                 f"{self.path} has {num_frames} frames, too few for frame ids {list(self.frame_ids)}"
             )
-        height_native, width_native = self._read(0).shape[-2:]
+        height_native, width_native = self.reader.native_size
         if intrinsics is None:
             log.warning(
                 "%s: no intrinsics given, guessing fx = fy = %.1f W, principal point at the centre",
@@ -189,20 +222,11 @@ class FolderDataset(FrameSequenceDataset):
         self.K = folder_intrinsics(height_native, width_native, intrinsics, intrinsics_normalized)
         self.native_size = (height_native, width_native)
 
-    def _read(self, position: int) -> Tensor:
-        return read_image(self.frames[position]) if self.video is None else self.video[position]
-
     def __len__(self) -> int:
         return self.offset_range[1] - self.offset_range[0]
 
     def load_color(self, index: int, offset: int) -> Tensor:
-        position = self.offset_range[0] + index + offset
-        image = self._read(position)
-        if tuple(image.shape[-2:]) != self.native_size:
-            raise DatasetLayoutError(
-                f"frame {position} of {self.path} is {tuple(image.shape[-2:])}, the first is {self.native_size}"
-            )
-        return image
+        return self.reader[self.offset_range[0] + index + offset]
 
     def native_intrinsics(self, index: int) -> Tensor:
         return self.K

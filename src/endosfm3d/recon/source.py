@@ -1,7 +1,7 @@
 """Input frames for reconstruction: a video or a folder of frames, a time range, a mask.
 
-Frames are read one at a time (videos through :class:`endosfm3d.data.folder.VideoFrames`,
-which keeps only a few decoded frames), so memory does not grow with the video length.
+Frames are read one at a time (by :class:`endosfm3d.data.folder.FrameReader`; a video
+keeps only a few decoded frames), so memory does not grow with the video length.
 
 The endoscope mask marks the pixels that show tissue: the circular (or octagonal) image
 of the scope inside black borders. :func:`detect_endoscope_mask` takes the temporal
@@ -24,16 +24,15 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from endosfm3d.data.base import DatasetLayoutError, read_image
-from endosfm3d.data.folder import VideoFrames, list_frames
+from endosfm3d.data.folder import FrameReader
 
 log = logging.getLogger(__name__)
 
 MASK_SAMPLES = 32
 
 
-class FrameSource:
-    """Frames of a video file or a folder of images, by index.
+class FrameSource(FrameReader):
+    """Frames of a video file or a folder of images, by index, with their frame rate.
 
     Args:
         path: video file or folder of ``.png`` / ``.jpg`` frames (natural order).
@@ -46,36 +45,14 @@ class FrameSource:
     """
 
     def __init__(self, path: str | os.PathLike, fps: float | None = None, cache_size: int = 4):
-        self.path = Path(path)
-        if not self.path.exists():
-            raise FileNotFoundError(f"input {self.path} does not exist")
-        if self.path.is_dir():
-            self.files = list_frames(self.path)
-            self.video = None
-        else:
-            self.files = None
-            self.video = VideoFrames(self.path, cache_size)
-            if fps is None:
-                capture = cv2.VideoCapture(str(self.path))
-                fps = capture.get(cv2.CAP_PROP_FPS) or None
-                capture.release()
+        if not Path(path).exists():
+            raise FileNotFoundError(f"input {Path(path)} does not exist")
+        super().__init__(path, cache_size)
+        if self.video is not None and fps is None:
+            capture = cv2.VideoCapture(str(self.path))
+            fps = capture.get(cv2.CAP_PROP_FPS) or None
+            capture.release()
         self.fps = float(fps) if fps else None
-        self.native_size = tuple(self._read(0).shape[-2:])
-
-    def __len__(self) -> int:
-        return len(self.files) if self.video is None else len(self.video)
-
-    def _read(self, index: int) -> Tensor:
-        return read_image(self.files[index]) if self.video is None else self.video[index]
-
-    def __getitem__(self, index: int) -> Tensor:
-        """Frame ``index`` as float RGB (3, H, W) in [0, 1]."""
-        image = self._read(index)
-        if tuple(image.shape[-2:]) != self.native_size:
-            raise DatasetLayoutError(
-                f"frame {index} of {self.path} is {tuple(image.shape[-2:])}, the first is {self.native_size}"
-            )
-        return image
 
     def timestamp(self, index: int) -> float:
         """Seconds from the start when the frame rate is known, else the frame index."""
