@@ -17,7 +17,7 @@ import json
 import warnings
 
 import torch
-from bench_train import compose_config, inference_ms
+from bench_train import benchmark_config, inference_ms
 from hydra.utils import instantiate
 
 
@@ -25,7 +25,7 @@ def build(name: str, args: argparse.Namespace):
     """The LightningModule of a bench_train configuration."""
     ns = argparse.Namespace(height=args.height, width=args.width, batch=1, warmup=0, iters=1,
                             overrides=[], profile=False)
-    cfg = compose_config(name, ns)
+    cfg = benchmark_config(name, ns)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return instantiate(cfg.model, _convert_="partial"), cfg

@@ -42,14 +42,13 @@ import sys
 import tempfile
 import time
 import warnings
-from pathlib import Path
 
 import lightning as L
 import torch
-from hydra import compose, initialize_config_dir
 from hydra.utils import instantiate
 
-CONF_DIR = str(Path(__file__).resolve().parents[1] / "conf")
+from endosfm3d.train import compose_config
+
 EXPERIMENTS = (
     "monodepth2",
     "af_sfmlearner",
@@ -87,10 +86,9 @@ def config_overrides(name: str, args: argparse.Namespace) -> list[str]:
     ]
 
 
-def compose_config(name: str, args: argparse.Namespace):
+def benchmark_config(name: str, args: argparse.Namespace):
     """The resolved training config of one benchmarked configuration."""
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("train", overrides=config_overrides(name, args))
+    return compose_config("train", config_overrides(name, args))
 
 
 class StepTimer(L.Callback):
@@ -157,7 +155,7 @@ def run_worker(name: str, args: argparse.Namespace) -> dict:
     torch.set_num_threads(args.threads)
     torch.set_float32_matmul_precision("high")
     device = torch.device(args.device)
-    cfg = compose_config(name, args)
+    cfg = benchmark_config(name, args)
     torch.manual_seed(0)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -237,7 +235,7 @@ def render_data(name: str, args: argparse.Namespace) -> None:
 
     No benchmark subprocess then pays for rendering or counts its memory.
     """
-    instantiate(compose_config(name, args).data).prepare_data()
+    instantiate(benchmark_config(name, args).data).prepare_data()
 
 
 def main() -> None:

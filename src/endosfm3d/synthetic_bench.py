@@ -41,8 +41,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import torch
-from hydra import compose, initialize_config_dir
-from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 from omegaconf import DictConfig, open_dict
 from torch import Tensor
@@ -53,7 +51,7 @@ from endosfm3d.eval import evaluate, predict_trajectory
 from endosfm3d.lit_module import load_model
 from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS, intrinsics_error
 from endosfm3d.table import Run, Table, build_table, to_markdown, write_table
-from endosfm3d.train import CONFIG_DIR, train
+from endosfm3d.train import compose_config, train
 
 log = logging.getLogger(__name__)
 
@@ -106,13 +104,6 @@ def focal_tracking(K_pred: Tensor, K_true: Tensor) -> dict[str, float]:
         out[f"{name}_corr"] = math.nan if constant else float(pearson_corrcoef(pred, true))
         out[f"{name}_err"] = float(errors[name].mean())
     return out
-
-
-def compose_config(name: str, overrides: Sequence[str]) -> DictConfig:
-    """The project's Hydra config ``name`` ("train" or "eval") with ``overrides``."""
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
-        return compose(name, overrides=list(overrides))
 
 
 def _with_output_dir(cfg: DictConfig, output_dir: Path) -> DictConfig:

@@ -10,11 +10,14 @@ from __future__ import annotations
 import json
 import logging
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import hydra
 import lightning as L
 import torch
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
@@ -24,6 +27,14 @@ from endosfm3d.batch import DEPTH_GT
 log = logging.getLogger(__name__)
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+
+
+def compose_config(name: str, overrides: Sequence[str] = ()) -> DictConfig:
+    """The project's Hydra config ``name`` ("train", "eval", ...) with ``overrides``, outside
+    a Hydra application (benchmarks, scripts)."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
+        return compose(name, overrides=list(overrides))
 
 
 def instantiate_group(cfg: DictConfig | None) -> list:

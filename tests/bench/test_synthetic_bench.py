@@ -15,10 +15,10 @@ from endosfm3d.synthetic_bench import (
     COLUMNS,
     ROWS,
     ZOOM_COLUMNS,
-    compose_config,
     focal_tracking,
     run_benchmark,
 )
+from endosfm3d.train import compose_config
 
 
 def _cameras(fx, fy):
