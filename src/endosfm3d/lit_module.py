@@ -38,6 +38,7 @@ from endosfm3d.losses import (
     photometric_error,
 )
 from endosfm3d.losses.appearance import flow_smoothness, residual_smoothness, transform_constraint
+from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
 from endosfm3d.models.depth.depth_anything import RandomWeightsWarning
 from endosfm3d.models.flow import AppearanceFlowOutput
 
@@ -339,11 +340,12 @@ class SfMLitModule(L.LightningModule):
             scheduler.step()
 
     def _log_intrinsics(self, stage: str, K: Tensor, b: Batch) -> None:
-        K = K.detach()
         bs = K.shape[0]
-        for name, (r, c) in {"fx": (0, 0), "fy": (1, 1), "cx": (0, 2), "cy": (1, 2)}.items():
-            self.log(f"{stage}/K_{name}", K[:, r, c].mean(), batch_size=bs)
-            self.log(f"{stage}/K_{name}_gt", b.K[:, 0, r, c].mean(), batch_size=bs)
+        predicted = intrinsics_parameters(K.detach()).mean(0)
+        true = intrinsics_parameters(b.K[:, 0]).mean(0)
+        for i, name in enumerate(INTRINSICS_COLUMNS):
+            self.log(f"{stage}/K_{name}", predicted[i], batch_size=bs)
+            self.log(f"{stage}/K_{name}_gt", true[i], batch_size=bs)
 
     def validation_step(self, batch: dict, batch_idx: int) -> dict:
         return self._eval_step(batch, "val")

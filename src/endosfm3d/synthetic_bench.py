@@ -49,7 +49,12 @@ from torchmetrics.functional import pearson_corrcoef
 from endosfm3d import batch as keys
 from endosfm3d.eval import evaluate, predict_trajectory
 from endosfm3d.lit_module import load_model
-from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS, intrinsics_error
+from endosfm3d.metrics import (
+    DEPTH_COLUMNS,
+    INTRINSICS_COLUMNS,
+    intrinsics_error,
+    intrinsics_parameters,
+)
 from endosfm3d.table import Run, Table, build_table, to_markdown, write_table
 from endosfm3d.train import compose_config, train
 
@@ -72,7 +77,7 @@ ROWS = {
     "predK_mha": BenchRow("synthetic_bench_predK_mha", "predicted", "MHA-ResNet"),
 }
 SEEDS = (0, 1, 2)
-FOCALS = {"fx": (0, 0), "fy": (1, 1)}
+FOCALS = INTRINSICS_COLUMNS[:2]
 ZOOM_COLUMNS = tuple(f"zoom/{f}_{kind}" for kind in ("corr", "err") for f in FOCALS)
 COLUMNS = ("abs_rel", "rmse", "a1", "ate_snippet", *(f"{k}_err" for k in INTRINSICS_COLUMNS),
            *ZOOM_COLUMNS)
@@ -98,8 +103,9 @@ def focal_tracking(K_pred: Tensor, K_true: Tensor) -> dict[str, float]:
         )
     errors = intrinsics_error(K_pred.double(), K_true.double())
     out = {}
-    for name, (r, c) in FOCALS.items():
-        pred, true = K_pred[:, r, c].double(), K_true[:, r, c].double()
+    preds, trues = intrinsics_parameters(K_pred.double()), intrinsics_parameters(K_true.double())
+    for i, name in enumerate(FOCALS):
+        pred, true = preds[:, i], trues[:, i]
         constant = bool(pred.std() == 0 or true.std() == 0)
         out[f"{name}_corr"] = math.nan if constant else float(pearson_corrcoef(pred, true))
         out[f"{name}_err"] = float(errors[name].mean())
@@ -151,9 +157,9 @@ def zoom_tracking(model, datamodule) -> dict[str, dict]:
         dataset = trajectory.dataset
         K_true = torch.stack([dataset[i][keys.K][0] for i in range(len(dataset))])
         row: dict = focal_tracking(K_pred, K_true)
-        for name, (r, c) in FOCALS.items():
-            row[f"{name}_pred"] = K_pred[:, r, c].tolist()
-            row[f"{name}_true"] = K_true[:, r, c].tolist()
+        for i, name in enumerate(FOCALS):
+            row[f"{name}_pred"] = intrinsics_parameters(K_pred)[:, i].tolist()
+            row[f"{name}_true"] = intrinsics_parameters(K_true)[:, i].tolist()
         results[trajectory.name] = row
     return results
 

@@ -9,7 +9,12 @@ from endosfm3d.metrics.depth import (
     depth_errors,
     pred_disp_to_gt_depth,
 )
-from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, IntrinsicsMetrics, intrinsics_error
+from endosfm3d.metrics.intrinsics import (
+    INTRINSICS_COLUMNS,
+    IntrinsicsMetrics,
+    intrinsics_error,
+    intrinsics_parameters,
+)
 from endosfm3d.metrics.pose import (
     PoseMetrics,
     accumulate_trajectory,
@@ -36,6 +41,7 @@ __all__ = [
     "chain_snippets",
     "depth_errors",
     "intrinsics_error",
+    "intrinsics_parameters",
     "pred_disp_to_gt_depth",
     "rotation_angles",
     "rotation_error",

@@ -10,7 +10,9 @@ from torchmetrics.utilities import dim_zero_cat
 INTRINSICS_COLUMNS = ("fx", "fy", "cx", "cy")
 
 
-def _parameters(K: Tensor, name: str) -> Tensor:
+def intrinsics_parameters(K: Tensor, name: str = "K") -> Tensor:
+    """(fx, fy, cx, cy) of pinhole intrinsics: (..., 3, 3) -> (..., 4), in ``INTRINSICS_COLUMNS``
+    order; ``name`` is the argument named in the error for another shape."""
     if K.shape[-2:] != (3, 3):
         raise ValueError(f"{name} must be (..., 3, 3), got {tuple(K.shape)}")
     return torch.stack([K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]], -1)
@@ -38,8 +40,8 @@ def intrinsics_error(
     Returns:
         Tensors of shape (...) keyed by :data:`INTRINSICS_COLUMNS`, in K_pred's dtype.
     """
-    pred = _parameters(K_pred, "K_pred")
-    gt = _parameters(K_gt, "K_gt").to(pred)
+    pred = intrinsics_parameters(K_pred, "K_pred")
+    gt = intrinsics_parameters(K_gt, "K_gt").to(pred)
     errors = _percentage_errors(pred, gt, rescale_focal)
     return {name: errors[..., i] for i, name in enumerate(INTRINSICS_COLUMNS)}
 
@@ -94,8 +96,8 @@ class IntrinsicsMetrics(Metric):
                 f"sequence_ids must be ({K_pred.shape[0]},) ints, got {tuple(sequence_ids.shape)} "
                 f"{sequence_ids.dtype}"
             )
-        self.pred_params.append(_parameters(K_pred, "K_pred").double())
-        self.gt_params.append(_parameters(K_gt, "K_gt").double())
+        self.pred_params.append(intrinsics_parameters(K_pred, "K_pred").double())
+        self.gt_params.append(intrinsics_parameters(K_gt, "K_gt").double())
         self.sequence_ids.append(sequence_ids.long())
 
     def compute_per_sequence(self) -> dict[int, dict[str, Tensor]]:
