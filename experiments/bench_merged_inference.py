@@ -23,8 +23,15 @@ from hydra.utils import instantiate
 
 def build(name: str, args: argparse.Namespace):
     """The LightningModule of a bench_train configuration."""
-    ns = argparse.Namespace(height=args.height, width=args.width, batch=1, warmup=0, iters=1,
-                            overrides=[], profile=False)
+    ns = argparse.Namespace(
+        height=args.height,
+        width=args.width,
+        batch=1,
+        warmup=0,
+        iters=1,
+        overrides=[],
+        profile=False,
+    )
     cfg = benchmark_config(name, ns)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -32,7 +39,9 @@ def build(name: str, args: argparse.Namespace):
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--threads", type=int, default=2)
@@ -58,14 +67,22 @@ def main() -> None:
     for _ in range(args.rounds):
         rounds["merged_dora"].append(round(inference_ms(adapted.depth, image, args.repeats), 1))
         rounds["plain_da2_vits"].append(round(inference_ms(plain.depth, image, args.repeats), 1))
-    print(json.dumps({
-        "threads": args.threads,
-        "size": [args.height, args.width],
-        "modules": {"merged_dora": sum(1 for _ in adapted.depth.modules()),
-                    "plain_da2_vits": sum(1 for _ in plain.depth.modules())},
-        "ms_per_frame": rounds,
-        "merge_max_abs_diff": max((a - b).abs().max().item() for a, b in zip(after, before)),
-    }))
+    print(
+        json.dumps(
+            {
+                "threads": args.threads,
+                "size": [args.height, args.width],
+                "modules": {
+                    "merged_dora": sum(1 for _ in adapted.depth.modules()),
+                    "plain_da2_vits": sum(1 for _ in plain.depth.modules()),
+                },
+                "ms_per_frame": rounds,
+                "merge_max_abs_diff": max(
+                    (a - b).abs().max().item() for a, b in zip(after, before)
+                ),
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

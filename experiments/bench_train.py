@@ -255,7 +255,9 @@ def main() -> None:
     parser.add_argument(
         "--overrides", nargs="*", default=[], help="extra Hydra overrides for every config"
     )
-    parser.add_argument("--profile", action="store_true", help="print an operator profile per config")
+    parser.add_argument(
+        "--profile", action="store_true", help="print an operator profile per config"
+    )
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.iters < 1 or args.warmup < 0:

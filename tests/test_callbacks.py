@@ -14,11 +14,20 @@ from endosfm3d.geometry import invert_pose, make_intrinsics, pose_from_axis_angl
 
 
 def _batch(B=2, H=8, W=10):
-    c2w = pose_from_axis_angle(torch.randn(B * 3, 3) * 0.1, torch.randn(B * 3, 3) * 3).view(B, 3, 4, 4)
+    c2w = pose_from_axis_angle(torch.randn(B * 3, 3) * 0.1, torch.randn(B * 3, 3) * 3).view(
+        B, 3, 4, 4
+    )
     K = make_intrinsics(*[torch.tensor(v) for v in (10.0, 10.0, 5.0, 4.0)]).expand(B, 4, 3, 3)
     depth = torch.rand(B, 1, H, W) * 40 + 10
-    return Batch(frames=torch.rand(B, 3, 3, H, W), frames_aug=torch.rand(B, 3, 3, H, W), K=K,
-                 inv_K=torch.linalg.inv(K), index=torch.arange(B), depth_gt=depth, pose_gt=c2w)
+    return Batch(
+        frames=torch.rand(B, 3, 3, H, W),
+        frames_aug=torch.rand(B, 3, 3, H, W),
+        K=K,
+        inv_K=torch.linalg.inv(K),
+        index=torch.arange(B),
+        depth_gt=depth,
+        pose_gt=c2w,
+    )
 
 
 class _Module(SimpleNamespace):
@@ -48,7 +57,11 @@ def test_snippet_ate_zero_for_gt_motion_up_to_scale_and_positive_otherwise():
     out = SfMOutput(disparities=[], depths=[batch.depth_gt], poses=_gt_motion(batch, scale=0.01))
     logged = _run(SnippetPoseCallback(), batch, out)
     assert logged["val/ate_snippet"] < 1e-6 and logged["val/rot_err"] < 1e-5
-    wrong = SfMOutput(disparities=[], depths=[batch.depth_gt], poses={k: torch.eye(4).expand(2, 4, 4) for k in (-1, 1)})
+    wrong = SfMOutput(
+        disparities=[],
+        depths=[batch.depth_gt],
+        poses={k: torch.eye(4).expand(2, 4, 4) for k in (-1, 1)},
+    )
     assert _run(SnippetPoseCallback(), batch, wrong)["val/ate_snippet"] > 1e-3
 
 
@@ -57,7 +70,9 @@ def test_depth_callback_median_scaling_and_resize():
     out = SfMOutput(disparities=[], depths=[batch.depth_gt * 0.02])
     logged = _run(DepthMetricsCallback(), batch, out)
     assert logged["val/abs_rel"] < 1e-6 and logged["val/a1"] == 1.0
-    off = SfMOutput(disparities=[], depths=[batch.depth_gt * (1 + 0.1 * torch.rand_like(batch.depth_gt))])
+    off = SfMOutput(
+        disparities=[], depths=[batch.depth_gt * (1 + 0.1 * torch.rand_like(batch.depth_gt))]
+    )
     assert _run(DepthMetricsCallback(), batch, off)["val/abs_rel"] > 1e-3
 
 

@@ -9,8 +9,17 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
 GROUPS = [
-    "data", "model", "model/depth", "model/adapter", "model/pose", "model/intrinsics",
-    "model/flow", "loss", "trainer", "logger", "callbacks",
+    "data",
+    "model",
+    "model/depth",
+    "model/adapter",
+    "model/pose",
+    "model/intrinsics",
+    "model/flow",
+    "loss",
+    "trainer",
+    "logger",
+    "callbacks",
 ]
 
 

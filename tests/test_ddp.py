@@ -27,8 +27,11 @@ class RecordRank(L.Callback):
 
     @staticmethod
     def _summary(pl_module) -> dict[str, torch.Tensor]:
-        return {n: torch.stack([p.double().sum(), p.double().square().sum()])
-                for n, p in pl_module.named_parameters() if p.requires_grad}
+        return {
+            n: torch.stack([p.double().sum(), p.double().square().sum()])
+            for n, p in pl_module.named_parameters()
+            if p.requires_grad
+        }
 
     def on_fit_start(self, trainer, pl_module):
         self.initial = self._summary(pl_module)
@@ -38,8 +41,15 @@ class RecordRank(L.Callback):
 
     def on_train_end(self, trainer, pl_module):
         self.out.mkdir(parents=True, exist_ok=True)
-        torch.save({"world_size": trainer.world_size, "indices": self.indices, "initial": self.initial,
-                    "final": self._summary(pl_module)}, self.out / f"rank{trainer.global_rank}.pt")
+        torch.save(
+            {
+                "world_size": trainer.world_size,
+                "indices": self.indices,
+                "initial": self.initial,
+                "final": self._summary(pl_module),
+            },
+            self.out / f"rank{trainer.global_rank}.pt",
+        )
 
 
 @pytest.mark.slow
@@ -48,22 +58,45 @@ def test_ddp_on_cpu_keeps_two_processes_in_step_on_disjoint_data(tmp_path):
     weights (gradients were averaged) that moved, having seen different samples. Each batch
     makes two optimiser steps, so fast_dev_run=2 (two steps) trains one batch per rank."""
     command = [
-        sys.executable, "-m", "endosfm3d.train", *TINY_OVERRIDES, "model/depth=da2_tiny", "model/flow=af",
-        "trainer=ddp", "trainer.accelerator=cpu", "trainer.devices=2", "trainer.sync_batchnorm=false",
-        "trainer.fast_dev_run=2", f"hydra.run.dir={tmp_path / 'run'}", f"data.cache_dir={tmp_path / 'cache'}",
-        f"+callbacks.record._target_={__name__}.RecordRank", f"+callbacks.record.out={tmp_path / 'ranks'}",
+        sys.executable,
+        "-m",
+        "endosfm3d.train",
+        *TINY_OVERRIDES,
+        "model/depth=da2_tiny",
+        "model/flow=af",
+        "trainer=ddp",
+        "trainer.accelerator=cpu",
+        "trainer.devices=2",
+        "trainer.sync_batchnorm=false",
+        "trainer.fast_dev_run=2",
+        f"hydra.run.dir={tmp_path / 'run'}",
+        f"data.cache_dir={tmp_path / 'cache'}",
+        f"+callbacks.record._target_={__name__}.RecordRank",
+        f"+callbacks.record.out={tmp_path / 'ranks'}",
     ]
-    env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
-               PYTHONPATH=os.pathsep.join(filter(None, [str(TESTS_DIR), os.environ.get("PYTHONPATH")])))
-    done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    env = dict(
+        os.environ,
+        OMP_NUM_THREADS="1",
+        MKL_NUM_THREADS="1",
+        PYTHONPATH=os.pathsep.join(filter(None, [str(TESTS_DIR), os.environ.get("PYTHONPATH")])),
+    )
+    done = subprocess.run(
+        command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
+    )
     assert done.returncode == 0, done.stderr[-3000:]
     ranks = [torch.load(tmp_path / "ranks" / f"rank{r}.pt") for r in (0, 1)]
     assert [r["world_size"] for r in ranks] == [2, 2]
     assert len(ranks[0]["indices"]) == len(ranks[1]["indices"]) == 2
     assert not set(ranks[0]["indices"]) & set(ranks[1]["indices"])
     assert all(torch.equal(ranks[0]["final"][n], ranks[1]["final"][n]) for n in ranks[0]["final"])
-    moved = [n for n in ranks[0]["final"] if not torch.equal(ranks[0]["final"][n], ranks[0]["initial"][n])]
-    assert any(n.startswith("flow.position") for n in moved) and any(n.startswith("depth") for n in moved)
+    moved = [
+        n
+        for n in ranks[0]["final"]
+        if not torch.equal(ranks[0]["final"][n], ranks[0]["initial"][n])
+    ]
+    assert any(n.startswith("flow.position") for n in moved) and any(
+        n.startswith("depth") for n in moved
+    )
     assert (tmp_path / "run" / "metrics.json").is_file()
 
 
@@ -78,14 +111,18 @@ def _model_and_batch(tmp_path, overrides=()):
 
 def test_bf16_mixed_precision_trains_with_manual_optimisation_on_cpu(tmp_path):
     torch.set_num_threads(1)
-    cfg, model, datamodule, _ = _model_and_batch(tmp_path, ["trainer.precision=bf16-mixed", "trainer.max_steps=2"])
+    cfg, model, datamodule, _ = _model_and_batch(
+        tmp_path, ["trainer.precision=bf16-mixed", "trainer.max_steps=2"]
+    )
     before = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
     trainer = instantiate(cfg.trainer, logger=False, enable_checkpointing=False, callbacks=[])
     trainer.fit(model, datamodule)
     assert trainer.global_step == 2 and torch.isfinite(trainer.callback_metrics["train/loss"])
     # the weights stay float32 (autocast only lowers the matmuls and convolutions)
     assert all(p.dtype == torch.float32 and torch.isfinite(p).all() for p in model.parameters())
-    assert any(not torch.equal(p, before[n]) for n, p in model.named_parameters() if p.requires_grad)
+    assert any(
+        not torch.equal(p, before[n]) for n, p in model.named_parameters() if p.requires_grad
+    )
 
 
 def test_bf16_autocast_keeps_the_warp_in_float32(tmp_path):
@@ -94,12 +131,16 @@ def test_bf16_autocast_keeps_the_warp_in_float32(tmp_path):
     with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         out = model.eval()(batch)
     for i, offset in enumerate(model.frame_ids[1:], start=1):
-        reference, _ = warp_image(batch.frames[:, i], out.depths[0].float(), out.poses[offset].float(), out.K.float())
+        reference, _ = warp_image(
+            batch.frames[:, i], out.depths[0].float(), out.poses[offset].float(), out.K.float()
+        )
         assert (out.warped[(offset, 0)].float() - reference).abs().max() < 1e-4
 
 
 def test_trainer_gradient_accumulation_is_refused_under_manual_optimisation(tmp_path):
-    cfg, model, datamodule, _ = _model_and_batch(tmp_path, ["+trainer.accumulate_grad_batches=2", "trainer.max_steps=1"])
+    cfg, model, datamodule, _ = _model_and_batch(
+        tmp_path, ["+trainer.accumulate_grad_batches=2", "trainer.max_steps=1"]
+    )
     trainer = instantiate(cfg.trainer, logger=False, enable_checkpointing=False, callbacks=[])
     with pytest.raises(Exception, match="accumulate_grad_batches"):
         trainer.fit(model, datamodule)

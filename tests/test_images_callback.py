@@ -42,24 +42,39 @@ def _batch(B=2):
     depth = torch.rand(B, 1, H, W) * 40 + 10
     depth[:, :, 0] = 0
     frames = torch.rand(B, 3, 3, H, W)
-    return Batch(frames=frames, frames_aug=frames, K=K, inv_K=torch.linalg.inv(K), index=torch.arange(B),
-                 depth_gt=depth, pose_gt=c2w)
+    return Batch(
+        frames=frames,
+        frames_aug=frames,
+        K=K,
+        inv_K=torch.linalg.inv(K),
+        index=torch.arange(B),
+        depth_gt=depth,
+        pose_gt=c2w,
+    )
 
 
 def _output(batch, warped_equals_target=True):
     B = batch.frames.shape[0]
     target = batch.frames[:, 0]
-    poses = {o: invert_pose(relative_pose(batch.pose_gt[:, 0], batch.pose_gt[:, i])) for i, o in ((1, -1), (2, 1))}
-    out = SfMOutput(disparities=[torch.rand(B, 1, H, W)], depths=[2.0 * batch.depth_gt.clamp_min(1.0)],
-                    poses=poses)
+    poses = {
+        o: invert_pose(relative_pose(batch.pose_gt[:, 0], batch.pose_gt[:, i]))
+        for i, o in ((1, -1), (2, 1))
+    }
+    out = SfMOutput(
+        disparities=[torch.rand(B, 1, H, W)],
+        depths=[2.0 * batch.depth_gt.clamp_min(1.0)],
+        poses=poses,
+    )
     for offset in (-1, 1):
-        out.warped[(offset, 0)] = target.clone() if warped_equals_target else torch.rand_like(target)
+        out.warped[(offset, 0)] = (
+            target.clone() if warped_equals_target else torch.rand_like(target)
+        )
         out.extras[("valid", offset, 0)] = torch.ones(B, 1, H, W)
     return out
 
 
 def _tile(panel, row, col):
-    return panel[row * H:(row + 1) * H, col * W:(col + 1) * W]
+    return panel[row * H : (row + 1) * H, col * W : (col + 1) * W]
 
 
 def test_colorize_maps_the_range_onto_the_colormap_and_invalid_to_black():
@@ -69,9 +84,13 @@ def test_colorize_maps_the_range_onto_the_colormap_and_invalid_to_black():
     rgb = colorize(values, DISPARITY_CMAP, 0.0, 1.0, valid)
     assert rgb.shape == (H, W, 3) and rgb.dtype == np.uint8
     assert (rgb[0, 0] == 0).all()
-    assert (rgb[-1, -1] == _rgb(DISPARITY_CMAP, 1.0)).all() and (rgb[0, 1] == _rgb(DISPARITY_CMAP, 1 / (H * W - 1))).all()
+    assert (rgb[-1, -1] == _rgb(DISPARITY_CMAP, 1.0)).all() and (
+        rgb[0, 1] == _rgb(DISPARITY_CMAP, 1 / (H * W - 1))
+    ).all()
     # values beyond the range saturate
-    assert (colorize(values * 10, DISPARITY_CMAP, 0.0, 1.0)[-1, -1] == _rgb(DISPARITY_CMAP, 1.0)).all()
+    assert (
+        colorize(values * 10, DISPARITY_CMAP, 0.0, 1.0)[-1, -1] == _rgb(DISPARITY_CMAP, 1.0)
+    ).all()
 
 
 def test_training_panel_without_flow_shows_target_and_zero_error_for_a_perfect_warp():
@@ -82,7 +101,9 @@ def test_training_panel_without_flow_shows_target_and_zero_error_for_a_perfect_w
     assert (_tile(panel, 1, 2) == to_uint8(batch.frames[1, 0])).all()
     assert (_tile(panel, 0, 3) == 255).all()
     assert (_tile(panel, 0, 4) == _rgb(ERROR_CMAP, 0.0)).all()
-    wrong = training_panel(batch, _output(batch, warped_equals_target=False), None, FRAME_IDS, max_samples=1)
+    wrong = training_panel(
+        batch, _output(batch, warped_equals_target=False), None, FRAME_IDS, max_samples=1
+    )
     assert wrong.shape == (H, 5 * W, 3) and (_tile(wrong, 0, 4) != _rgb(ERROR_CMAP, 0.0)).any()
 
 
@@ -93,13 +114,23 @@ def test_training_panel_with_flow_shows_the_residual_and_the_occlusion_mask():
     visibility[..., : W // 2] = 0
     residual = torch.zeros(2, 3, H, W)
     residual[:, :, 0, 0] = 0.5
-    flow = {o: AppearanceFlowOutput(flows=[], registrations=[], visibility=visibility, transforms=[residual],
-                                    refined=[batch.frames[:, 0]]) for o in (-1, 1)}
+    flow = {
+        o: AppearanceFlowOutput(
+            flows=[],
+            registrations=[],
+            visibility=visibility,
+            transforms=[residual],
+            refined=[batch.frames[:, 0]],
+        )
+        for o in (-1, 1)
+    }
     panel = training_panel(batch, out, flow, FRAME_IDS)
     assert panel.shape == (2 * H, 6 * W, 3)
     residual_tile, mask_tile = _tile(panel, 0, 3), _tile(panel, 0, 4)
-    assert (residual_tile[0, 0] == _rgb(ERROR_CMAP, 1.0)).all() and (residual_tile[1, 1] == _rgb(ERROR_CMAP, 0.0)).all()
-    assert (mask_tile[:, : W // 2] == 0).all() and (mask_tile[:, W // 2:] == 255).all()
+    assert (residual_tile[0, 0] == _rgb(ERROR_CMAP, 1.0)).all() and (
+        residual_tile[1, 1] == _rgb(ERROR_CMAP, 0.0)
+    ).all()
+    assert (mask_tile[:, : W // 2] == 0).all() and (mask_tile[:, W // 2 :] == 255).all()
 
 
 def test_validation_panel_median_scales_the_prediction_onto_the_gt():
@@ -111,7 +142,11 @@ def test_validation_panel_median_scales_the_prediction_onto_the_gt():
     # the prediction is twice the GT: after median scaling they agree on valid pixels
     assert (pred[1:] == gt[1:]).all() and (gt[0] == 0).all() and (error[0] == 0).all()
     assert (error[1:] == _rgb(ERROR_CMAP, 0.0)).all()
-    assert validation_panel(Batch(**{**batch.__dict__, "depth_gt": None}), out).shape == (2 * H, 2 * W, 3)
+    assert validation_panel(Batch(**{**batch.__dict__, "depth_gt": None}), out).shape == (
+        2 * H,
+        2 * W,
+        3,
+    )
 
 
 def test_snippet_centres_recover_the_gt_from_a_prediction_off_by_scale():
@@ -123,7 +158,9 @@ def test_snippet_centres_recover_the_gt_from_a_prediction_off_by_scale():
     assert gt.shape == pred.shape == (2, 3, 3)
     assert torch.allclose(gt, batch.pose_gt[..., :3, 3].double(), atol=1e-6)
     assert torch.allclose(pred, gt, atol=1e-6)
-    still = SfMOutput(disparities=[], depths=[], poses={o: torch.eye(4).expand(2, 4, 4) for o in (-1, 1)})
+    still = SfMOutput(
+        disparities=[], depths=[], poses={o: torch.eye(4).expand(2, 4, 4) for o in (-1, 1)}
+    )
     _, stuck = snippet_centres(batch.pose_gt, poses_in_target(still, FRAME_IDS))
     # a prediction without motion cannot be scaled: every centre sits on the target's
     assert torch.allclose(stuck, gt[:, :1].expand_as(stuck), atol=1e-6)
@@ -137,18 +174,34 @@ def test_trajectory_figure_renders_an_image():
 
 def test_a_run_with_the_image_callback_writes_pngs_at_the_configured_steps(tmp_path):
     torch.set_num_threads(1)
-    cfg = compose_train(["model/flow=af", "trainer.max_epochs=1", "trainer.limit_train_batches=3",
-                         "trainer.limit_val_batches=1", "+trainer.enable_checkpointing=false"], tmp_path)
+    cfg = compose_train(
+        [
+            "model/flow=af",
+            "trainer.max_epochs=1",
+            "trainer.limit_train_batches=3",
+            "trainer.limit_val_batches=1",
+            "+trainer.enable_checkpointing=false",
+        ],
+        tmp_path,
+    )
     with open_dict(cfg):
         # no checkpoints (hundreds of MB with the flow nets), the image callback added
-        cfg.callbacks = {k: v for k, v in cfg.callbacks.items() if not v._target_.endswith("ModelCheckpoint")}
+        cfg.callbacks = {
+            k: v for k, v in cfg.callbacks.items() if not v._target_.endswith("ModelCheckpoint")
+        }
         cfg.callbacks.merge_with(OmegaConf.load(Path(CONF_DIR) / "callbacks" / "images.yaml"))
         cfg.callbacks.images.every_n_steps = 4
     train(cfg)
     # two optimiser steps per batch with the flow model: steps 2, 4, 6; drawn at 2 and 6
     names = sorted(p.name for p in (tmp_path / "images").iterdir())
-    assert names == ["step_000002.png", "step_000006.png", "val_step_000000.png", "val_step_000006.png",
-                     "val_trajectory_step_000000.png", "val_trajectory_step_000006.png"]
+    assert names == [
+        "step_000002.png",
+        "step_000006.png",
+        "val_step_000000.png",
+        "val_step_000006.png",
+        "val_trajectory_step_000000.png",
+        "val_trajectory_step_000006.png",
+    ]
     image = matplotlib.image.imread(tmp_path / "images" / "step_000006.png")
     assert image.shape[:2] == (2 * cfg.data.height, 6 * cfg.data.width)
 

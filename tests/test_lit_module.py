@@ -11,8 +11,16 @@ from endosfm3d.geometry import pose_from_axis_angle
 
 
 def _model(tmp_path, *overrides):
-    cfg = compose_train(["+experiment=af_sfmlearner", "model/pose=mha_resnet", "model/intrinsics=predicted",
-                         "data=synthetic", *overrides], tmp_path)
+    cfg = compose_train(
+        [
+            "+experiment=af_sfmlearner",
+            "model/pose=mha_resnet",
+            "model/intrinsics=predicted",
+            "data=synthetic",
+            *overrides,
+        ],
+        tmp_path,
+    )
     torch.manual_seed(0)
     return instantiate(cfg.model, _convert_="partial"), cfg
 
@@ -29,7 +37,11 @@ def test_lr_multipliers_scale_the_matching_parameters_only(tmp_path):
         assert group["lr"] == pytest.approx(expected)
         assert ids <= head or ids <= pose or not ids & (head | pose)
     assert sum(len(g["params"]) for g in optimizers[0].param_groups) == len(
-        [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("flow.position")]
+        [
+            p
+            for n, p in model.named_parameters()
+            if p.requires_grad and not n.startswith("flow.position")
+        ]
     )
     # the scheduler decays every group by the same factor
     for _ in range(cfg.model.scheduler.step_size):
@@ -51,8 +63,15 @@ def _batch(cfg, seed=0):
     torch.manual_seed(seed)
     frames = torch.rand(2, 3, 3, cfg.data.height, cfg.data.width)
     K = torch.tensor([[40.0, 0, 32], [0, 40, 24], [0, 0, 1]]).expand(2, 3, 3, 3)
-    return frames, Batch.from_dict({"frames": frames, "frames_aug": frames, "K": K,
-                                    "inv_K": torch.linalg.inv(K), "index": torch.arange(2)})
+    return frames, Batch.from_dict(
+        {
+            "frames": frames,
+            "frames_aug": frames,
+            "K": K,
+            "inv_K": torch.linalg.inv(K),
+            "index": torch.arange(2),
+        }
+    )
 
 
 def test_batched_pose_and_flow_calls_equal_per_pair_calls(tmp_path):
@@ -88,7 +107,12 @@ def test_execution_switches_keep_loss_and_gradients(tmp_path, switch):
         out = model(batch)
         loss = model.main_loss(batch, out, model.run_flow(batch))["loss"]
         loss.backward()
-        results.append((loss.detach(), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+        results.append(
+            (
+                loss.detach(),
+                {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None},
+            )
+        )
     (loss_on, grads_on), (loss_off, grads_off) = results
     torch.testing.assert_close(loss_on, loss_off, rtol=1e-5, atol=1e-6)
     assert grads_on.keys() == grads_off.keys() and grads_on

@@ -12,8 +12,13 @@ from omegaconf import OmegaConf, open_dict
 
 from endosfm3d.train import instantiate_group, train
 
-TINY_RUN = ["trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
-            "trainer.log_every_n_steps=1", "validate_before_training=false"]
+TINY_RUN = [
+    "trainer.max_epochs=1",
+    "trainer.limit_train_batches=2",
+    "trainer.limit_val_batches=1",
+    "trainer.log_every_n_steps=1",
+    "validate_before_training=false",
+]
 # nothing here reads checkpoints (and Lightning would add its own once ours are removed)
 NO_CHECKPOINTS = ["+trainer.enable_checkpointing=false"]
 
@@ -21,7 +26,9 @@ NO_CHECKPOINTS = ["+trainer.enable_checkpointing=false"]
 def _without_checkpoints_with_images(cfg):
     """The run's callbacks minus checkpointing, plus the image callback."""
     with open_dict(cfg):
-        cfg.callbacks = {k: v for k, v in cfg.callbacks.items() if not v._target_.endswith("ModelCheckpoint")}
+        cfg.callbacks = {
+            k: v for k, v in cfg.callbacks.items() if not v._target_.endswith("ModelCheckpoint")
+        }
         cfg.callbacks.merge_with(OmegaConf.load(Path(CONF_DIR) / "callbacks" / "images.yaml"))
         cfg.callbacks.images.every_n_steps = 1
     return cfg
@@ -31,8 +38,9 @@ def test_csv_logs_loss_terms_and_predicted_intrinsics_beside_their_ground_truth(
     torch.set_num_threads(1)
     cfg = compose_train(["model/intrinsics=predicted", *TINY_RUN], tmp_path)
     model = instantiate(cfg.model, _convert_="partial")
-    trainer = instantiate(cfg.trainer, logger=instantiate_group(cfg.logger), enable_checkpointing=False,
-                          callbacks=[])
+    trainer = instantiate(
+        cfg.trainer, logger=instantiate_group(cfg.logger), enable_checkpointing=False, callbacks=[]
+    )
     datamodule = instantiate(cfg.data)
     trainer.fit(model, datamodule)
     # what the (rich) progress bar shows
@@ -66,21 +74,31 @@ def offline_wandb(tmp_path, monkeypatch):
 
 def test_wandb_logs_offline_into_the_run_folder(tmp_path, offline_wandb):
     torch.set_num_threads(1)
-    cfg = _without_checkpoints_with_images(compose_train(["logger=wandb", *TINY_RUN, *NO_CHECKPOINTS], tmp_path / "run"))
+    cfg = _without_checkpoints_with_images(
+        compose_train(["logger=wandb", *TINY_RUN, *NO_CHECKPOINTS], tmp_path / "run")
+    )
     train(cfg)
     (run_dir,) = (tmp_path / "run" / "wandb").glob("offline-run-*")
     assert list(run_dir.glob("run-*.wandb"))
-    media = {p.relative_to(run_dir / "files/media/images").parent.as_posix() + "/" + p.name.split("_")[0]
-             for p in run_dir.glob("files/media/images/**/*.png")}
+    media = {
+        p.relative_to(run_dir / "files/media/images").parent.as_posix() + "/" + p.name.split("_")[0]
+        for p in run_dir.glob("files/media/images/**/*.png")
+    }
     assert media == {"train/images", "val/depth", "val/trajectory"}
 
 
 def test_tensorboard_writes_scalars_and_images(tmp_path):
-    pytest.importorskip("tensorboard", reason="tensorboard is not installed: pip install -e '.[dev]'")
+    pytest.importorskip(
+        "tensorboard", reason="tensorboard is not installed: pip install -e '.[dev]'"
+    )
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     torch.set_num_threads(1)
-    train(_without_checkpoints_with_images(compose_train(["logger=tensorboard", *TINY_RUN, *NO_CHECKPOINTS], tmp_path)))
+    train(
+        _without_checkpoints_with_images(
+            compose_train(["logger=tensorboard", *TINY_RUN, *NO_CHECKPOINTS], tmp_path)
+        )
+    )
     scalars, images = set(), set()
     # fit and the final validate each write an event file
     for events in (tmp_path / "tensorboard").glob("version_0/events.out.tfevents.*"):

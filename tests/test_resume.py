@@ -46,28 +46,42 @@ def _train_rows(csv_dir: Path) -> dict[int, dict[str, str]]:
         with open(path) as f:
             for row in csv.DictReader(f):
                 if row.get("train/loss"):
-                    rows[int(row["step"])] = {k: v for k, v in row.items() if k.startswith("train/")}
+                    rows[int(row["step"])] = {
+                        k: v for k, v in row.items() if k.startswith("train/")
+                    }
     return rows
 
 
 def _resume_matches_uninterrupted(tmp_path, overrides, optimizers_per_step):
     torch.set_num_threads(1)
-    base = ["trainer.max_epochs=2", "trainer.limit_train_batches=2", "trainer.limit_val_batches=1",
-            "trainer.log_every_n_steps=1", "validate_before_training=false",
-            "model.scheduler.step_size=1", *overrides]
+    base = [
+        "trainer.max_epochs=2",
+        "trainer.limit_train_batches=2",
+        "trainer.limit_val_batches=1",
+        "trainer.log_every_n_steps=1",
+        "validate_before_training=false",
+        "model.scheduler.step_size=1",
+        *overrides,
+    ]
     uninterrupted = train(compose_train(base, tmp_path / "a"))
 
     killed = compose_train(base, tmp_path / "b")
     with open_dict(killed):
         # one batch into the second epoch: last.ckpt is the end of the first
-        killed.callbacks.kill = {"_target_": f"{__name__}.KillAtStep", "step": 3 * optimizers_per_step}
+        killed.callbacks.kill = {
+            "_target_": f"{__name__}.KillAtStep",
+            "step": 3 * optimizers_per_step,
+        }
     with pytest.raises(RuntimeError, match="killed"):
         train(killed)
     resumed = train(compose_train([*base, "ckpt_path=last"], tmp_path / "b"))
 
     a = torch.load(tmp_path / "a/checkpoints/last.ckpt", weights_only=False)
     b = torch.load(tmp_path / "b/checkpoints/last.ckpt", weights_only=False)
-    assert a["epoch"] == b["epoch"] == 1 and a["global_step"] == b["global_step"] == 4 * optimizers_per_step
+    assert (
+        a["epoch"] == b["epoch"] == 1
+        and a["global_step"] == b["global_step"] == 4 * optimizers_per_step
+    )
     assert len(b["optimizer_states"]) == len(b["lr_schedulers"]) == optimizers_per_step
     for key in ("state_dict", "optimizer_states", "lr_schedulers", "loops"):
         assert _equal(a[key], b[key]), key
@@ -82,7 +96,9 @@ def test_killed_run_resumes_exactly(tmp_path):
 
 @pytest.mark.slow
 def test_killed_run_with_alternating_optimisers_resumes_exactly(tmp_path):
-    _resume_matches_uninterrupted(tmp_path, ["model/depth=da2_tiny", "model/flow=af"], optimizers_per_step=2)
+    _resume_matches_uninterrupted(
+        tmp_path, ["model/depth=da2_tiny", "model/flow=af"], optimizers_per_step=2
+    )
 
 
 def test_resume_without_a_checkpoint_says_how_to_resume(tmp_path):

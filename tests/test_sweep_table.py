@@ -36,7 +36,10 @@ def _write(path: Path, results: dict) -> Path:
 
 
 def _train_results(overrides, **val):
-    return {"val_after": {f"val/{k}": v for k, v in val.items()}, "config": {"overrides": overrides}}
+    return {
+        "val_after": {f"val/{k}": v for k, v in val.items()},
+        "config": {"overrides": overrides},
+    }
 
 
 # ---------------------------------------------------------------------------------- sweeps
@@ -44,15 +47,20 @@ def test_sweep_subdir_names_the_row_by_its_overrides_and_groups_seeds_below_it()
     cfg = _compose(["+experiment=monodepth2", "data.root=/data/SCARED", "seed=2", "ckpt_path=last"])
     assert cfg.hydra.sweep.subdir == "./+experiment=monodepth2/seed=2"
     # no row override: the run stays inside the sweep folder (Hydra joins and normalises)
-    assert os.path.abspath(os.path.join("/sweep", _compose(["seed=1"]).hydra.sweep.subdir)) == "/sweep/seed=1"
+    assert (
+        os.path.abspath(os.path.join("/sweep", _compose(["seed=1"]).hydra.sweep.subdir))
+        == "/sweep/seed=1"
+    )
 
 
 def test_ablation_sweep_config_spans_the_factorial():
     cfg = _compose(["+sweep=ablation"])
     params = cfg.hydra.sweeper.params
     assert {k: v.split(",") for k, v in params.items()} == {
-        "model/adapter": ["lora", "dora"], "model/pose": ["resnet", "mha_resnet"],
-        "model/intrinsics": ["fixed", "predicted"], "seed": ["0", "1", "2"],
+        "model/adapter": ["lora", "dora"],
+        "model/pose": ["resnet", "mha_resnet"],
+        "model/intrinsics": ["fixed", "predicted"],
+        "seed": ["0", "1", "2"],
     }
     assert cfg.model.flow is not None and "depth_anything" in cfg.model.depth._target_
 
@@ -73,20 +81,39 @@ def synthetic_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("synthetic_cache")
 
 
-def test_ablation_multirun_writes_every_cell_and_the_table_holds_their_metrics(tmp_path, synthetic_cache):
+def test_ablation_multirun_writes_every_cell_and_the_table_holds_their_metrics(
+    tmp_path, synthetic_cache
+):
     sweep_dir = tmp_path / "sweep"
     command = [
-        sys.executable, "-m", "endosfm3d.train", "-m", "+sweep=ablation", *SWEEP_TINY,
-        "model/depth=da2_tiny", "model/flow=none", "hydra.sweeper.params.seed=0",
-        "trainer.max_steps=1", "trainer.limit_val_batches=1", "validate_before_training=false",
-        f"hydra.sweep.dir={sweep_dir}", f"paths.log_dir={tmp_path}", f"data.cache_dir={synthetic_cache}",
+        sys.executable,
+        "-m",
+        "endosfm3d.train",
+        "-m",
+        "+sweep=ablation",
+        *SWEEP_TINY,
+        "model/depth=da2_tiny",
+        "model/flow=none",
+        "hydra.sweeper.params.seed=0",
+        "trainer.max_steps=1",
+        "trainer.limit_val_batches=1",
+        "validate_before_training=false",
+        f"hydra.sweep.dir={sweep_dir}",
+        f"paths.log_dir={tmp_path}",
+        f"data.cache_dir={synthetic_cache}",
     ]
     env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
-    done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    done = subprocess.run(
+        command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600
+    )
     assert done.returncode == 0, done.stderr[-3000:]
 
-    cells = {f"{a}_{p}_{k}K/seed=0" for a in ("lora", "dora") for p in ("resnet", "mha_resnet")
-             for k in ("fixed", "predicted")}
+    cells = {
+        f"{a}_{p}_{k}K/seed=0"
+        for a in ("lora", "dora")
+        for p in ("resnet", "mha_resnet")
+        for k in ("fixed", "predicted")
+    }
     written = {str(p.parent.relative_to(sweep_dir)) for p in sweep_dir.glob("**/metrics.json")}
     assert written == cells
 
@@ -95,13 +122,19 @@ def test_ablation_multirun_writes_every_cell_and_the_table_holds_their_metrics(t
     assert len(result.rows) == 8 and all(len(row.runs) == 1 for row in result.rows)
     for row in result.rows:
         adapter, intrinsics, pose = row.label
-        run = json.loads((sweep_dir / f"{adapter}_{pose}_{intrinsics}K/seed=0/metrics.json").read_text())
+        run = json.loads(
+            (sweep_dir / f"{adapter}_{pose}_{intrinsics}K/seed=0/metrics.json").read_text()
+        )
         for column in ("abs_rel", "rmse", "a1", "ate_snippet"):
             assert row.mean(column) == run["val_after"][f"val/{column}"]
         assert (intrinsics == "predicted") == ("fx_err" in row.runs[0].metrics)
     markdown = (sweep_dir / "table.md").read_text().splitlines()
-    assert len(markdown) == 2 + 8 and markdown[0].startswith("| adapter | intrinsics | pose | seeds | AbsRel ↓")
-    assert json.loads((sweep_dir / "table.json").read_text())["rows"][0]["mean"]["abs_rel"] == result.rows[0].mean("abs_rel")
+    assert len(markdown) == 2 + 8 and markdown[0].startswith(
+        "| adapter | intrinsics | pose | seeds | AbsRel ↓"
+    )
+    assert json.loads((sweep_dir / "table.json").read_text())["rows"][0]["mean"][
+        "abs_rel"
+    ] == result.rows[0].mean("abs_rel")
     assert matplotlib.image.imread(sweep_dir / "table.png").ndim == 3
 
 
@@ -112,31 +145,50 @@ def test_experiment_scripts_parse_and_name_existing_experiments_row_by_row(scrip
     lines = script.read_text().splitlines()
     for i, line in enumerate(lines):
         for name in re.findall(r"\+experiment=([\w]+)", line):
-            assert (Path(CONF_DIR) / "experiment" / f"{name}.yaml").is_file(), f"{script.name}:{i + 1}: {name}"
+            assert (Path(CONF_DIR) / "experiment" / f"{name}.yaml").is_file(), (
+                f"{script.name}:{i + 1}: {name}"
+            )
         if re.match(r"\s*(\[.*\] \|\| )?train ", line):
-            assert lines[i - 1].lstrip().startswith("# row"), f"{script.name}:{i + 1} has no row comment"
+            assert lines[i - 1].lstrip().startswith("# row"), (
+                f"{script.name}:{i + 1} has no row comment"
+            )
 
 
 def test_missing_dataset_root_stops_a_script_with_a_message(tmp_path):
     env = {k: v for k, v in os.environ.items() if k != "SCARED_ROOT"}
-    done = subprocess.run(["bash", str(REPO / "experiments" / "table_depth_scared.sh")], env=env,
-                          cwd=tmp_path, capture_output=True, text=True)
+    done = subprocess.run(
+        ["bash", str(REPO / "experiments" / "table_depth_scared.sh")],
+        env=env,
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+    )
     assert done.returncode == 2 and "set SCARED_ROOT" in done.stderr
 
 
 # ----------------------------------------------------------------------------------- tables
 def test_rows_group_seeds_into_mean_and_sample_std_with_the_best_bold(tmp_path):
     for seed, (good, bad) in enumerate([(0.10, 0.20), (0.12, 0.22), (0.11, 0.24)]):
-        _write(tmp_path / f"dora/seed={seed}/metrics.json",
-               _train_results(["model/adapter=dora", f"seed={seed}", "data.height=64"], abs_rel=good, a1=0.8))
-        _write(tmp_path / f"lora/seed={seed}/metrics.json",
-               _train_results(["model/adapter=lora", f"seed={seed}", "data.height=64"], abs_rel=bad, a1=0.9))
+        _write(
+            tmp_path / f"dora/seed={seed}/metrics.json",
+            _train_results(
+                ["model/adapter=dora", f"seed={seed}", "data.height=64"], abs_rel=good, a1=0.8
+            ),
+        )
+        _write(
+            tmp_path / f"lora/seed={seed}/metrics.json",
+            _train_results(
+                ["model/adapter=lora", f"seed={seed}", "data.height=64"], abs_rel=bad, a1=0.9
+            ),
+        )
     result = table.build_table(table.load_runs(tmp_path), "abs_rel,a1")
     # data.height is shared, the seed is not a row: one label column
     assert result.label_keys == ["model/adapter"]
     dora, lora = result.rows
     assert dora.label == ("dora",) and [r.seed for r in dora.runs] == [0, 1, 2]
-    assert dora.mean("abs_rel") == pytest.approx(0.11) and dora.std("abs_rel") == pytest.approx(0.01)
+    assert dora.mean("abs_rel") == pytest.approx(0.11) and dora.std("abs_rel") == pytest.approx(
+        0.01
+    )
     assert lora.std("abs_rel") == pytest.approx(0.02)
     lines = table.to_markdown(result).splitlines()
     assert lines[0] == "| adapter | seeds | AbsRel ↓ | δ<1.25 ↑ |"
@@ -149,22 +201,43 @@ def test_rows_group_seeds_into_mean_and_sample_std_with_the_best_bold(tmp_path):
 def test_eval_files_are_rows_of_their_training_runs(tmp_path):
     for seed, ate in ((0, 0.08), (1, 0.06)):
         run = tmp_path / f"+experiment=dora_mha_predK/seed={seed}"
-        _write(run / "metrics.json", _train_results(["+experiment=dora_mha_predK", f"seed={seed}"], abs_rel=1.0))
-        _write(run / "eval_scared/metrics.json", {
-            "ckpt_path": str(run / "checkpoints/best-000.ckpt"),
-            "depth": {"abs_rel": 0.05 + seed / 100, "a1": 0.97},
-            "pose": {"sequence1": {"ate_mean": ate, "ate_std": 0.01}, "sequence2": {"ate_mean": ate / 2}},
-            "intrinsics": {"sequence1": {"fx": 1.0, "fy": 2.0, "cx": 3.0, "cy": 4.0, "gt": [1, 2, 3, 4]},
-                           "sequence2": {"fx": 3.0, "fy": 2.0, "cx": 1.0, "cy": 0.0, "gt": [1, 2, 3, 4]}},
-        })
+        _write(
+            run / "metrics.json",
+            _train_results(["+experiment=dora_mha_predK", f"seed={seed}"], abs_rel=1.0),
+        )
+        _write(
+            run / "eval_scared/metrics.json",
+            {
+                "ckpt_path": str(run / "checkpoints/best-000.ckpt"),
+                "depth": {"abs_rel": 0.05 + seed / 100, "a1": 0.97},
+                "pose": {
+                    "sequence1": {"ate_mean": ate, "ate_std": 0.01},
+                    "sequence2": {"ate_mean": ate / 2},
+                },
+                "intrinsics": {
+                    "sequence1": {"fx": 1.0, "fy": 2.0, "cx": 3.0, "cy": 4.0, "gt": [1, 2, 3, 4]},
+                    "sequence2": {"fx": 3.0, "fy": 2.0, "cx": 1.0, "cy": 0.0, "gt": [1, 2, 3, 4]},
+                },
+            },
+        )
     runs = table.load_runs(tmp_path)
     assert [r.path.parent.name for r in runs] == ["eval_scared", "eval_scared"]
     result = table.build_table(runs)
-    assert result.columns == ["abs_rel", "a1", "sequence1/ate_mean", "sequence2/ate_mean",
-                              "fx_err", "fy_err", "cx_err", "cy_err"]
+    assert result.columns == [
+        "abs_rel",
+        "a1",
+        "sequence1/ate_mean",
+        "sequence2/ate_mean",
+        "fx_err",
+        "fy_err",
+        "cx_err",
+        "cy_err",
+    ]
     (row,) = result.rows
     assert row.label == ("all",) and sorted(r.seed for r in row.runs) == [0, 1]
-    assert row.mean("abs_rel") == pytest.approx(0.055) and row.mean("sequence1/ate_mean") == pytest.approx(0.07)
+    assert row.mean("abs_rel") == pytest.approx(0.055) and row.mean(
+        "sequence1/ate_mean"
+    ) == pytest.approx(0.07)
     assert row.mean("fx_err") == pytest.approx(2.0) and row.mean("cy_err") == pytest.approx(2.0)
     # the training files are still there for the validation metrics
     assert table.load_runs(tmp_path, source="train")[0].metrics == {"abs_rel": 1.0}
@@ -172,14 +245,24 @@ def test_eval_files_are_rows_of_their_training_runs(tmp_path):
 
 def test_rows_follow_the_given_order_then_their_labels(tmp_path):
     for name in ("dares", "monodepth2", "endodac", "af_sfmlearner"):
-        _write(tmp_path / name / "metrics.json", _train_results([f"+experiment={name}"], abs_rel=0.1))
+        _write(
+            tmp_path / name / "metrics.json", _train_results([f"+experiment={name}"], abs_rel=0.1)
+        )
     result = table.build_table(table.load_runs(tmp_path), "abs_rel", order=["monodepth2", "dares"])
-    assert [row.label[0] for row in result.rows] == ["monodepth2", "dares", "af_sfmlearner", "endodac"]
+    assert [row.label[0] for row in result.rows] == [
+        "monodepth2",
+        "dares",
+        "af_sfmlearner",
+        "endodac",
+    ]
 
 
 def test_two_runs_of_one_row_and_seed_are_refused_naming_both(tmp_path):
     for copy in ("a", "b"):
-        _write(tmp_path / copy / "metrics.json", _train_results(["seed=0", "model/pose=resnet"], abs_rel=0.1))
+        _write(
+            tmp_path / copy / "metrics.json",
+            _train_results(["seed=0", "model/pose=resnet"], abs_rel=0.1),
+        )
     with pytest.raises(ValueError, match=r"a/metrics.json and .*b/metrics.json .* same seed 0"):
         table.build_table(table.load_runs(tmp_path))
 

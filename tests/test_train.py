@@ -21,9 +21,17 @@ def _tiny_depth(experiment: str) -> list[str]:
 
 @pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e != "quickstart"])
 def test_one_training_step_per_experiment(experiment, tmp_path):
-    cfg = compose_train([f"+experiment={experiment}", *_tiny_depth(experiment), "data=synthetic",
-                         "trainer.max_steps=1", "trainer.limit_val_batches=1",
-                         "validate_before_training=false"], tmp_path)
+    cfg = compose_train(
+        [
+            f"+experiment={experiment}",
+            *_tiny_depth(experiment),
+            "data=synthetic",
+            "trainer.max_steps=1",
+            "trainer.limit_val_batches=1",
+            "validate_before_training=false",
+        ],
+        tmp_path,
+    )
     torch.manual_seed(0)
     model = instantiate(cfg.model, _convert_="partial")
     before = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
@@ -31,16 +39,23 @@ def test_one_training_step_per_experiment(experiment, tmp_path):
     datamodule = instantiate(cfg.data)
     trainer = instantiate(cfg.trainer, logger=False, enable_checkpointing=False, callbacks=[])
     trainer.fit(model, datamodule)
-    changed = [n for n, p in model.named_parameters() if p.requires_grad and not torch.equal(p, before[n])]
+    changed = [
+        n for n, p in model.named_parameters() if p.requires_grad and not torch.equal(p, before[n])
+    ]
     assert changed, "no trainable parameter moved in one step"
     assert all(model.get_parameter(n).grad is None for n in frozen)
     if cfg.model.intrinsics == "fixed":
-        assert all(p.grad is None or p.grad.abs().sum() == 0 for p in model.pose.intrinsics_head.parameters())
+        assert all(
+            p.grad is None or p.grad.abs().sum() == 0
+            for p in model.pose.intrinsics_head.parameters()
+        )
 
 
 def test_fast_dev_run_writes_metrics_and_checkpoint(tmp_path):
-    cfg = compose_train(["trainer.max_epochs=1", "trainer.limit_train_batches=2",
-                         "trainer.limit_val_batches=2"], tmp_path)
+    cfg = compose_train(
+        ["trainer.max_epochs=1", "trainer.limit_train_batches=2", "trainer.limit_val_batches=2"],
+        tmp_path,
+    )
     results = train(cfg)
     assert "val/abs_rel" in results["val_after"] and "val/abs_rel" in results["val_before"]
     written = json.loads((tmp_path / "metrics.json").read_text())

@@ -106,4 +106,3 @@ class SfMOutput:
     K_pred: Tensor | None = None
     warped: dict[tuple[int, int], Tensor] = field(default_factory=dict)
     extras: dict = field(default_factory=dict)
-

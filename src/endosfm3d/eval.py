@@ -62,8 +62,13 @@ def load_array(path: str | Path) -> np.ndarray:
 
 @torch.no_grad()
 def evaluate_depth(
-    dataset, metric: DepthMetrics, model: SfMLitModule | None = None, external=None,
-    external_kind: str = "depth", batch_size: int = 4, device="cpu",
+    dataset,
+    metric: DepthMetrics,
+    model: SfMLitModule | None = None,
+    external=None,
+    external_kind: str = "depth",
+    batch_size: int = 4,
+    device="cpu",
 ) -> dict[str, float]:
     """Score the depth of every test sample against its native-resolution GT.
 
@@ -85,15 +90,22 @@ def evaluate_depth(
         indices = indices.tolist()
         gts = [dataset.load_depth(i) for i in indices]
         if any(g is None for g in gts):
-            raise ValueError(f"test sample {indices} has no GT depth; cannot run the depth protocol")
+            raise ValueError(
+                f"test sample {indices} has no GT depth; cannot run the depth protocol"
+            )
         if external is None:
             # only the target frame: a full sample would read the GT depth a second time
             images = torch.stack(
-                [resize_image(dataset.load_color(i, 0), dataset.height, dataset.width) for i in indices]
+                [
+                    resize_image(dataset.load_color(i, 0), dataset.height, dataset.width)
+                    for i in indices
+                ]
             ).to(device)
             disp = 1.0 / model.predict_depth(images)[1][0]
         else:
-            maps = torch.tensor(np.array(external[indices[0] : indices[-1] + 1]), dtype=torch.float32)
+            maps = torch.tensor(
+                np.array(external[indices[0] : indices[-1] + 1]), dtype=torch.float32
+            )
             disp = maps if external_kind == "disp" else 1.0 / maps.clamp_min(1e-6)
             disp = disp[:, None].to(device)
         for b, gt in enumerate(gts):
@@ -103,7 +115,9 @@ def evaluate_depth(
 
 
 @torch.no_grad()
-def predict_trajectory(model: SfMLitModule, trajectory: Trajectory, batch_size: int = 8, device="cpu"):
+def predict_trajectory(
+    model: SfMLitModule, trajectory: Trajectory, batch_size: int = 8, device="cpu"
+):
     """Relative poses ``rel[k]`` (pose of frame k + 1 in frame k) and per-pair K predictions.
 
     The net sees each pair in temporal order (frame k, frame k + 1), as in training.
@@ -124,7 +138,9 @@ def evaluate(cfg: DictConfig) -> dict:
     if cfg.get("ckpt_path"):
         model, train_cfg = load_model(cfg.ckpt_path)
     elif cfg.get("ext_depth") is None and not cfg.get("ext_poses"):
-        raise ValueError("give ckpt_path=... or external predictions (ext_depth=..., ext_poses.NAME=...)")
+        raise ValueError(
+            "give ckpt_path=... or external predictions (ext_depth=..., ext_poses.NAME=...)"
+        )
     device = "cuda" if torch.cuda.is_available() and cfg.get("device", "auto") != "cpu" else "cpu"
     if model is not None:
         model.to(device)
@@ -132,26 +148,45 @@ def evaluate(cfg: DictConfig) -> dict:
     data_cfg = cfg.get("data") or (train_cfg or {}).get("data")
     if data_cfg is None:
         raise ValueError("no data config: pass data=NAME (and data.root=...)")
-    datamodule = instantiate(OmegaConf.create(OmegaConf.to_container(data_cfg, resolve=True))
-                             if isinstance(data_cfg, DictConfig) else OmegaConf.create(data_cfg))
+    datamodule = instantiate(
+        OmegaConf.create(OmegaConf.to_container(data_cfg, resolve=True))
+        if isinstance(data_cfg, DictConfig)
+        else OmegaConf.create(data_cfg)
+    )
     datamodule.setup("test")
-    results: dict = {"ckpt_path": cfg.get("ckpt_path"), "data": OmegaConf.to_container(OmegaConf.create(data_cfg))}
+    results: dict = {
+        "ckpt_path": cfg.get("ckpt_path"),
+        "data": OmegaConf.to_container(OmegaConf.create(data_cfg)),
+    }
 
     ev = cfg.eval
     dataset = datamodule.dataset("test")
     external = load_array(cfg.ext_depth) if cfg.get("ext_depth") else None
     if model is not None or external is not None:
-        metric = DepthMetrics(alignment=ev.alignment, min_depth=ev.min_depth, max_depth=ev.max_depth,
-                              crop=ev.get("crop"))
-        results["depth"] = evaluate_depth(dataset, metric, model, external, cfg.get("ext_depth_kind", "depth"),
-                                          ev.batch_size, device)
+        metric = DepthMetrics(
+            alignment=ev.alignment,
+            min_depth=ev.min_depth,
+            max_depth=ev.max_depth,
+            crop=ev.get("crop"),
+        )
+        results["depth"] = evaluate_depth(
+            dataset,
+            metric,
+            model,
+            external,
+            cfg.get("ext_depth_kind", "depth"),
+            ev.batch_size,
+            device,
+        )
 
     results["pose"], results["intrinsics"] = {}, {}
     ext_poses = cfg.get("ext_poses") or {}
     for trajectory in datamodule.trajectories():
         pose_metric = PoseMetrics(snippet_length=ev.snippet_length)
         if trajectory.name in ext_poses:
-            rel = torch.as_tensor(np.asarray(load_array(ext_poses[trajectory.name])), dtype=torch.float64)
+            rel = torch.as_tensor(
+                np.asarray(load_array(ext_poses[trajectory.name])), dtype=torch.float64
+            )
             if rel.shape != trajectory.gt_relative.shape:
                 raise ValueError(
                     f"{ext_poses[trajectory.name]}: shape {tuple(rel.shape)}, expected "
@@ -166,7 +201,9 @@ def evaluate(cfg: DictConfig) -> dict:
         results["pose"][trajectory.name] = {k: float(v) for k, v in pose_metric.compute().items()}
         if K_pred is not None and model.intrinsics == "predicted" and trajectory.K is not None:
             k_metric = IntrinsicsMetrics(rescale_focal=ev.rescale_focal)
-            k_metric.update(K_pred, trajectory.K.expand_as(K_pred), torch.zeros(len(K_pred), dtype=torch.long))
+            k_metric.update(
+                K_pred, trajectory.K.expand_as(K_pred), torch.zeros(len(K_pred), dtype=torch.long)
+            )
             row = k_metric.compute_per_sequence()[0]
             results["intrinsics"][trajectory.name] = {
                 k: float(v) for k, v in row.items() if k != "num_frames"
@@ -191,13 +228,19 @@ def format_table(results: dict) -> str:
         if d.get("skipped"):
             lines.append(f"({int(d['skipped'])} images without valid GT skipped)")
     if results.get("pose"):
-        lines += ["", "| trajectory | " + " | ".join(POSE_COLUMNS) + " |", "|---|" + "---|" * len(POSE_COLUMNS)]
+        lines += [
+            "",
+            "| trajectory | " + " | ".join(POSE_COLUMNS) + " |",
+            "|---|" + "---|" * len(POSE_COLUMNS),
+        ]
         for name, p in results["pose"].items():
             lines.append(f"| {name} | " + " | ".join(f"{p[c]:.4f}" for c in POSE_COLUMNS) + " |")
     if results.get("intrinsics"):
         lines += ["", "| trajectory | fx % | fy % | cx % | cy % |", "|---|---|---|---|---|"]
         for name, k in results["intrinsics"].items():
-            lines.append(f"| {name} | " + " | ".join(f"{k[c]:.2f}" for c in ("fx", "fy", "cx", "cy")) + " |")
+            lines.append(
+                f"| {name} | " + " | ".join(f"{k[c]:.2f}" for c in ("fx", "fy", "cx", "cy")) + " |"
+            )
     return "\n".join(lines)
 
 

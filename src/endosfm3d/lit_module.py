@@ -105,7 +105,9 @@ class SfMLitModule(L.LightningModule):
     ):
         super().__init__()
         if intrinsics not in INTRINSICS_SOURCES:
-            raise ValueError(f"model.intrinsics must be one of {INTRINSICS_SOURCES}, got {intrinsics!r}")
+            raise ValueError(
+                f"model.intrinsics must be one of {INTRINSICS_SOURCES}, got {intrinsics!r}"
+            )
         if adapter is not None:
             adapter.apply(depth)
         self.depth = depth
@@ -180,7 +182,9 @@ class SfMLitModule(L.LightningModule):
         n = len(sources)
         poses = [
             pose_from_axis_angle(axis_angle, translation, invert=offset < 0)
-            for axis_angle, translation, offset in zip(out.axis_angle.chunk(n), out.translation.chunk(n), offsets)
+            for axis_angle, translation, offset in zip(
+                out.axis_angle.chunk(n), out.translation.chunk(n), offsets
+            )
         ]
         return poses, list(out.K.chunk(n))
 
@@ -190,7 +194,9 @@ class SfMLitModule(L.LightningModule):
         out = SfMOutput(disparities=disparities, depths=depths)
         offsets = self.frame_ids[1:]
         poses, K_preds = self.predict_motions(
-            batch.frames_aug[:, 0], [batch.frames_aug[:, i] for i in range(1, len(self.frame_ids))], offsets
+            batch.frames_aug[:, 0],
+            [batch.frames_aug[:, i] for i in range(1, len(self.frame_ids))],
+            offsets,
         )
         for i, (offset, T, K_pred) in enumerate(zip(offsets, poses, K_preds), start=1):
             K = K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
@@ -199,7 +205,9 @@ class SfMLitModule(L.LightningModule):
             # up to a pixel past coordinate 256
             with torch.autocast(batch.frames.device.type, enabled=False):
                 for s, depth in enumerate(depths):
-                    warped, valid = warp_image(batch.frames[:, i].float(), depth, T.float(), K.float())
+                    warped, valid = warp_image(
+                        batch.frames[:, i].float(), depth, T.float(), K.float()
+                    )
                     out.warped[(offset, s)] = warped
                     out.extras[("valid", offset, s)] = valid
         out.K_pred = torch.stack(K_preds).mean(0)
@@ -210,8 +218,14 @@ class SfMLitModule(L.LightningModule):
     def photometric(self, pred: Tensor, target: Tensor) -> Tensor:
         """:func:`photometric_error` with this run's alpha, recomputed in backward if asked."""
         alpha = self.loss_cfg.ssim_alpha
-        if self.recompute_photometric and torch.is_grad_enabled() and (pred.requires_grad or target.requires_grad):
-            return activation_checkpoint(photometric_error, pred, target, alpha, use_reentrant=False)
+        if (
+            self.recompute_photometric
+            and torch.is_grad_enabled()
+            and (pred.requires_grad or target.requires_grad)
+        ):
+            return activation_checkpoint(
+                photometric_error, pred, target, alpha, use_reentrant=False
+            )
         return photometric_error(pred, target, alpha)
 
     def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
@@ -222,7 +236,9 @@ class SfMLitModule(L.LightningModule):
 
         def pairs(frames: Tensor) -> tuple[Tensor, Tensor]:
             target = frames[:, 0].repeat(n, 1, 1, 1)
-            return self.net_input(target), self.net_input(torch.cat([frames[:, i] for i in sources]))
+            return self.net_input(target), self.net_input(
+                torch.cat([frames[:, i] for i in sources])
+            )
 
         out = self.flow(*pairs(batch.frames), *pairs(batch.frames_aug))
         return dict(zip(self.frame_ids[1:], out.chunk(n)))
@@ -263,7 +279,11 @@ class SfMLitModule(L.LightningModule):
                         out_f.transforms[s], target, out_f.registrations[s], out_f.visibility
                     ) / len(sources)
         # the unwarped sources' errors are the same at every scale (all at full resolution)
-        identity_errors = [self.photometric(batch.frames[:, i], target) for i, _ in sources] if cfg.automask else []
+        identity_errors = (
+            [self.photometric(batch.frames[:, i], target) for i, _ in sources]
+            if cfg.automask
+            else []
+        )
         for s in range(num_scales):
             errors, masks = [], []
             for _, offset in sources:
@@ -276,7 +296,9 @@ class SfMLitModule(L.LightningModule):
                 error, automask = min_reprojection(errors, identity_errors or None)
                 sums["photometric"] += masked_mean(error, automask if cfg.automask else None)
             else:
-                sums["photometric"] += sum(masked_mean(e, m) for e, m in zip(errors, masks)) / len(errors)
+                sums["photometric"] += sum(masked_mean(e, m) for e, m in zip(errors, masks)) / len(
+                    errors
+                )
             disp = out.disparities[s]
             image_s = F.interpolate(target, size=disp.shape[-2:], mode="area")
             sums["disparity_smoothness"] += edge_aware_smoothness(disp, image_s) / 2**s
@@ -313,7 +335,9 @@ class SfMLitModule(L.LightningModule):
         self._step(optimizers[0], loss, "main", step)
         bs = b.frames.shape[0]
         self.log_dict(
-            {f"train/{k}": v.detach() for k, v in terms.items() if k != "loss"}, prog_bar=True, batch_size=bs
+            {f"train/{k}": v.detach() for k, v in terms.items() if k != "loss"},
+            prog_bar=True,
+            batch_size=bs,
         )
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
         if self.intrinsics == "predicted":
@@ -431,7 +455,11 @@ def load_model(ckpt_path: str, map_location="cpu") -> tuple[SfMLitModule, dict]:
     config = checkpoint[CONFIG_KEY]
     model_cfg = OmegaConf.create(config["model"])
     # the state dict holds every weight: skip re-reading pretrained files that may not exist here
-    for node in (model_cfg.get("depth"), model_cfg.get("pose"), *(model_cfg.get("flow") or {}).values()):
+    for node in (
+        model_cfg.get("depth"),
+        model_cfg.get("pose"),
+        *(model_cfg.get("flow") or {}).values(),
+    ):
         if isinstance(node, DictConfig) and "weights" in node:
             node.weights = None
     with warnings.catch_warnings():

@@ -54,10 +54,14 @@ def run(cfg: DictConfig) -> dict:
     model, train_cfg = load_checkpoint_model(cfg.ckpt_path)
     data_cfg = train_cfg.get("data") or {}
     if "height" not in data_cfg or "width" not in data_cfg:
-        raise ValueError(f"{cfg.ckpt_path}: its config has no data.height / data.width (the input size)")
+        raise ValueError(
+            f"{cfg.ckpt_path}: its config has no data.height / data.width (the input size)"
+        )
     size = (int(data_cfg["height"]), int(data_cfg["width"]))
     predictor = NetworkPredictor(model, resolve_device(cfg.device))
-    return reconstruct(source, predictor, cfg.out, options_from_config(cfg, size), protected=[cfg.ckpt_path])
+    return reconstruct(
+        source, predictor, cfg.out, options_from_config(cfg, size), protected=[cfg.ckpt_path]
+    )
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="reconstruct")

@@ -79,8 +79,14 @@ ROWS = {
 SEEDS = (0, 1, 2)
 FOCALS = INTRINSICS_COLUMNS[:2]
 ZOOM_COLUMNS = tuple(f"zoom/{f}_{kind}" for kind in ("corr", "err") for f in FOCALS)
-COLUMNS = ("abs_rel", "rmse", "a1", "ate_snippet", *(f"{k}_err" for k in INTRINSICS_COLUMNS),
-           *ZOOM_COLUMNS)
+COLUMNS = (
+    "abs_rel",
+    "rmse",
+    "a1",
+    "ate_snippet",
+    *(f"{k}_err" for k in INTRINSICS_COLUMNS),
+    *ZOOM_COLUMNS,
+)
 # what a run adds to every training config: no image dumps; a line per run instead of a bar
 RUN_OVERRIDES = ("~callbacks.images", "~callbacks.progress_bar")
 RESULTS_FILE = "bench.json"
@@ -125,7 +131,9 @@ def read_training_trace(run_dir: Path) -> dict[str, list[float]]:
         ``step``, ``fx``, ``fx_gt``, ``fy``, ``fy_gt`` lists (empty for fixed-K runs).
     """
     trace: dict[str, list[float]] = {"step": [], "fx": [], "fx_gt": [], "fy": [], "fy_gt": []}
-    versions = sorted(run_dir.glob("csv/version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1]))
+    versions = sorted(
+        run_dir.glob("csv/version_*/metrics.csv"), key=lambda p: int(p.parent.name.split("_")[1])
+    )
     for path in versions[-1:]:
         with open(path, newline="") as f:
             for line in csv.DictReader(f):
@@ -194,7 +202,12 @@ def run_one(row: str, seed: int, out_dir: Path, overrides: Sequence[str] = ()) -
         # an unfinished earlier attempt would mix its logs and checkpoints into this run's
         if run_dir.exists():
             shutil.rmtree(run_dir)
-        overrides = [f"+experiment={ROWS[row].experiment}", f"seed={seed}", *RUN_OVERRIDES, *overrides]
+        overrides = [
+            f"+experiment={ROWS[row].experiment}",
+            f"seed={seed}",
+            *RUN_OVERRIDES,
+            *overrides,
+        ]
         train(_with_output_dir(compose_config("train", overrides), run_dir))
     eval_cfg = _with_output_dir(compose_config("eval", []), run_dir / "eval")
     # set, not overridden: Hydra's override grammar rejects the "=" of seed=N in the path
@@ -224,14 +237,20 @@ def load_results(out_dir: Path) -> list[dict]:
     """Every finished run's ``bench.json`` under ``out_dir``, rows in :data:`ROWS` order."""
     results = [json.loads(p.read_text()) for p in out_dir.glob(f"*/seed=*/{RESULTS_FILE}")]
     order = list(ROWS)
-    return sorted((r for r in results if r["row"] in ROWS), key=lambda r: (order.index(r["row"]), r["seed"]))
+    return sorted(
+        (r for r in results if r["row"] in ROWS), key=lambda r: (order.index(r["row"]), r["seed"])
+    )
 
 
 def results_table(results: list[dict], out_dir: Path) -> Table:
     """Mean +- std over seeds of every row: one :class:`endosfm3d.table.Run` per result."""
     runs = [
-        Run(out_dir / r["row"] / f"seed={r['seed']}" / RESULTS_FILE,
-            {"K": ROWS[r["row"]].intrinsics, "pose": ROWS[r["row"]].pose}, r["seed"], r["metrics"])
+        Run(
+            out_dir / r["row"] / f"seed={r['seed']}" / RESULTS_FILE,
+            {"K": ROWS[r["row"]].intrinsics, "pose": ROWS[r["row"]].pose},
+            r["seed"],
+            r["metrics"],
+        )
         for r in results
     ]
     available = {c for r in results for c in r["metrics"]}
@@ -260,13 +279,23 @@ def focal_plot(results: list[dict], path: Path) -> Path:
             trace = r["trace"]
             training.plot(trace["step"], trace[name], color=colour, label=label)
             if index == 0:
-                training.plot(trace["step"], trace[f"{name}_gt"], color="k", ls=":", lw=0.8,
-                              label=f"truth (batch mean, seed {r['seed']})")
+                training.plot(
+                    trace["step"],
+                    trace[f"{name}_gt"],
+                    color="k",
+                    ls=":",
+                    lw=0.8,
+                    label=f"truth (batch mean, seed {r['seed']})",
+                )
             if r["zoom"]:
                 sequence, series = next(iter(r["zoom"].items()))
                 frames = range(len(series[f"{name}_true"]))
-                zooming.plot(frames, series[f"{name}_pred"], color=colour,
-                             label=f"{label}: r = {series[f'{name}_corr']:.2f}")
+                zooming.plot(
+                    frames,
+                    series[f"{name}_pred"],
+                    color=colour,
+                    label=f"{label}: r = {series[f'{name}_corr']:.2f}",
+                )
                 if index == 0:
                     zooming.plot(frames, series[f"{name}_true"], color="k", lw=2, label="truth")
                     zooming.set_title(f"(b) {name} per frame, zooming test sequence {sequence}")
@@ -332,10 +361,15 @@ def run_benchmark(
             log.error("%s failed:\n%s", prefix, error)
             failed.append(str(run_dir))
             return
-        shown = ", ".join(f"{k} {v:.3f}" for k, v in result["metrics"].items()
-                          if k in ("abs_rel", "ate_snippet", "fx_err", "zoom/fx_corr"))
+        shown = ", ".join(
+            f"{k} {v:.3f}"
+            for k, v in result["metrics"].items()
+            if k in ("abs_rel", "ate_snippet", "fx_err", "zoom/fx_corr")
+        )
         elapsed = (time.perf_counter() - start) / 60
-        print(f"{prefix}: {result['seconds']:.0f} s ({shown}); {elapsed:.1f} min so far", flush=True)
+        print(
+            f"{prefix}: {result['seconds']:.0f} s ({shown}); {elapsed:.1f} min so far", flush=True
+        )
 
     if jobs == 1:
         for number, (row, seed) in enumerate(jobs_todo, start=1):
@@ -345,11 +379,16 @@ def run_benchmark(
             except Exception:
                 report(number, row, seed, None, traceback.format_exc())
     elif jobs_todo:
-        print(f"{len(jobs_todo)} runs on {jobs} processes of {max(1, threads // jobs)} threads", flush=True)
+        print(
+            f"{len(jobs_todo)} runs on {jobs} processes of {max(1, threads // jobs)} threads",
+            flush=True,
+        )
         context = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(jobs, mp_context=context) as pool:
             futures = {
-                pool.submit(_run_job, row, seed, out_dir, list(overrides), max(1, threads // jobs)): (row, seed)
+                pool.submit(
+                    _run_job, row, seed, out_dir, list(overrides), max(1, threads // jobs)
+                ): (row, seed)
                 for row, seed in jobs_todo
             }
             for number, future in enumerate(as_completed(futures), start=1):
@@ -363,8 +402,12 @@ def run_benchmark(
         raise RuntimeError(f"no finished run under {out_dir}; failed: {failed}")
     table = results_table(results, out_dir)
     paths = write_table(table, out_dir / "table")
-    (out_dir / "runs.json").write_text(json.dumps(
-        [{k: r[k] for k in ("row", "seed", "metrics", "seconds")} for r in results], indent=2) + "\n")
+    (out_dir / "runs.json").write_text(
+        json.dumps(
+            [{k: r[k] for k in ("row", "seed", "metrics", "seconds")} for r in results], indent=2
+        )
+        + "\n"
+    )
     focal_plot(results, out_dir / "focal.png")
     print(to_markdown(table))
     print("wrote " + ", ".join(str(p) for p in (*paths.values(), out_dir / "focal.png")))
@@ -374,8 +417,9 @@ def run_benchmark(
 
 
 def main(argv: list[str] | None = None) -> Table:
-    parser = argparse.ArgumentParser(prog="python -m endosfm3d.synthetic_bench",
-                                     description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m endosfm3d.synthetic_bench", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("--out", type=Path, default=Path("runs/synthetic_bench"))
     parser.add_argument("--rows", default=",".join(ROWS), help="comma-separated rows of ROWS")
     parser.add_argument("--seeds", default=",".join(map(str, SEEDS)))
@@ -383,9 +427,14 @@ def main(argv: list[str] | None = None) -> Table:
     parser.add_argument("--jobs", type=int, default=1, help="runs trained side by side")
     parser.add_argument("overrides", nargs="*", help="Hydra overrides added to every training run")
     args = parser.parse_args(argv)
-    return run_benchmark(args.out, [r for r in args.rows.split(",") if r],
-                         [int(s) for s in args.seeds.split(",") if s], args.overrides,
-                         args.jobs, args.threads)
+    return run_benchmark(
+        args.out,
+        [r for r in args.rows.split(",") if r],
+        [int(s) for s in args.seeds.split(",") if s],
+        args.overrides,
+        args.jobs,
+        args.threads,
+    )
 
 
 if __name__ == "__main__":

@@ -31,8 +31,15 @@ from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS
 
 # overrides that never distinguish rows (the sweep's hydra/default.yaml leaves them out of
 # folder names too)
-IGNORED_OVERRIDES = ("seed", "ckpt_path", "data.root", "data.cache_dir", "paths.*",
-                     "trainer.fast_dev_run", "hydra.*")
+IGNORED_OVERRIDES = (
+    "seed",
+    "ckpt_path",
+    "data.root",
+    "data.cache_dir",
+    "paths.*",
+    "trainer.fast_dev_run",
+    "hydra.*",
+)
 HIGHER_IS_BETTER = ("a1", "a2", "a3", "fx_corr", "fy_corr")
 PRESETS = {
     "depth": DEPTH_COLUMNS,
@@ -58,9 +65,18 @@ DISPLAY = {
     "fx_corr": ("fx r", r"$f_x$ $r$"),
     "fy_corr": ("fy r", r"$f_y$ $r$"),
 }
-LATEX_SPECIAL = {"&": r"\&", "%": r"\%", "$": r"\$", "#": r"\#", "_": r"\_", "{": r"\{",
-                 "}": r"\}", "~": r"\textasciitilde{}", "^": r"\textasciicircum{}",
-                 "\\": r"\textbackslash{}"}
+LATEX_SPECIAL = {
+    "&": r"\&",
+    "%": r"\%",
+    "$": r"\$",
+    "#": r"\#",
+    "_": r"\_",
+    "{": r"\{",
+    "}": r"\}",
+    "~": r"\textasciitilde{}",
+    "^": r"\textasciicircum{}",
+    "\\": r"\textbackslash{}",
+}
 
 
 @dataclass
@@ -88,8 +104,11 @@ class Row:
     runs: list[Run] = field(default_factory=list)
 
     def values(self, column: str) -> list[float]:
-        return [r.metrics[column] for r in self.runs
-                if column in r.metrics and not math.isnan(r.metrics[column])]
+        return [
+            r.metrics[column]
+            for r in self.runs
+            if column in r.metrics and not math.isnan(r.metrics[column])
+        ]
 
     def mean(self, column: str) -> float:
         values = self.values(column)
@@ -150,8 +169,11 @@ def flatten_eval_metrics(results: dict) -> dict[str, float]:
         flat |= {f"{trajectory}/{key}": float(v) for key, v in values.items()}
     intrinsics = results.get("intrinsics", {})
     for trajectory, values in intrinsics.items():
-        flat |= {f"{trajectory}/{key}": float(v) for key, v in values.items()
-                 if isinstance(v, (int, float))}
+        flat |= {
+            f"{trajectory}/{key}": float(v)
+            for key, v in values.items()
+            if isinstance(v, (int, float))
+        }
     if intrinsics:
         for key in INTRINSICS_COLUMNS:
             flat[f"{key}_err"] = statistics.fmean(v[key] for v in intrinsics.values())
@@ -187,8 +209,9 @@ def _seed_from_path(path: Path, root: Path) -> int | None:
     return None
 
 
-def load_runs(root: Path, pattern: str = "**/metrics.json", source: str = "auto",
-              stage: str = "auto") -> list[Run]:
+def load_runs(
+    root: Path, pattern: str = "**/metrics.json", source: str = "auto", stage: str = "auto"
+) -> list[Run]:
     """Every run under ``root``.
 
     Args:
@@ -227,16 +250,24 @@ def load_runs(root: Path, pattern: str = "**/metrics.json", source: str = "auto"
             metrics = flatten_train_metrics(results, stage, path)
         overrides = parse_overrides(train_results.get("config", {}).get("overrides", []))
         seed = overrides.get("seed")
-        seed = int(seed) if seed is not None and seed.lstrip("-").isdigit() else _seed_from_path(path, root)
+        seed = (
+            int(seed)
+            if seed is not None and seed.lstrip("-").isdigit()
+            else _seed_from_path(path, root)
+        )
         if not overrides:
             # no record of the command line: the folder names the row
             relative = path.parent.relative_to(root).parts
             overrides = {"run": "/".join(p for p in relative if not p.startswith("seed=")) or "."}
-        runs.append(Run(path, {k: v for k, v in overrides.items() if not _ignored(k)}, seed, metrics))
+        runs.append(
+            Run(path, {k: v for k, v in overrides.items() if not _ignored(k)}, seed, metrics)
+        )
     return runs
 
 
-def group_rows(runs: list[Run], order: list[str] | None = None, name: str = "all") -> tuple[list[str], list[Row]]:
+def group_rows(
+    runs: list[Run], order: list[str] | None = None, name: str = "all"
+) -> tuple[list[str], list[Row]]:
     """Group runs by the overrides that differ between them.
 
     Args:
@@ -282,15 +313,21 @@ def select_columns(runs: list[Run], spec: str = DEFAULT_COLUMNS) -> list[str]:
             patterns = PRESETS.get(token, (token,))
         matched = [c for p in patterns for c in sorted(fnmatch.filter(available, p))]
         if not matched and token not in PRESETS:
-            raise KeyError(f"no run has a metric matching {token!r}; available: {sorted(available)}")
+            raise KeyError(
+                f"no run has a metric matching {token!r}; available: {sorted(available)}"
+            )
         chosen += [c for c in matched if c not in chosen]
     if not chosen:
         raise KeyError(f"no run has a metric of {spec!r}; available: {sorted(available)}")
     return chosen
 
 
-def build_table(runs: list[Run], columns: str = DEFAULT_COLUMNS, order: list[str] | None = None,
-                name: str = "all") -> Table:
+def build_table(
+    runs: list[Run],
+    columns: str = DEFAULT_COLUMNS,
+    order: list[str] | None = None,
+    name: str = "all",
+) -> Table:
     label_keys, rows = group_rows(runs, order, name)
     return Table(label_keys, rows, select_columns(runs, columns))
 
@@ -306,7 +343,11 @@ def _column_title(column: str, latex: bool) -> str:
     name = DISPLAY.get(metric, (metric, _escape(metric)))[1 if latex else 0]
     if trajectory:
         name = f"{name} {_escape(trajectory) if latex else trajectory}"
-    arrow = ("$\\uparrow$" if latex else "↑") if higher_is_better(column) else ("$\\downarrow$" if latex else "↓")
+    arrow = (
+        ("$\\uparrow$" if latex else "↑")
+        if higher_is_better(column)
+        else ("$\\downarrow$" if latex else "↓")
+    )
     return f"{name} {arrow}"
 
 
@@ -328,18 +369,29 @@ def _cell(table: Table, row: Row, column: str, decimals: int, latex: bool) -> st
 
 
 def to_markdown(table: Table, decimals: int = 3) -> str:
-    header = [*_short_keys(table.label_keys), "seeds", *(_column_title(c, False) for c in table.columns)]
+    header = [
+        *_short_keys(table.label_keys),
+        "seeds",
+        *(_column_title(c, False) for c in table.columns),
+    ]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in table.rows:
-        cells = [*row.label, str(len(row.runs)), *(_cell(table, row, c, decimals, False) for c in table.columns)]
+        cells = [
+            *row.label,
+            str(len(row.runs)),
+            *(_cell(table, row, c, decimals, False) for c in table.columns),
+        ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def to_latex(table: Table, decimals: int = 3) -> str:
     n_labels = len(table.label_keys)
-    header = [*(_escape(k) for k in _short_keys(table.label_keys)), "seeds",
-              *(_column_title(c, True) for c in table.columns)]
+    header = [
+        *(_escape(k) for k in _short_keys(table.label_keys)),
+        "seeds",
+        *(_column_title(c, True) for c in table.columns),
+    ]
     lines = [
         "\\begin{tabular}{" + "l" * n_labels + "c" + "c" * len(table.columns) + "}",
         "\\toprule",
@@ -347,8 +399,11 @@ def to_latex(table: Table, decimals: int = 3) -> str:
         "\\midrule",
     ]
     for row in table.rows:
-        cells = [*(_escape(v) for v in row.label), str(len(row.runs)),
-                 *(_cell(table, row, c, decimals, True) for c in table.columns)]
+        cells = [
+            *(_escape(v) for v in row.label),
+            str(len(row.runs)),
+            *(_cell(table, row, c, decimals, True) for c in table.columns),
+        ]
         lines.append(" & ".join(cells) + " \\\\")
     lines += ["\\bottomrule", "\\end{tabular}"]
     return "\n".join(lines)
@@ -402,10 +457,15 @@ def bar_plot(table: Table, path: Path, column: str | None = None) -> Path:
     return path
 
 
-def write_table(table: Table, prefix: Path, decimals: int = 3, plot_column: str | None = None) -> dict[str, Path]:
+def write_table(
+    table: Table, prefix: Path, decimals: int = 3, plot_column: str | None = None
+) -> dict[str, Path]:
     """``prefix.md``, ``.tex``, ``.json`` and ``.png``; returns the paths by suffix."""
     prefix.parent.mkdir(parents=True, exist_ok=True)
-    paths = {suffix: prefix.with_name(prefix.name + suffix) for suffix in (".md", ".tex", ".json", ".png")}
+    paths = {
+        suffix: prefix.with_name(prefix.name + suffix)
+        for suffix in (".md", ".tex", ".json", ".png")
+    }
     paths[".md"].write_text(to_markdown(table, decimals) + "\n")
     paths[".tex"].write_text(to_latex(table, decimals) + "\n")
     paths[".json"].write_text(json.dumps(to_json(table), indent=2) + "\n")
@@ -414,24 +474,38 @@ def write_table(table: Table, prefix: Path, decimals: int = 3, plot_column: str 
 
 
 def main(argv: list[str] | None = None) -> Table:
-    parser = argparse.ArgumentParser(prog="python -m endosfm3d.table", description=__doc__.split("\n\n")[0])
+    parser = argparse.ArgumentParser(
+        prog="python -m endosfm3d.table", description=__doc__.split("\n\n")[0]
+    )
     parser.add_argument("sweep_dir", type=Path, help="folder holding the runs' metrics.json")
-    parser.add_argument("--columns", default=DEFAULT_COLUMNS,
-                        help="presets (depth, pose, intrinsics, all), metric names or globs")
+    parser.add_argument(
+        "--columns",
+        default=DEFAULT_COLUMNS,
+        help="presets (depth, pose, intrinsics, all), metric names or globs",
+    )
     parser.add_argument("--source", choices=("auto", "train", "eval"), default="auto")
-    parser.add_argument("--stage", default="auto", help="training files: val_after, test, val_before")
+    parser.add_argument(
+        "--stage", default="auto", help="training files: val_after, test, val_before"
+    )
     parser.add_argument("--pattern", default="**/metrics.json", help="glob of the metrics files")
     parser.add_argument("--order", default="", help="comma-separated label values to list first")
     parser.add_argument("--plot", default=None, help="column of the bar plot (default: the first)")
     parser.add_argument("--decimals", type=int, default=3)
-    parser.add_argument("--out", type=Path, default=None, help="output prefix (default SWEEP_DIR/table)")
+    parser.add_argument(
+        "--out", type=Path, default=None, help="output prefix (default SWEEP_DIR/table)"
+    )
     args = parser.parse_args(argv)
 
     runs = load_runs(args.sweep_dir, args.pattern, args.source, args.stage)
-    table = build_table(runs, args.columns, [o for o in args.order.split(",") if o], args.sweep_dir.resolve().name)
+    table = build_table(
+        runs, args.columns, [o for o in args.order.split(",") if o], args.sweep_dir.resolve().name
+    )
     paths = write_table(table, args.out or args.sweep_dir / "table", args.decimals, args.plot)
     print(to_markdown(table, args.decimals))
-    print(f"{len(runs)} runs, {len(table.rows)} rows; wrote " + ", ".join(str(p) for p in paths.values()))
+    print(
+        f"{len(runs)} runs, {len(table.rows)} rows; wrote "
+        + ", ".join(str(p) for p in paths.values())
+    )
     return table
 
 

@@ -31,7 +31,9 @@ def test_focal_tracking_matches_hand_computation():
     K_pred = _cameras([66.0, 70.0, 76.0], [50.0, 60.0, 70.0])
     # pred - mean = (-4.67, -0.67, 5.33), true - mean = (-10, 0, 10)
     dp, dt = (-14 / 3, -2 / 3, 16 / 3), (-10.0, 0.0, 10.0)
-    r = sum(a * b for a, b in zip(dp, dt)) / math.sqrt(sum(a * a for a in dp) * sum(b * b for b in dt))
+    r = sum(a * b for a, b in zip(dp, dt)) / math.sqrt(
+        sum(a * a for a in dp) * sum(b * b for b in dt)
+    )
     result = focal_tracking(K_pred, K_true)
     assert result["fx_corr"] == pytest.approx(r)
     assert result["fx_err"] == pytest.approx((10.0 + 0.0 + 5.0) / 3)
@@ -60,7 +62,10 @@ def test_benchmark_data_mixes_scenes_and_intrinsics_modes():
     datamodule = instantiate(cfg.data)
     configs = datamodule.sequence_configs("test")
     assert [(c.scene, c.intrinsics) for c in configs] == [
-        ("colon", "fixed"), ("abdomen", "fixed"), ("colon", "zoom"), ("abdomen", "zoom")
+        ("colon", "fixed"),
+        ("abdomen", "fixed"),
+        ("colon", "zoom"),
+        ("abdomen", "zoom"),
     ]
     train_seeds = {c.seed for c in datamodule.sequence_configs("train")}
     assert train_seeds.isdisjoint(c.seed for c in configs)
@@ -143,8 +148,14 @@ def test_parallel_jobs_give_the_serial_results(tiny_benchmark, tmp_path):
     out, _ = tiny_benchmark
     rows = ["fixedK_resnet", "predK_resnet"]
     # two worker processes of one thread each: the serial fixture also ran on one thread
-    run_benchmark(tmp_path, rows=rows, seeds=(0,), overrides=[*TINY, f"data.cache_dir={out / 'cache'}"],
-                  jobs=2, threads=2)
+    run_benchmark(
+        tmp_path,
+        rows=rows,
+        seeds=(0,),
+        overrides=[*TINY, f"data.cache_dir={out / 'cache'}"],
+        jobs=2,
+        threads=2,
+    )
     for row in rows:
         serial = json.loads((out / row / "seed=0" / "bench.json").read_text())["metrics"]
         parallel = json.loads((tmp_path / row / "seed=0" / "bench.json").read_text())["metrics"]

@@ -12,7 +12,9 @@ class _Constant(FrameSequenceDataset):
     def __init__(self, **kwargs):
         super().__init__(height=10, width=12, **kwargs)
         self.image = torch.rand(3, 20, 24)
-        self.pose = pose_from_axis_angle(torch.tensor([[0.1, 0.2, 0.3]]), torch.tensor([[1.0, 2.0, 3.0]]))[0]
+        self.pose = pose_from_axis_angle(
+            torch.tensor([[0.1, 0.2, 0.3]]), torch.tensor([[1.0, 2.0, 3.0]])
+        )[0]
 
     def __len__(self):
         return 4

@@ -307,7 +307,9 @@ def test_trajectories_pair_each_sequence_frame_with_the_next_and_the_shipped_gt(
     )["data"]
     # the shipped entries map frame f into f + 1; the trajectory holds their inverses
     product = trajectory.gt_relative @ torch.from_numpy(shipped).double()
-    torch.testing.assert_close(product, torch.eye(4, dtype=torch.float64).expand_as(product), atol=1e-4, rtol=0)
+    torch.testing.assert_close(
+        product, torch.eye(4, dtype=torch.float64).expand_as(product), atol=1e-4, rtol=0
+    )
     torch.testing.assert_close(
         trajectory.K, SCARED_K_NORMALIZED * torch.tensor([[40.0], [32.0], [1.0]])
     )

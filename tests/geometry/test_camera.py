@@ -17,8 +17,10 @@ from endosfm3d.geometry import (
 
 def _K(batch=1, dtype=torch.float32):
     K = make_intrinsics(
-        torch.tensor(100.0, dtype=dtype), torch.tensor(90.0, dtype=dtype),
-        torch.tensor(31.0, dtype=dtype), torch.tensor(25.0, dtype=dtype),
+        torch.tensor(100.0, dtype=dtype),
+        torch.tensor(90.0, dtype=dtype),
+        torch.tensor(31.0, dtype=dtype),
+        torch.tensor(25.0, dtype=dtype),
     )
     return K.expand(batch, 3, 3).clone()
 

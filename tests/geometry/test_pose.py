@@ -12,7 +12,9 @@ from endosfm3d.geometry import (
 
 
 def test_axis_angle_known_rotation():
-    T = pose_from_axis_angle(torch.tensor([[0.0, 0.0, math.pi / 2]]), torch.tensor([[1.0, 2.0, 3.0]]))
+    T = pose_from_axis_angle(
+        torch.tensor([[0.0, 0.0, math.pi / 2]]), torch.tensor([[1.0, 2.0, 3.0]])
+    )
     expected_R = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     assert torch.allclose(T[0, :3, :3], expected_R, atol=1e-6)
     assert T[0, :3, 3].tolist() == [1.0, 2.0, 3.0]

@@ -65,5 +65,10 @@ def test_warp_independent_of_batch_size():
     T = pose_from_axis_angle(torch.randn(3, 3) * 0.05, torch.randn(3, 3) * 0.1)
     K = _K().expand(3, 3, 3)
     batched = warp_image(image, depth, T, K)[0]
-    single = torch.cat([warp_image(image[i : i + 1], depth[i : i + 1], T[i : i + 1], K[i : i + 1])[0] for i in range(3)])
+    single = torch.cat(
+        [
+            warp_image(image[i : i + 1], depth[i : i + 1], T[i : i + 1], K[i : i + 1])[0]
+            for i in range(3)
+        ]
+    )
     assert torch.allclose(batched, single, atol=1e-6)

@@ -64,7 +64,9 @@ class OraclePredictor:
 @pytest.fixture(scope="session")
 def colon_video(tmp_path_factory):
     """A 20-frame 64x80 colon sequence and its mp4 (default shading: specular, vignetting)."""
-    sequence = render_sequence(SequenceConfig(scene="colon", num_frames=20, height=64, width=80, seed=1))
+    sequence = render_sequence(
+        SequenceConfig(scene="colon", num_frames=20, height=64, width=80, seed=1)
+    )
     path = write_video(tmp_path_factory.mktemp("video") / "colon.mp4", sequence.images)
     source = FrameSource(path)
     assert len(source) == 20 and source.native_size == (64, 80) and source.fps == FPS

@@ -13,22 +13,41 @@ from endosfm3d.data.synthetic.renderer import SequenceConfig, render_sequence
 from endosfm3d.recon import io
 from endosfm3d.reconstruct import run
 
-EXPECTED_FILES = {"cloud.ply", "depth", "depth_color", "intrinsics.json", "mask.png", "preview.png",
-                  "reconstruction.json", "trajectory_c2w.txt", "trajectory_tum.txt"}
+EXPECTED_FILES = {
+    "cloud.ply",
+    "depth",
+    "depth_color",
+    "intrinsics.json",
+    "mask.png",
+    "preview.png",
+    "reconstruction.json",
+    "trajectory_c2w.txt",
+    "trajectory_tum.txt",
+}
 
 
 @pytest.fixture(scope="module")
 def large_video(tmp_path_factory):
     """A 96x128 video: the checkpoint's input size is 64x80, so frames get resized."""
-    sequence = render_sequence(SequenceConfig(scene="abdomen", num_frames=8, height=96, width=128, seed=2))
+    sequence = render_sequence(
+        SequenceConfig(scene="abdomen", num_frames=8, height=96, width=128, seed=2)
+    )
     return write_video(tmp_path_factory.mktemp("large") / "abdomen.mp4", sequence.images)
 
 
 def test_network_path_end_to_end(tmp_path, large_video, tiny_checkpoint):
     out = tmp_path / "out"
-    cfg = compose_reconstruct([f"input={large_video}", f"ckpt_path={tiny_checkpoint}", f"out={out}",
-                               "refine_steps=2", "refine_batch_size=2", "trajectory_refine=true",
-                               "batch_size=3"])
+    cfg = compose_reconstruct(
+        [
+            f"input={large_video}",
+            f"ckpt_path={tiny_checkpoint}",
+            f"out={out}",
+            "refine_steps=2",
+            "refine_batch_size=2",
+            "trajectory_refine=true",
+            "batch_size=3",
+        ]
+    )
     summary = run(cfg)
     assert {p.name for p in out.iterdir()} == EXPECTED_FILES
     assert len(list((out / "depth").iterdir())) == 8
@@ -50,11 +69,30 @@ def test_command_line_writes_only_the_output_folder(tmp_path, colon_video, tiny_
     _, video = colon_video
     env = dict(os.environ, OMP_NUM_THREADS="1")
     result = subprocess.run(
-        [sys.executable, "-m", "endosfm3d.reconstruct", f"input={video}", f"ckpt_path={tiny_checkpoint}",
-         "out=recon", "end=4", "K=[60,60,40,32]", "progress=false", "device=cpu"],
-        cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300,
+        [
+            sys.executable,
+            "-m",
+            "endosfm3d.reconstruct",
+            f"input={video}",
+            f"ckpt_path={tiny_checkpoint}",
+            "out=recon",
+            "end=4",
+            "K=[60,60,40,32]",
+            "progress=false",
+            "device=cpu",
+        ],
+        cwd=tmp_path,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
     )
     assert result.returncode == 0, result.stderr[-3000:]
     assert [p.name for p in tmp_path.iterdir()] == ["recon"]
     intrinsics = json.loads((tmp_path / "recon" / "intrinsics.json").read_text())
-    assert intrinsics["source"] == "user" and intrinsics["K"] == {"fx": 60, "fy": 60, "cx": 40, "cy": 32}
+    assert intrinsics["source"] == "user" and intrinsics["K"] == {
+        "fx": 60,
+        "fy": 60,
+        "cx": 40,
+        "cy": 32,
+    }

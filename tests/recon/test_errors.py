@@ -22,23 +22,34 @@ def _run(tmp_path, **values):
 
 def test_missing_input(tmp_path, tiny_checkpoint):
     with pytest.raises(FileNotFoundError, match="input .*nothing.mp4 does not exist"):
-        _run(tmp_path, input=tmp_path / "nothing.mp4", ckpt_path=tiny_checkpoint, out=tmp_path / "out")
+        _run(
+            tmp_path,
+            input=tmp_path / "nothing.mp4",
+            ckpt_path=tiny_checkpoint,
+            out=tmp_path / "out",
+        )
     assert _listing(tmp_path) == []
 
 
 def test_unreadable_video(tmp_path, tiny_checkpoint):
     (tmp_path / "broken.mp4").write_bytes(b"this is not a video" * 20)
     with pytest.raises(DatasetLayoutError, match="cannot open video .*broken.mp4"):
-        _run(tmp_path, input=tmp_path / "broken.mp4", ckpt_path=tiny_checkpoint, out=tmp_path / "out")
+        _run(
+            tmp_path, input=tmp_path / "broken.mp4", ckpt_path=tiny_checkpoint, out=tmp_path / "out"
+        )
     assert _listing(tmp_path) == ["broken.mp4"]
 
 
 def test_video_with_zero_frames(tmp_path, tiny_checkpoint):
     # an MJPG AVI without frames opens and reports 0 frames (an empty mp4 does not even open)
-    writer = cv2.VideoWriter(str(tmp_path / "empty.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (80, 64))
+    writer = cv2.VideoWriter(
+        str(tmp_path / "empty.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (80, 64)
+    )
     writer.release()
     with pytest.raises(DatasetLayoutError, match="video .*empty.avi has no frames"):
-        _run(tmp_path, input=tmp_path / "empty.avi", ckpt_path=tiny_checkpoint, out=tmp_path / "out")
+        _run(
+            tmp_path, input=tmp_path / "empty.avi", ckpt_path=tiny_checkpoint, out=tmp_path / "out"
+        )
     (tmp_path / "frames").mkdir()
     with pytest.raises(DatasetLayoutError, match="no frames .* in .*frames"):
         _run(tmp_path, input=tmp_path / "frames", ckpt_path=tiny_checkpoint, out=tmp_path / "out")

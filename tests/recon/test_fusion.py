@@ -17,7 +17,9 @@ from endosfm3d.recon.fusion import (
 
 def test_voxel_cloud_averages_points_and_colours_per_voxel():
     cloud = VoxelCloud(voxel_size=1.0, merge_every=2)
-    cloud.add(torch.tensor([[0.2, 0.2, 0.2], [0.6, 0.8, 0.4]]), torch.tensor([[1.0, 0, 0], [0, 1.0, 0]]))
+    cloud.add(
+        torch.tensor([[0.2, 0.2, 0.2], [0.6, 0.8, 0.4]]), torch.tensor([[1.0, 0, 0], [0, 1.0, 0]])
+    )
     cloud.add(torch.tensor([[-0.5, 3.5, 2.0]]), torch.tensor([[0, 0, 1.0]]))
     cloud.add(torch.tensor([[0.7, 0.5, 0.9]]), torch.tensor([[0, 0, 1.0]]))
     points, colours, counts = cloud.result()

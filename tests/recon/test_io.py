@@ -66,7 +66,11 @@ def test_ply_round_trip(tmp_path, binary):
 
 def test_ply_without_colour_and_empty(tmp_path):
     io.write_ply(tmp_path / "e.ply", torch.zeros(0, 3))
-    assert {k: len(v) for k, v in io.read_ply(tmp_path / "e.ply").items()} == {"x": 0, "y": 0, "z": 0}
+    assert {k: len(v) for k, v in io.read_ply(tmp_path / "e.ply").items()} == {
+        "x": 0,
+        "y": 0,
+        "z": 0,
+    }
 
 
 def test_ply_reader_rejects_bad_files(tmp_path):
@@ -94,4 +98,8 @@ def test_depth_png_round_trip_in_documented_unit(tmp_path):
 
 def test_json_writer_replaces_non_finite(tmp_path):
     io.write_json(tmp_path / "j.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": 2}})
-    assert json.loads((tmp_path / "j.json").read_text()) == {"a": None, "b": [1.0, None], "c": {"d": 2}}
+    assert json.loads((tmp_path / "j.json").read_text()) == {
+        "a": None,
+        "b": [1.0, None],
+        "c": {"d": 2},
+    }

@@ -16,7 +16,9 @@ def oracle_run(colon_video, tmp_path_factory):
     sequence, path = colon_video
     source = FrameSource(path)
     out = tmp_path_factory.mktemp("oracle") / "recon"
-    options = ReconstructOptions(voxel_size=0.25, trajectory_refine=True, progress=False, device="cpu")
+    options = ReconstructOptions(
+        voxel_size=0.25, trajectory_refine=True, progress=False, device="cpu"
+    )
     summary = reconstruct(source, OraclePredictor(sequence, FrameLookup(source)), out, options)
     return sequence, out, summary
 
@@ -67,7 +69,11 @@ def test_trajectory_files_round_trip_and_match_gt(oracle_run):
     assert torch.allclose(tum, matrices, atol=1e-12)
     assert torch.allclose(tum, gt, atol=1e-4)
     assert torch.allclose(timestamps, torch.arange(20, dtype=torch.float64) / 10.0)
-    lines = [line.split() for line in (out / "trajectory_tum.txt").read_text().splitlines() if not line.startswith("#")]
+    lines = [
+        line.split()
+        for line in (out / "trajectory_tum.txt").read_text().splitlines()
+        if not line.startswith("#")
+    ]
     assert len(lines) == 20 and all(len(line) == 8 for line in lines)
     rows = (out / "trajectory_c2w.txt").read_text().splitlines()
     assert len(rows) == 20 and all(len(r.split()) == 16 for r in rows)
@@ -79,7 +85,15 @@ def test_output_files_parse(oracle_run):
     assert header.startswith("ply\nformat binary_little_endian 1.0\n")
     assert f"element vertex {summary['cloud']['points']}" in header
     intrinsics = json.loads((out / "intrinsics.json").read_text())
-    assert {"source", "K", "K_model", "per_pair", "sequence_estimate", "input_size", "model_size"} <= set(intrinsics)
+    assert {
+        "source",
+        "K",
+        "K_model",
+        "per_pair",
+        "sequence_estimate",
+        "input_size",
+        "model_size",
+    } <= set(intrinsics)
     assert intrinsics["source"] == "predicted" and len(intrinsics["per_pair"]) == 19
     assert {"fx", "fy", "cx", "cy", "spread"} <= set(intrinsics["sequence_estimate"])
     assert intrinsics["K"]["fx"] == pytest.approx(float(sequence.intrinsics[0, 0, 0]))
@@ -99,9 +113,12 @@ def test_output_files_parse(oracle_run):
 def test_stride_and_time_range_select_frames(colon_video, tmp_path):
     sequence, path = colon_video
     source = FrameSource(path)
-    options = ReconstructOptions(start="0.4s", end=16, stride=3, progress=False, outlier_std=None,
-                                 mask="none", device="cpu")
-    summary = reconstruct(source, OraclePredictor(sequence, FrameLookup(source)), tmp_path / "r", options)
+    options = ReconstructOptions(
+        start="0.4s", end=16, stride=3, progress=False, outlier_std=None, mask="none", device="cpu"
+    )
+    summary = reconstruct(
+        source, OraclePredictor(sequence, FrameLookup(source)), tmp_path / "r", options
+    )
     names = sorted(p.name for p in (tmp_path / "r" / "depth").iterdir())
     assert names == [f"{i:06d}.png" for i in (4, 7, 10, 13)]
     timestamps, poses = io.read_tum(tmp_path / "r" / "trajectory_tum.txt")
@@ -118,7 +135,9 @@ def test_black_borders_of_a_scope_image_are_masked_out(colon_video, tmp_path):
     video = write_video(tmp_path / "scope.mp4", sequence.images * disc)
     source = FrameSource(video)
     options = ReconstructOptions(end=6, progress=False, device="cpu")
-    summary = reconstruct(source, OraclePredictor(sequence, FrameLookup(source)), tmp_path / "r", options)
+    summary = reconstruct(
+        source, OraclePredictor(sequence, FrameLookup(source)), tmp_path / "r", options
+    )
     mask = torch.from_numpy(cv2.imread(str(tmp_path / "r" / "mask.png"), cv2.IMREAD_GRAYSCALE) > 0)
     assert not (mask & ~disc).any() and mask.sum() > 0.85 * disc.sum()
     depth = io.read_depth_png(tmp_path / "r" / "depth" / "000003.png")[0]

@@ -33,7 +33,9 @@ class GroundTruthDepthNet(nn.Module):
 
     def forward(self, images):
         depth = self.sequence.depths[self.lookup(images)].to(images)
-        depth = torch.where(depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH))
+        depth = torch.where(
+            depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
+        )
         return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
 
 
@@ -45,8 +47,14 @@ class GroundTruthMotionLearnableK(nn.Module):
         self.sequence, self.lookup = sequence, lookup
         self.height, self.width = sequence.images.shape[-2:]
         self.normalised = nn.Parameter(
-            torch.stack([K_init[0, 0] / self.width, K_init[1, 1] / self.height,
-                         K_init[0, 2] / self.width, K_init[1, 2] / self.height])
+            torch.stack(
+                [
+                    K_init[0, 0] / self.width,
+                    K_init[1, 1] / self.height,
+                    K_init[0, 2] / self.width,
+                    K_init[1, 2] / self.height,
+                ]
+            )
         )
 
     def forward(self, a, b):
@@ -54,14 +62,25 @@ class GroundTruthMotionLearnableK(nn.Module):
         T = relative_pose(self.sequence.poses[j], self.sequence.poses[i]).to(a)
         fx, fy, cx, cy = self.normalised
         K = make_intrinsics(fx * self.width, fy * self.height, cx * self.width, cy * self.height)
-        return PoseIntrinsicsOutput(rotation_matrix_to_axis_angle(T[:, :3, :3]), T[:, :3, 3], K.expand(len(i), 3, 3))
+        return PoseIntrinsicsOutput(
+            rotation_matrix_to_axis_angle(T[:, :3, :3]), T[:, :3, 3], K.expand(len(i), 3, 3)
+        )
 
 
 @pytest.fixture(scope="module")
 def plain_video(tmp_path_factory):
     # no specular highlights or vignetting: brightness constancy holds up to the light falloff
-    sequence = render_sequence(SequenceConfig(scene="colon", num_frames=20, height=64, width=80, seed=1,
-                                              specular=False, vignetting=False))
+    sequence = render_sequence(
+        SequenceConfig(
+            scene="colon",
+            num_frames=20,
+            height=64,
+            width=80,
+            seed=1,
+            specular=False,
+            vignetting=False,
+        )
+    )
     return sequence, write_video(tmp_path_factory.mktemp("plain") / "plain.mp4", sequence.images)
 
 
@@ -70,11 +89,18 @@ def test_refinement_moves_K_towards_the_truth(plain_video, tmp_path):
     source = FrameSource(path)
     lookup = FrameLookup(source)
     K_true = sequence.intrinsics[0]
-    K_init = make_intrinsics(*(K_true[r, c] * s for (r, c), s in
-                               zip([(0, 0), (1, 1), (0, 2), (1, 2)], [1.15, 1.15, 0.85, 1.15])))
-    model = SfMLitModule(GroundTruthDepthNet(sequence, lookup),
-                         GroundTruthMotionLearnableK(sequence, lookup, K_init),
-                         intrinsics="predicted", loss={"disparity_smoothness": 0.0})
+    K_init = make_intrinsics(
+        *(
+            K_true[r, c] * s
+            for (r, c), s in zip([(0, 0), (1, 1), (0, 2), (1, 2)], [1.15, 1.15, 0.85, 1.15])
+        )
+    )
+    model = SfMLitModule(
+        GroundTruthDepthNet(sequence, lookup),
+        GroundTruthMotionLearnableK(sequence, lookup, K_init),
+        intrinsics="predicted",
+        loss={"disparity_smoothness": 0.0},
+    )
     options = ReconstructOptions(refine_steps=60, refine_lr=0.01, progress=False, device="cpu")
     summary = reconstruct(source, NetworkPredictor(model), tmp_path / "out", options)
 
@@ -91,9 +117,11 @@ def test_refinement_without_predicted_K_keeps_the_given_K(plain_video, tmp_path)
     source = FrameSource(path)
     lookup = FrameLookup(source)
     K_true = sequence.intrinsics[0]
-    model = SfMLitModule(GroundTruthDepthNet(sequence, lookup),
-                         GroundTruthMotionLearnableK(sequence, lookup, 1.15 * K_true),
-                         intrinsics="fixed")
+    model = SfMLitModule(
+        GroundTruthDepthNet(sequence, lookup),
+        GroundTruthMotionLearnableK(sequence, lookup, 1.15 * K_true),
+        intrinsics="fixed",
+    )
     given = [70.0, 66.0, 41.0, 31.0]
     options = ReconstructOptions(refine_steps=3, K=given, progress=False, device="cpu", mask="none")
     reconstruct(source, NetworkPredictor(model), tmp_path / "out", options)
@@ -110,4 +138,3 @@ def test_sample_pool_spreads_targets_inside_the_valid_range():
     assert pool[0] == 1 and pool[-1] == 998 and len(pool) == 5
     with pytest.raises(ValueError, match="only 2 frames"):
         sample_pool(2, (0, -1, 1), 4)
-

@@ -13,7 +13,14 @@ from endosfm3d.recon.source import read_mask
 def test_select_frames_by_frames_and_seconds():
     assert select_frames(10) == list(range(10))
     assert select_frames(10, start=2, end=8, stride=2) == [2, 4, 6]
-    assert select_frames(100, start="1s", end="2.5s", stride=5, fps=20.0) == [20, 25, 30, 35, 40, 45]
+    assert select_frames(100, start="1s", end="2.5s", stride=5, fps=20.0) == [
+        20,
+        25,
+        30,
+        35,
+        40,
+        45,
+    ]
     assert select_frames(10, start=-3) == [7, 8, 9]
     with pytest.raises(ValueError, match="frame rate is unknown"):
         select_frames(10, start="1s")

@@ -40,9 +40,12 @@ def test_an_outlier_pair_is_flagged_and_replaced():
     c2w = _smooth_path(8)
     rel, skip = _pairs(c2w)
     corrupted = rel.clone()
-    corrupted[3] = rel[3] @ compose(axis_angle_to_rotation_matrix(torch.tensor([[0.0, math.radians(10), 0.0]],
-                                                                               dtype=torch.float64))[0],
-                                    torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64))
+    corrupted[3] = rel[3] @ compose(
+        axis_angle_to_rotation_matrix(
+            torch.tensor([[0.0, math.radians(10), 0.0]], dtype=torch.float64)
+        )[0],
+        torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64),
+    )
     refined, report = consistent_relative_poses(corrupted, skip)
     assert report.status[3] == "inconsistent"
     assert report.to_dict()["flagged_pairs"] == [3]

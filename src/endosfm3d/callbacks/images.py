@@ -40,8 +40,13 @@ ERROR_CMAP = "inferno"
 MAX_SHOWN_ABS_REL = 0.5
 
 
-def colorize(values: Tensor, cmap: str, vmin: float | None = None, vmax: float | None = None,
-             valid: Tensor | None = None) -> np.ndarray:
+def colorize(
+    values: Tensor,
+    cmap: str,
+    vmin: float | None = None,
+    vmax: float | None = None,
+    valid: Tensor | None = None,
+) -> np.ndarray:
     """A colour-mapped scalar map.
 
     Args:
@@ -55,7 +60,9 @@ def colorize(values: Tensor, cmap: str, vmin: float | None = None, vmax: float |
         (H, W, 3) uint8 RGB.
     """
     values = values.detach().float().cpu()
-    valid = torch.ones_like(values, dtype=torch.bool) if valid is None else valid.detach().cpu().bool()
+    valid = (
+        torch.ones_like(values, dtype=torch.bool) if valid is None else valid.detach().cpu().bool()
+    )
     shown = values[valid]
     if vmin is None:
         vmin = float(torch.quantile(shown, 0.05)) if shown.numel() else 0.0
@@ -76,8 +83,14 @@ def _grid(rows: list[list[np.ndarray]]) -> np.ndarray:
     return np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
 
 
-def training_panel(batch: Batch, output: SfMOutput, flow: dict[int, AppearanceFlowOutput] | None,
-                   frame_ids: tuple[int, ...], ssim_alpha: float = 0.85, max_samples: int = 2) -> np.ndarray:
+def training_panel(
+    batch: Batch,
+    output: SfMOutput,
+    flow: dict[int, AppearanceFlowOutput] | None,
+    frame_ids: tuple[int, ...],
+    ssim_alpha: float = 0.85,
+    max_samples: int = 2,
+) -> np.ndarray:
     """One row per sample: target, disparity, the first source warped into the target, the
     appearance residual (``|transform|`` averaged over colour, with a flow model), the mask
     the loss uses (occlusion mask V with a flow model, else the warp's in-image mask) and the
@@ -90,8 +103,9 @@ def training_panel(batch: Batch, output: SfMOutput, flow: dict[int, AppearanceFl
     offset = frame_ids[1]
     warped = output.warped[(offset, 0)].detach()
     size = batch.frames.shape[-2:]
-    disparity = F.interpolate(output.disparities[0].detach().float(), size=size, mode="bilinear",
-                              align_corners=False)
+    disparity = F.interpolate(
+        output.disparities[0].detach().float(), size=size, mode="bilinear", align_corners=False
+    )
     if flow is not None:
         reference = flow[offset].refined[0].detach()
         mask = flow[offset].visibility
@@ -102,10 +116,17 @@ def training_panel(batch: Batch, output: SfMOutput, flow: dict[int, AppearanceFl
     error = photometric_error(warped.float(), reference.float(), ssim_alpha)
     rows = []
     for b in range(min(batch.frames.shape[0], max_samples)):
-        row = [to_uint8(batch.frames[b, 0]), colorize(disparity[b, 0], DISPARITY_CMAP), to_uint8(warped[b])]
+        row = [
+            to_uint8(batch.frames[b, 0]),
+            colorize(disparity[b, 0], DISPARITY_CMAP),
+            to_uint8(warped[b]),
+        ]
         if flow is not None:
             row.append(colorize(residual[b], ERROR_CMAP, 0.0))
-        row += [colorize(mask[b, 0].float(), "gray", 0.0, 1.0), colorize(error[b, 0], ERROR_CMAP, 0.0)]
+        row += [
+            colorize(mask[b, 0].float(), "gray", 0.0, 1.0),
+            colorize(error[b, 0], ERROR_CMAP, 0.0),
+        ]
         rows.append(row)
     return _grid(rows)
 
@@ -131,14 +152,26 @@ def validation_panel(batch: Batch, output: SfMOutput, max_samples: int = 2) -> n
             continue
         valid = gt[b, 0] > 0
         if not valid.any():
-            rows.append([*row, colorize(depth[b, 0], DEPTH_CMAP), colorize(gt[b, 0], DEPTH_CMAP, valid=valid),
-                         colorize(gt[b, 0], ERROR_CMAP, valid=valid)])
+            rows.append(
+                [
+                    *row,
+                    colorize(depth[b, 0], DEPTH_CMAP),
+                    colorize(gt[b, 0], DEPTH_CMAP, valid=valid),
+                    colorize(gt[b, 0], ERROR_CMAP, valid=valid),
+                ]
+            )
             continue
         scaled = depth[b, 0] * gt[b, 0][valid].median() / depth[b, 0][valid].median()
         lo, hi = (float(q) for q in torch.quantile(gt[b, 0][valid], torch.tensor([0.05, 0.95])))
         abs_rel = (scaled - gt[b, 0]).abs() / gt[b, 0].clamp_min(1e-6)
-        rows.append([*row, colorize(scaled, DEPTH_CMAP, lo, hi), colorize(gt[b, 0], DEPTH_CMAP, lo, hi, valid),
-                     colorize(abs_rel, ERROR_CMAP, 0.0, MAX_SHOWN_ABS_REL, valid)])
+        rows.append(
+            [
+                *row,
+                colorize(scaled, DEPTH_CMAP, lo, hi),
+                colorize(gt[b, 0], DEPTH_CMAP, lo, hi, valid),
+                colorize(abs_rel, ERROR_CMAP, 0.0, MAX_SHOWN_ABS_REL, valid),
+            ]
+        )
     return _grid(rows)
 
 
@@ -160,7 +193,9 @@ def snippet_centres(pose_gt: Tensor, pred_in_target: Tensor) -> tuple[Tensor, Te
     gt_in_target = relative_pose(pose_gt[:, :1], pose_gt)[..., :3, 3]
     pred = pred_in_target.double()[..., :3, 3]
     norm = (pred**2).sum((1, 2), keepdim=True)
-    scale = torch.where(norm > 0, (gt_in_target * pred).sum((1, 2), keepdim=True) / norm.clamp_min(1e-30), 0.0)
+    scale = torch.where(
+        norm > 0, (gt_in_target * pred).sum((1, 2), keepdim=True) / norm.clamp_min(1e-30), 0.0
+    )
     target_to_world = pose_gt[:, :1]
     return _apply(target_to_world, gt_in_target), _apply(target_to_world, scale * pred)
 
@@ -176,7 +211,9 @@ def poses_in_target(output: SfMOutput, frame_ids: tuple[int, ...]) -> Tensor:
     for offset in frame_ids:
         if offset == 0:
             reference = next(iter(output.poses.values()))
-            poses.append(torch.eye(4, dtype=reference.dtype, device=reference.device).expand_as(reference))
+            poses.append(
+                torch.eye(4, dtype=reference.dtype, device=reference.device).expand_as(reference)
+            )
         else:
             # output.poses maps target points into the source camera (what the warp needs)
             poses.append(invert_pose(output.poses[offset].detach()))
@@ -222,8 +259,14 @@ class ImageLogger(L.Callback):
         log_validation: also draw the validation panel and trajectory plot.
     """
 
-    def __init__(self, every_n_steps: int = 500, max_samples: int = 2, max_snippets: int = 32,
-                 dirpath: str | None = None, log_validation: bool = True):
+    def __init__(
+        self,
+        every_n_steps: int = 500,
+        max_samples: int = 2,
+        max_snippets: int = 32,
+        dirpath: str | None = None,
+        log_validation: bool = True,
+    ):
         if every_n_steps < 1:
             raise ValueError(f"every_n_steps must be >= 1, got {every_n_steps}")
         self.every_n_steps = every_n_steps
@@ -247,33 +290,47 @@ class ImageLogger(L.Callback):
 
     def on_train_batch_end(self, trainer, pl_module, outputs, batch, batch_idx):
         step = trainer.global_step
-        if not trainer.is_global_zero or (self._last_step is not None and step - self._last_step < self.every_n_steps):
+        if not trainer.is_global_zero or (
+            self._last_step is not None and step - self._last_step < self.every_n_steps
+        ):
             return
         last = getattr(pl_module, "last_train_output", None)
         if last is None:
             return
         self._last_step = step
         b, out, flow = last
-        panel = training_panel(b, out, flow, tuple(pl_module.frame_ids), pl_module.loss_cfg.ssim_alpha,
-                               self.max_samples)
+        panel = training_panel(
+            b,
+            out,
+            flow,
+            tuple(pl_module.frame_ids),
+            pl_module.loss_cfg.ssim_alpha,
+            self.max_samples,
+        )
         self._publish(trainer, "train/images", panel, "step")
 
     def on_validation_epoch_start(self, trainer, pl_module):
         self._snippets = []
 
-    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+    def on_validation_batch_end(
+        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
+    ):
         if not (self.log_validation and trainer.is_global_zero and not trainer.sanity_checking):
             return
         if not isinstance(outputs, dict) or "batch" not in outputs:
             return
         b, out = outputs["batch"], outputs["output"]
         if batch_idx == 0:
-            self._publish(trainer, "val/depth", validation_panel(b, out, self.max_samples), "val_step")
+            self._publish(
+                trainer, "val/depth", validation_panel(b, out, self.max_samples), "val_step"
+            )
         taken = sum(len(gt) for gt, _ in self._snippets)
         if b.pose_gt is None or not out.poses or taken >= self.max_snippets:
             return
         pred = poses_in_target(out, tuple(pl_module.frame_ids))
-        self._snippets.append(tuple(x[: self.max_snippets - taken].cpu() for x in snippet_centres(b.pose_gt, pred)))
+        self._snippets.append(
+            tuple(x[: self.max_snippets - taken].cpu() for x in snippet_centres(b.pose_gt, pred))
+        )
 
     def on_validation_epoch_end(self, trainer, pl_module):
         if not self._snippets:
@@ -281,6 +338,10 @@ class ImageLogger(L.Callback):
         gt = torch.cat([g for g, _ in self._snippets])
         pred = torch.cat([p for _, p in self._snippets])
         order = torch.tensor(pl_module.frame_ids).argsort()
-        self._publish(trainer, "val/trajectory", trajectory_figure(gt[:, order], pred[:, order]),
-                      "val_trajectory_step")
+        self._publish(
+            trainer,
+            "val/trajectory",
+            trajectory_figure(gt[:, order], pred[:, order]),
+            "val_trajectory_step",
+        )
         self._snippets = []

@@ -56,15 +56,22 @@ class _StageMetricCallback(L.Callback):
         if self.batches == self.skipped:
             return
         if self.skipped:
-            log.info("%s: %d of %d %s batches lacked ground truth", type(self).__name__,
-                     self.skipped, self.batches, stage)
+            log.info(
+                "%s: %d of %d %s batches lacked ground truth",
+                type(self).__name__,
+                self.skipped,
+                self.batches,
+                stage,
+            )
         values = {f"{stage}/{k}": v.float() for k, v in self.results().items()}
         pl_module.log_dict(values, sync_dist=True)
 
     def on_validation_epoch_start(self, trainer, pl_module):
         self._start(pl_module)
 
-    def on_validation_batch_end(self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0):
+    def on_validation_batch_end(
+        self, trainer, pl_module, outputs, batch, batch_idx, dataloader_idx=0
+    ):
         self._batch(outputs, pl_module)
 
     def on_validation_epoch_end(self, trainer, pl_module):
@@ -89,8 +96,13 @@ class DepthMetricsCallback(_StageMetricCallback):
         crop: optional (top, left, bottom, right) evaluation box.
     """
 
-    def __init__(self, alignment: str = "median", min_depth: float = 1e-3, max_depth: float = 150.0,
-                 crop=None):
+    def __init__(
+        self,
+        alignment: str = "median",
+        min_depth: float = 1e-3,
+        max_depth: float = 150.0,
+        crop=None,
+    ):
         self.kwargs = dict(alignment=alignment, min_depth=min_depth, max_depth=max_depth, crop=crop)
 
     def reset(self, device):
@@ -102,8 +114,9 @@ class DepthMetricsCallback(_StageMetricCallback):
         pred = output.depths[0]
         if pred.shape[-2:] != batch.depth_gt.shape[-2:]:
             # the protocol resizes disparity, not depth, to the GT resolution
-            disp = F.interpolate(1.0 / pred, size=batch.depth_gt.shape[-2:], mode="bilinear",
-                                 align_corners=False)
+            disp = F.interpolate(
+                1.0 / pred, size=batch.depth_gt.shape[-2:], mode="bilinear", align_corners=False
+            )
             pred = 1.0 / disp
         self.metric.update(pred.detach(), batch.depth_gt)
         return True
@@ -177,4 +190,7 @@ class SnippetPoseCallback(_StageMetricCallback):
         return True
 
     def results(self):
-        return {"ate_snippet": torch.tensor(self.ates).mean(), "rot_err": torch.tensor(self.rot).mean()}
+        return {
+            "ate_snippet": torch.tensor(self.ates).mean(),
+            "rot_err": torch.tensor(self.rot).mean(),
+        }

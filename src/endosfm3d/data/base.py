@@ -234,7 +234,9 @@ class SfMDataModule(L.LightningDataModule):
         eval_batch_size: batch size for validation and test.
     """
 
-    def __init__(self, batch_size: int = 12, num_workers: int = 0, eval_batch_size: int | None = None):
+    def __init__(
+        self, batch_size: int = 12, num_workers: int = 0, eval_batch_size: int | None = None
+    ):
         super().__init__()
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
@@ -252,7 +254,9 @@ class SfMDataModule(L.LightningDataModule):
     def dataset(self, split: str) -> Dataset:
         if split not in self.datasets:
             self.datasets[split] = self.make_dataset(split)
-            log.info("%s %s split: %d samples", type(self).__name__, split, len(self.datasets[split]))
+            log.info(
+                "%s %s split: %d samples", type(self).__name__, split, len(self.datasets[split])
+            )
         return self.datasets[split]
 
     def _loader(self, split: str, shuffle: bool, batch_size: int) -> DataLoader:

@@ -32,7 +32,9 @@ def sample(image: Tensor, pixels: Tensor, padding_mode: str = "border") -> Tenso
     _, _, hs, ws = image.shape
     size = pixels.new_tensor([ws, hs]).view(1, 2, 1, 1)
     grid = (2.0 * pixels / size - 1.0).permute(0, 2, 3, 1)
-    return F.grid_sample(image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=False)
+    return F.grid_sample(
+        image, grid, mode="bilinear", padding_mode=padding_mode, align_corners=False
+    )
 
 
 def reproject(depth: Tensor, T_source_from_target: Tensor, K_target: Tensor, K_source: Tensor):
@@ -74,7 +76,10 @@ def warp_image(
     warped = sample(source, pixels, padding_mode)
     _, _, h, w = source.shape
     inside = (
-        (pixels[:, 0:1] >= 0) & (pixels[:, 0:1] <= w) & (pixels[:, 1:2] >= 0) & (pixels[:, 1:2] <= h)
+        (pixels[:, 0:1] >= 0)
+        & (pixels[:, 0:1] <= w)
+        & (pixels[:, 1:2] >= 0)
+        & (pixels[:, 1:2] <= h)
     )
     return warped, (inside & (z > 0)).to(source.dtype)
 

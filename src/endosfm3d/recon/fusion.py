@@ -49,7 +49,9 @@ class VoxelCloud:
 
     def __init__(self, voxel_size: float, max_points: int = 1_000_000, merge_every: int = 1 << 20):
         if voxel_size <= 0 or max_points < 1:
-            raise ValueError(f"voxel_size must be > 0 and max_points >= 1, got {voxel_size}, {max_points}")
+            raise ValueError(
+                f"voxel_size must be > 0 and max_points >= 1, got {voxel_size}, {max_points}"
+            )
         self.voxel_size = float(voxel_size)
         self.max_points = max_points
         self.merge_every = merge_every
@@ -61,7 +63,9 @@ class VoxelCloud:
     def add(self, points: Tensor, colours: Tensor) -> None:
         """Add (N, 3) points with (N, 3) colours."""
         if points.shape != colours.shape or points.shape[-1:] != (3,):
-            raise ValueError(f"points {tuple(points.shape)} and colours {tuple(colours.shape)} must be (N, 3)")
+            raise ValueError(
+                f"points {tuple(points.shape)} and colours {tuple(colours.shape)} must be (N, 3)"
+            )
         if not len(points):
             return
         self._pending.append(torch.cat([points, colours], 1).detach().cpu().double())
@@ -73,8 +77,10 @@ class VoxelCloud:
         index = torch.floor(xyz / self.voxel_size).long() + _AXIS_OFFSET
         limit = 2**_AXIS_BITS - 1
         if (index < 0).any() or (index > limit).any():
-            log.warning("points beyond %g units from the origin are clamped to the grid edge",
-                        _AXIS_OFFSET * self.voxel_size)
+            log.warning(
+                "points beyond %g units from the origin are clamped to the grid edge",
+                _AXIS_OFFSET * self.voxel_size,
+            )
             index = index.clamp(0, limit)
         return (index[:, 0] << (2 * _AXIS_BITS)) | (index[:, 1] << _AXIS_BITS) | index[:, 2]
 
@@ -94,7 +100,11 @@ class VoxelCloud:
             self._sums, self._counts = self._reduce(sums, counts)
         while len(self._counts) > self.max_points:
             self.voxel_size *= 2.0
-            log.info("point cloud over %d voxels: voxel size doubled to %g", self.max_points, self.voxel_size)
+            log.info(
+                "point cloud over %d voxels: voxel size doubled to %g",
+                self.max_points,
+                self.voxel_size,
+            )
             self._sums, self._counts = self._reduce(self._sums, self._counts)
 
     def __len__(self) -> int:
@@ -150,14 +160,18 @@ def consistent_pixels(
     return valid & (agree >= min(min_views, len(neighbour_depths)))
 
 
-def frame_points(depth: Tensor, image: Tensor, c2w: Tensor, K: Tensor, keep: Tensor) -> tuple[Tensor, Tensor]:
+def frame_points(
+    depth: Tensor, image: Tensor, c2w: Tensor, K: Tensor, keep: Tensor
+) -> tuple[Tensor, Tensor]:
     """World points (N, 3) and colours (N, 3) of the pixels ``keep`` (H, W) of one frame."""
     points = backproject(depth[None].double(), torch.linalg.inv(K.double())[None])
     world = transform_points(c2w.double()[None], points)[0]
     return world[:, keep].T, image[:, keep].T.double()
 
 
-def remove_statistical_outliers(points: Tensor, neighbours: int = 16, std_ratio: float = 2.0) -> Tensor:
+def remove_statistical_outliers(
+    points: Tensor, neighbours: int = 16, std_ratio: float = 2.0
+) -> Tensor:
     """Keep mask (N,) of points whose mean distance to their ``neighbours`` nearest points
     is at most the mean of that distance plus ``std_ratio`` standard deviations."""
     from scipy.spatial import cKDTree
@@ -190,7 +204,9 @@ class TSDFMesh:
         max_depth: depths beyond are ignored.
     """
 
-    def __init__(self, voxel_length: float, sdf_trunc: float | None = None, max_depth: float = 150.0):
+    def __init__(
+        self, voxel_length: float, sdf_trunc: float | None = None, max_depth: float = 150.0
+    ):
         o3d = require_open3d()
         self.o3d = o3d
         self.max_depth = max_depth

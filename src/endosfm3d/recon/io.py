@@ -32,10 +32,22 @@ DEPTH_UNIT_MM = 0.01
 DEPTH_MAX_COUNT = 65535
 
 _PLY_TYPES = {
-    "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1",
-    "short": "i2", "int16": "i2", "ushort": "u2", "uint16": "u2",
-    "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-    "float": "f4", "float32": "f4", "double": "f8", "float64": "f8",
+    "char": "i1",
+    "int8": "i1",
+    "uchar": "u1",
+    "uint8": "u1",
+    "short": "i2",
+    "int16": "i2",
+    "ushort": "u2",
+    "uint16": "u2",
+    "int": "i4",
+    "int32": "i4",
+    "uint": "u4",
+    "uint32": "u4",
+    "float": "f4",
+    "float32": "f4",
+    "double": "f8",
+    "float64": "f8",
 }
 
 
@@ -49,7 +61,9 @@ def write_depth_png(path: str | Path, depth_mm: Tensor | np.ndarray) -> None:
     Non-finite and non-positive depths become 0 (invalid); depths above
     ``DEPTH_MAX_COUNT * DEPTH_UNIT_MM`` saturate.
     """
-    depth = np.asarray(torch.as_tensor(depth_mm).detach().cpu().float().squeeze(0).numpy(), np.float64)
+    depth = np.asarray(
+        torch.as_tensor(depth_mm).detach().cpu().float().squeeze(0).numpy(), np.float64
+    )
     if depth.ndim != 2:
         raise ValueError(f"depth must be (H, W) or (1, H, W), got {depth.shape}")
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0.0)
@@ -64,12 +78,18 @@ def read_depth_png(path: str | Path) -> Tensor:
     if counts is None:
         raise FileNotFoundError(f"cannot read depth PNG {path} (missing or corrupt)")
     if counts.dtype != np.uint16 or counts.ndim != 2:
-        raise ValueError(f"{path} is not a single-channel 16-bit depth PNG ({counts.dtype}, {counts.shape})")
+        raise ValueError(
+            f"{path} is not a single-channel 16-bit depth PNG ({counts.dtype}, {counts.shape})"
+        )
     return torch.from_numpy(counts.astype(np.float32) * DEPTH_UNIT_MM)[None]
 
 
-def write_ply(path: str | Path, points: Tensor | np.ndarray, colours: Tensor | np.ndarray | None = None,
-              binary: bool = True) -> None:
+def write_ply(
+    path: str | Path,
+    points: Tensor | np.ndarray,
+    colours: Tensor | np.ndarray | None = None,
+    binary: bool = True,
+) -> None:
     """Write a point cloud as PLY.
 
     Args:
@@ -132,18 +152,24 @@ def read_ply(path: str | Path) -> dict[str, np.ndarray]:
                 if count is not None:
                     raise ValueError(f"{path}:{number}: only a single vertex element is supported")
                 if words[1] != "vertex":
-                    raise ValueError(f"{path}:{number}: first element is {words[1]!r}, expected 'vertex'")
+                    raise ValueError(
+                        f"{path}:{number}: first element is {words[1]!r}, expected 'vertex'"
+                    )
                 count = int(words[2])
             elif words[0] == "property":
                 if words[1] == "list" or words[1] not in _PLY_TYPES:
-                    raise ValueError(f"{path}:{number}: unsupported property {' '.join(words[1:])!r}")
+                    raise ValueError(
+                        f"{path}:{number}: unsupported property {' '.join(words[1:])!r}"
+                    )
                 properties.append((words[2], _PLY_TYPES[words[1]]))
             else:
                 raise ValueError(f"{path}:{number}: unexpected header line {raw.strip()!r}")
         else:
             raise ValueError(f"{path}: header has no end_header line")
         if fmt not in ("ascii", "binary_little_endian") or count is None:
-            raise ValueError(f"{path}: need format ascii or binary_little_endian and a vertex element")
+            raise ValueError(
+                f"{path}: need format ascii or binary_little_endian and a vertex element"
+            )
         if fmt == "ascii":
             rows = [f.readline().split() for _ in range(count)]
             if any(len(r) != len(properties) for r in rows):

@@ -169,12 +169,16 @@ def check_output(out_dir: str | os.PathLike, overwrite: bool, protected: Sequenc
     out_dir = Path(out_dir)
     for path in protected:
         if path is not None and _inside(Path(path), out_dir):
-            raise ValueError(f"out={out_dir} contains {path}, which the run reads; choose another folder")
+            raise ValueError(
+                f"out={out_dir} contains {path}, which the run reads; choose another folder"
+            )
     if out_dir.exists():
         if not out_dir.is_dir():
             raise FileExistsError(f"out={out_dir} exists and is not a folder")
         if not overwrite:
-            raise FileExistsError(f"out={out_dir} already exists; pass overwrite=true to replace it")
+            raise FileExistsError(
+                f"out={out_dir} already exists; pass overwrite=true to replace it"
+            )
     return out_dir
 
 
@@ -219,13 +223,19 @@ def _resize_mask(mask: Tensor, size: tuple[int, int]) -> Tensor:
     return F.interpolate(mask[None, None].float(), size=size, mode="nearest")[0, 0] > 0.5
 
 
-def build_mask(source: FrameSource, indices: list[int], size: tuple[int, int], options: ReconstructOptions) -> Tensor:
+def build_mask(
+    source: FrameSource, indices: list[int], size: tuple[int, int], options: ReconstructOptions
+) -> Tensor:
     """The (H, W) bool mask at the network size: detected, given, or all true."""
     if options.mask == "none":
         return torch.ones(size, dtype=torch.bool)
     if options.mask == "auto":
-        positions = np.unique(np.linspace(0, len(indices) - 1, min(len(indices), MASK_SAMPLES)).round().astype(int))
-        mask = detect_endoscope_mask((source[indices[p]] for p in positions), options.mask_threshold)
+        positions = np.unique(
+            np.linspace(0, len(indices) - 1, min(len(indices), MASK_SAMPLES)).round().astype(int)
+        )
+        mask = detect_endoscope_mask(
+            (source[indices[p]] for p in positions), options.mask_threshold
+        )
     else:
         mask = read_mask(options.mask)
         if tuple(mask.shape) not in (tuple(source.native_size), tuple(size)):
@@ -238,16 +248,24 @@ def build_mask(source: FrameSource, indices: list[int], size: tuple[int, int], o
 
 def _check_options(options: ReconstructOptions, predictor) -> None:
     if options.mask not in MASK_CHOICES and not Path(options.mask).is_file():
-        raise FileNotFoundError(f"mask={options.mask!r} is neither one of {MASK_CHOICES} nor an image file")
+        raise FileNotFoundError(
+            f"mask={options.mask!r} is neither one of {MASK_CHOICES} nor an image file"
+        )
     if options.K is not None and len(options.K) != 4:
-        raise ValueError(f"K must be [fx, fy, cx, cy] in pixels of the input video, got {list(options.K)}")
+        raise ValueError(
+            f"K must be [fx, fy, cx, cy] in pixels of the input video, got {list(options.K)}"
+        )
     if options.batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {options.batch_size}")
     if not 0 < options.min_depth < options.max_depth:
-        raise ValueError(f"need 0 < min_depth < max_depth, got {options.min_depth}, {options.max_depth}")
+        raise ValueError(
+            f"need 0 < min_depth < max_depth, got {options.min_depth}, {options.max_depth}"
+        )
     if options.refine_steps > 0 and not hasattr(predictor, "refining"):
-        raise TypeError(f"refine_steps > 0 needs a predictor with refining() / refinement_loss(); "
-                        f"{type(predictor).__name__} has none")
+        raise TypeError(
+            f"refine_steps > 0 needs a predictor with refining() / refinement_loss(); "
+            f"{type(predictor).__name__} has none"
+        )
     if options.mesh:
         require_open3d()
 
@@ -297,9 +315,18 @@ def reconstruct(
         if options.refine_steps > 0:
             started = time.perf_counter()
             report = refine(
-                predictor, read, len(indices), scale_intrinsics(K_native, sx, sy), options.refine_steps,
-                fixed_K=options.K is not None, lr=options.refine_lr, batch_size=options.refine_batch_size,
-                pool_size=options.refine_pool, device=device, seed=options.seed, progress=options.progress,
+                predictor,
+                read,
+                len(indices),
+                scale_intrinsics(K_native, sx, sy),
+                options.refine_steps,
+                fixed_K=options.K is not None,
+                lr=options.refine_lr,
+                batch_size=options.refine_batch_size,
+                pool_size=options.refine_pool,
+                device=device,
+                seed=options.seed,
+                progress=options.progress,
             )
             summary["refinement"] = report.to_dict() | {"seconds": time.perf_counter() - started}
         inference = _infer(predictor, read, indices, mask, stage, options, device)
@@ -316,7 +343,8 @@ def reconstruct(
         if predictor.predicts_intrinsics:
             K_estimate, spread = aggregate_intrinsics(K_pairs)
             intrinsics["per_pair"] = [
-                {"frames": [indices[k], indices[k + 1]], **_K_dict(K)} for k, K in enumerate(K_pairs)
+                {"frames": [indices[k], indices[k + 1]], **_K_dict(K)}
+                for k, K in enumerate(K_pairs)
             ]
             intrinsics["sequence_estimate"] = _K_dict(K_estimate) | {
                 "method": "median over the frame pairs",
@@ -326,7 +354,9 @@ def reconstruct(
             if options.K is None:
                 K_native, K_origin = K_estimate, "predicted"
         if K_origin == "default":
-            log.warning("no K given and the model does not predict K: using fx = fy = 0.8 W, centred")
+            log.warning(
+                "no K given and the model does not predict K: using fx = fy = 0.8 W, centred"
+            )
         K_model = scale_intrinsics(K_native, sx, sy)
         intrinsics |= {"source": K_origin, "K": _K_dict(K_native), "K_model": _K_dict(K_model)}
         io.write_json(stage / "intrinsics.json", intrinsics)
@@ -343,24 +373,37 @@ def reconstruct(
         io.write_matrices(stage / "trajectory_c2w.txt", c2w)
 
         voxel_size = options.voxel_size or AUTO_VOXEL_FRACTION * inference.median_depth
-        points, colours, cloud_info = _fuse(read, len(indices), stage, indices, c2w, K_model, voxel_size, options)
+        points, colours, cloud_info = _fuse(
+            read, len(indices), stage, indices, c2w, K_model, voxel_size, options
+        )
         io.write_ply(stage / "cloud.ply", points, colours, binary=options.binary_ply)
         summary["cloud"] = cloud_info
 
         labels = [f"frame {indices[p]}" for p in inference.preview_positions]
         write_preview(
-            stage / "preview.png", inference.preview_frames, inference.preview_depths, labels, c2w,
-            points, colours, inference.depth_limits,
+            stage / "preview.png",
+            inference.preview_frames,
+            inference.preview_depths,
+            labels,
+            c2w,
+            points,
+            colours,
+            inference.depth_limits,
             title=f"{Path(source.path).name}: {len(indices)} frames, K {K_origin}",
         )
         cv2.imwrite(str(stage / "mask.png"), mask.cpu().numpy().astype(np.uint8) * 255)
         summary |= {
-            "frames": {"count": len(indices), "first": indices[0], "last": indices[-1],
-                       "stride": options.stride, "fps": source.fps},
+            "frames": {
+                "count": len(indices),
+                "first": indices[0],
+                "last": indices[-1],
+                "stride": options.stride,
+                "fps": source.fps,
+            },
             "units": {
                 "depth_png": f"{io.DEPTH_UNIT_MM} mm per count, 0 = invalid",
                 "geometry": "depth-network units (mm under disp_to_depth), up to the unknown "
-                            "monocular scale; frame: first selected camera, x right, y down, z forward",
+                "monocular scale; frame: first selected camera, x right, y down, z forward",
                 "timestamps": "seconds" if source.fps else "frame index",
             },
             "intrinsics_source": K_origin,
@@ -388,12 +431,16 @@ def _frame_name(index: int) -> str:
 
 
 @torch.no_grad()
-def _infer(predictor, read, indices, mask, stage: Path, options: ReconstructOptions, device) -> _Inference:
+def _infer(
+    predictor, read, indices, mask, stage: Path, options: ReconstructOptions, device
+) -> _Inference:
     """Depth maps to disk; relative motion, K and preview thumbnails in memory."""
     (stage / "depth").mkdir()
     (stage / "depth_color").mkdir()
     n = len(indices)
-    preview = sorted(set(np.linspace(0, n - 1, min(options.preview_frames, n)).round().astype(int).tolist()))
+    preview = sorted(
+        set(np.linspace(0, n - 1, min(options.preview_frames, n)).round().astype(int).tolist())
+    )
     motions, skips, Ks = [], [], []
     frames_shown, depths_shown = [], []
     limits = median_depth = None
@@ -445,8 +492,16 @@ def _infer(predictor, read, indices, mask, stage: Path, options: ReconstructOpti
     )
 
 
-def _fuse(read, n: int, stage: Path, indices, c2w: Tensor, K: Tensor, voxel_size: float,
-          options: ReconstructOptions):
+def _fuse(
+    read,
+    n: int,
+    stage: Path,
+    indices,
+    c2w: Tensor,
+    K: Tensor,
+    voxel_size: float,
+    options: ReconstructOptions,
+):
     """Read the depth maps back, filter, accumulate; returns points, colours and statistics."""
     cloud = VoxelCloud(voxel_size, options.max_points)
     mesh = None
@@ -462,11 +517,18 @@ def _fuse(read, n: int, stage: Path, indices, c2w: Tensor, K: Tensor, voxel_size
     K = K.float()
     kept = total = 0
     for p in tqdm(range(n), desc="fusion", disable=not options.progress):
-        neighbours = [q for q in (p - 1, p + 1) if 0 <= q < n] if options.consistency_views > 0 else []
+        neighbours = (
+            [q for q in (p - 1, p + 1) if 0 <= q < n] if options.consistency_views > 0 else []
+        )
         depth = depth_at(p)
         keep = consistent_pixels(
-            depth, c2w[p], K, [depth_at(q) for q in neighbours], [c2w[q] for q in neighbours],
-            options.consistency_tol, options.consistency_views,
+            depth,
+            c2w[p],
+            K,
+            [depth_at(q) for q in neighbours],
+            [c2w[q] for q in neighbours],
+            options.consistency_tol,
+            options.consistency_views,
         )
         image = read(p)
         points, colours = frame_points(depth, image, c2w[p], K, keep)
@@ -477,10 +539,16 @@ def _fuse(read, n: int, stage: Path, indices, c2w: Tensor, K: Tensor, voxel_size
         kept += int(keep.sum())
         depths.pop(p - 1, None)
     points, colours, _ = cloud.result()
-    info = {"valid_pixels": total, "consistent_pixels": kept, "voxels": len(points),
-            "voxel_size": cloud.voxel_size}
+    info = {
+        "valid_pixels": total,
+        "consistent_pixels": kept,
+        "voxels": len(points),
+        "voxel_size": cloud.voxel_size,
+    }
     if options.outlier_std is not None:
-        inlier = remove_statistical_outliers(points, options.outlier_neighbours, options.outlier_std)
+        inlier = remove_statistical_outliers(
+            points, options.outlier_neighbours, options.outlier_std
+        )
         points, colours = points[inlier], colours[inlier]
         info["outliers_removed"] = int((~inlier).sum())
     info["points"] = len(points)

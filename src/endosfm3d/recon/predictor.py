@@ -42,7 +42,9 @@ def resolve_device(device: str | torch.device = "auto") -> torch.device:
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     device = torch.device(device)
     if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("device=cuda requested but CUDA is not available; use device=auto or cpu")
+        raise RuntimeError(
+            "device=cuda requested but CUDA is not available; use device=auto or cpu"
+        )
     return device
 
 

@@ -24,7 +24,9 @@ def depth_range(depths: Tensor, low: float = 2.0, high: float = 98.0) -> tuple[f
     valid = depths[depths > 0].float()
     if not len(valid):
         return 1.0, 2.0
-    sampled = valid[torch.randperm(len(valid), generator=torch.Generator().manual_seed(0))[:100_000]]
+    sampled = valid[
+        torch.randperm(len(valid), generator=torch.Generator().manual_seed(0))[:100_000]
+    ]
     near, far = torch.quantile(sampled, torch.tensor([low / 100, high / 100])).tolist()
     return near, max(far, near * 1.001)
 
@@ -99,7 +101,9 @@ def write_preview(
     # seen from above: image x to the right, the camera's forward axis z upwards; draw
     # low points (large y, the image's down direction) first so the upper surface shows
     order = np.argsort(-xyz[:, 1])
-    top_view.scatter(xyz[order, 0], xyz[order, 2], c=rgb[order], s=0.5, linewidths=0, rasterized=True)
+    top_view.scatter(
+        xyz[order, 0], xyz[order, 2], c=rgb[order], s=0.5, linewidths=0, rasterized=True
+    )
     top_view.plot(centres[:, 0], centres[:, 2], "-", color="crimson", lw=1.2, label="camera path")
     top_view.plot(centres[:1, 0], centres[:1, 2], "o", color="crimson", ms=4, label="first frame")
     top_view.set_aspect("equal", adjustable="datalim")
@@ -114,7 +118,9 @@ def write_preview(
         view = (xyz - centre) @ _view_rotation(30.0, 35.0).T
         path_view = (centres - centre) @ _view_rotation(30.0, 35.0).T
         order = np.argsort(-view[:, 2])
-        oblique.scatter(view[order, 0], -view[order, 1], c=rgb[order], s=0.8, linewidths=0, rasterized=True)
+        oblique.scatter(
+            view[order, 0], -view[order, 1], c=rgb[order], s=0.8, linewidths=0, rasterized=True
+        )
         oblique.plot(path_view[:, 0], -path_view[:, 1], "-", color="crimson", lw=1.0)
     oblique.set_aspect("equal", adjustable="datalim")
     oblique.set_xticks([])

@@ -106,10 +106,20 @@ def refine(
             return report
         optimizer = torch.optim.Adam(parameters, lr=lr)
         for _ in tqdm(range(steps), desc="refine", disable=not progress, leave=False):
-            chosen = torch.randint(len(targets), (min(batch_size, len(targets)),), generator=generator)
-            samples = torch.stack([
-                torch.stack([frames[targets[i] + o] for o in frame_ids]) for i in chosen.tolist()
-            ]).to(device).float() / 255.0
+            chosen = torch.randint(
+                len(targets), (min(batch_size, len(targets)),), generator=generator
+            )
+            samples = (
+                torch.stack(
+                    [
+                        torch.stack([frames[targets[i] + o] for o in frame_ids])
+                        for i in chosen.tolist()
+                    ]
+                )
+                .to(device)
+                .float()
+                / 255.0
+            )
             b = len(samples)
             batch = {
                 keys.FRAMES: samples,
@@ -120,7 +130,9 @@ def refine(
             }
             loss = predictor.refinement_loss(batch)
             if not loss.requires_grad:
-                log.warning("the refinement loss does not depend on the trainable parameters; skipping")
+                log.warning(
+                    "the refinement loss does not depend on the trainable parameters; skipping"
+                )
                 break
             if not torch.isfinite(loss):
                 raise FloatingPointError(

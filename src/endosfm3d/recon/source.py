@@ -65,11 +65,15 @@ def _to_frame(value: int | float | str | None, fps: float | None, name: str) -> 
         return None
     if isinstance(value, str) and value.strip().endswith("s"):
         if not fps:
-            raise ValueError(f"{name}={value!r} is in seconds but the frame rate is unknown; give fps=")
+            raise ValueError(
+                f"{name}={value!r} is in seconds but the frame rate is unknown; give fps="
+            )
         return int(math.floor(float(value.strip()[:-1]) * fps + 1e-9))
     number = float(value)
     if number != int(number):
-        raise ValueError(f"{name}={value!r}: frames must be whole numbers; write seconds as '{value}s'")
+        raise ValueError(
+            f"{name}={value!r}: frames must be whole numbers; write seconds as '{value}s'"
+        )
     return int(number)
 
 
@@ -102,7 +106,10 @@ def select_frames(
 
 
 def detect_endoscope_mask(
-    frames: Iterable[Tensor], threshold: float = 0.08, margin: float = 0.01, min_fraction: float = 0.1
+    frames: Iterable[Tensor],
+    threshold: float = 0.08,
+    margin: float = 0.01,
+    min_fraction: float = 0.1,
 ) -> Tensor:
     """The scope's field of view (H, W) bool from a few frames (see the module docs).
 
@@ -139,7 +146,10 @@ def detect_endoscope_mask(
         # (no black border on that side) is not eroded there
         region = cv2.erode(region.astype(np.uint8), kernel).astype(bool)
     if region.mean() < min_fraction:
-        log.warning("endoscope mask covers only %.1f%% of the image; using the whole image", 100 * region.mean())
+        log.warning(
+            "endoscope mask covers only %.1f%% of the image; using the whole image",
+            100 * region.mean(),
+        )
         return torch.ones(height, width, dtype=torch.bool)
     return torch.from_numpy(region)
 

@@ -101,7 +101,9 @@ def consistent_relative_poses(
     skip = torch.as_tensor(skip, dtype=torch.float64)
     n = len(rel)
     if skip.shape != (max(n - 1, 0), 4, 4):
-        raise ValueError(f"skip must be ({n - 1}, 4, 4) for {n} relative poses, got {tuple(skip.shape)}")
+        raise ValueError(
+            f"skip must be ({n - 1}, 4, 4) for {n} relative poses, got {tuple(skip.shape)}"
+        )
     inv_rel = invert_pose(rel)
     report = ConsistencyReport()
     if n >= 2:

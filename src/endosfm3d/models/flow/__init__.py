@@ -50,6 +50,7 @@ class AppearanceFlowOutput:
 
     def chunk(self, n: int) -> list[AppearanceFlowOutput]:
         """Split a batched output into ``n`` outputs along the batch dimension."""
+
         def split(tensors: list[Tensor]) -> list[list[Tensor]]:
             return list(zip(*(t.chunk(n) for t in tensors)))
 
