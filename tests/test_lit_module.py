@@ -97,15 +97,14 @@ def test_batched_pose_and_flow_calls_equal_per_pair_calls(tmp_path):
             torch.testing.assert_close(flows[offset].visibility, single.visibility)
 
 
-@pytest.mark.parametrize("switch", ["recompute_photometric", "channels_last"])
+@pytest.mark.parametrize("switch", ["loss.recompute_photometric", "model.channels_last"])
 def test_execution_switches_keep_loss_and_gradients(tmp_path, switch):
     results = []
     for value in (True, False):
-        model, cfg = _model(tmp_path, f"model.{switch}={value}")
+        model, cfg = _model(tmp_path, f"{switch}={value}")
         model.eval()
         _, batch = _batch(cfg)
-        out = model(batch)
-        loss = model.main_loss(batch, out, model.run_flow(batch))["loss"]
+        loss = model.losses(batch)[0]["loss"]
         loss.backward()
         results.append(
             (

@@ -8,7 +8,7 @@ import torch
 from config_helpers import CONF_DIR, compose_train
 from hydra.utils import instantiate
 
-from endosfm3d.lit_module import load_model
+from endosfm3d.checkpoint import load_model
 from endosfm3d.train import train
 
 EXPERIMENTS = sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml"))

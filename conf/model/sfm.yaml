@@ -7,13 +7,12 @@ defaults:
   - _self_
 
 _target_: endosfm3d.lit_module.SfMLitModule
-loss: ${loss}
+objective: ${loss}
 frame_ids: ${data.frame_ids}
 min_depth: 0.1
 max_depth: 150.0
 alternating: true
 channels_last: true
-recompute_photometric: true
 optimizer:
   _target_: torch.optim.Adam
   _partial_: true

@@ -31,7 +31,8 @@ from tqdm import tqdm
 
 from endosfm3d.data.base import Trajectory, resize_image
 from endosfm3d.geometry import invert_pose
-from endosfm3d.lit_module import SfMLitModule, load_model
+from endosfm3d.checkpoint import load_model
+from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
     DepthMetrics,

@@ -1,4 +1,4 @@
-"""SfMLitModule: wires depth, pose-intrinsics and flow nets -> geometry -> losses -> logging.
+"""SfMLitModule: wires depth, pose-intrinsics and flow nets -> geometry -> objective -> logging.
 
 One training step (AF-SfMLearner's alternating scheme when a flow model is present):
 
@@ -18,33 +18,23 @@ Without a flow model (``model/flow=none``) only the main step runs, Monodepth2-s
 from __future__ import annotations
 
 import logging
-import warnings
 from collections.abc import Callable, Sequence
 
 import lightning as L
 import torch
 import torch.nn.functional as F
-from omegaconf import DictConfig, OmegaConf
 from torch import Tensor, nn
-from torch.utils.checkpoint import checkpoint as activation_checkpoint
 
 from endosfm3d.batch import Batch, SfMOutput
 from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle, warp_image
-from endosfm3d.losses import (
-    LossConfig,
-    edge_aware_smoothness,
-    masked_mean,
-    min_reprojection,
-    photometric_error,
-)
-from endosfm3d.losses.appearance import flow_smoothness, residual_smoothness, transform_constraint
+from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
-from endosfm3d.models.depth.depth_anything import RandomWeightsWarning
 from endosfm3d.models.flow import AppearanceFlowOutput
 
 log = logging.getLogger(__name__)
 
 INTRINSICS_SOURCES = ("fixed", "predicted")
+# checkpoint entries beside Lightning's: the resolved run config and the RNG states
 CONFIG_KEY = "endosfm3d_config"
 RNG_KEY = "endosfm3d_rng_states"
 
@@ -63,7 +53,8 @@ class SfMLitModule(L.LightningModule):
         intrinsics: "fixed" warps with the dataset's K; "predicted" with the head's K.
         adapter: applied to the depth net once (``adapter.apply(depth)``); None trains all.
         flow: optional AF-SfMLearner appearance-flow model (position + transform nets).
-        loss: loss weights, see :class:`endosfm3d.losses.LossConfig`.
+        objective: the training objective (:class:`endosfm3d.losses.Objective`); None: the
+            photometric reprojection term alone.
         optimizer: partial optimiser for the main step (``params -> Optimizer``).
         flow_optimizer: partial optimiser for the flow step (defaults to ``optimizer``).
         scheduler: partial LR scheduler applied to every optimiser, stepped per epoch.
@@ -78,9 +69,6 @@ class SfMLitModule(L.LightningModule):
         channels_last: run the nets on NHWC tensors (weights and inputs), which oneDNN
             convolves faster on CPU (measured: ResNet flow nets -12 %, DA2 -7 % per forward +
             backward at 256x320); the same results up to float rounding.
-        recompute_photometric: keep only the inputs of each photometric error for backward
-            and recompute its SSIM there (``torch.utils.checkpoint``): the full-resolution
-            SSIM intermediates of every scale and source otherwise dominate peak memory.
     """
 
     def __init__(
@@ -90,7 +78,7 @@ class SfMLitModule(L.LightningModule):
         intrinsics: str = "fixed",
         adapter=None,
         flow: nn.Module | None = None,
-        loss: LossConfig | DictConfig | dict | None = None,
+        objective: Objective | None = None,
         optimizer: Callable | None = None,
         flow_optimizer: Callable | None = None,
         scheduler: Callable | None = None,
@@ -101,7 +89,6 @@ class SfMLitModule(L.LightningModule):
         max_depth: float = 150.0,
         lr_multipliers: dict[str, float] | None = None,
         channels_last: bool = True,
-        recompute_photometric: bool = True,
     ):
         super().__init__()
         if intrinsics not in INTRINSICS_SOURCES:
@@ -114,9 +101,7 @@ class SfMLitModule(L.LightningModule):
         self.pose = pose
         self.flow = flow
         self.intrinsics = intrinsics
-        if isinstance(loss, DictConfig):
-            loss = OmegaConf.to_container(loss)
-        self.loss_cfg = loss if isinstance(loss, LossConfig) else LossConfig(**(loss or {}))
+        self.objective = objective or Objective({"photometric": PhotometricReprojection()})
         self.optimizer_factory = optimizer or (lambda params: torch.optim.Adam(params, lr=1e-4))
         self.flow_optimizer_factory = flow_optimizer or self.optimizer_factory
         self.scheduler_factory = scheduler
@@ -133,7 +118,6 @@ class SfMLitModule(L.LightningModule):
                 raise ValueError(f"model.lr_multipliers: no trainable parameter under {prefix!r}")
         self.run_config: dict | None = None
         self.automatic_optimization = False
-        self.recompute_photometric = recompute_photometric
         self.memory_format = torch.channels_last if channels_last else torch.contiguous_format
         self.to(memory_format=self.memory_format)
 
@@ -214,20 +198,6 @@ class SfMLitModule(L.LightningModule):
         out.K = out.K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
         return out
 
-    # ----------------------------------------------------------------------------- losses
-    def photometric(self, pred: Tensor, target: Tensor) -> Tensor:
-        """:func:`photometric_error` with this run's alpha, recomputed in backward if asked."""
-        alpha = self.loss_cfg.ssim_alpha
-        if (
-            self.recompute_photometric
-            and torch.is_grad_enabled()
-            and (pred.requires_grad or target.requires_grad)
-        ):
-            return activation_checkpoint(
-                photometric_error, pred, target, alpha, use_reentrant=False
-            )
-        return photometric_error(pred, target, alpha)
-
     def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
         """The appearance-flow branch for every source frame, in one batched call (see
         :meth:`predict_motions`)."""
@@ -243,89 +213,28 @@ class SfMLitModule(L.LightningModule):
         out = self.flow(*pairs(batch.frames), *pairs(batch.frames_aug))
         return dict(zip(self.frame_ids[1:], out.chunk(n)))
 
-    def flow_loss(self, batch: Batch, flow_out: dict[int, AppearanceFlowOutput]) -> Tensor:
-        """AF-SfMLearner's position objective: registrations vs the (detached) refined target."""
-        target = batch.frames[:, 0]
-        total = target.new_zeros(())
-        num_scales = self.flow.num_scales
-        for s in range(num_scales):
-            image_s = F.interpolate(target, scale_factor=0.5**s, mode="area") if s else target
-            for out in flow_out.values():
-                error = self.photometric(out.registrations[s], out.refined[s].detach())
-                total = total + masked_mean(error, out.visibility) / len(flow_out)
-                total = total + self.loss_cfg.position_smoothness * (
-                    flow_smoothness(out.flows[s], image_s) / len(flow_out) / 2**s
-                )
-        return total / num_scales
-
-    def main_loss(
-        self, batch: Batch, out: SfMOutput, flow_out: dict[int, AppearanceFlowOutput] | None
-    ) -> dict[str, Tensor]:
-        """The depth / pose(-intrinsics) / transform objective averaged over scales, by term."""
-        cfg = self.loss_cfg
-        target = batch.frames[:, 0]
-        sources = list(enumerate(self.frame_ids[1:], start=1))
-        num_scales = len(out.depths)
-        sums = {"photometric": 0.0, "disparity_smoothness": 0.0}
-        if flow_out is not None:
-            sums |= {"transform_constraint": 0.0, "transform_smoothness": 0.0}
-            for out_f in flow_out.values():
-                # L_ax against the finest registration, L_rs per scale (AF-SfMLearner)
-                for s in range(num_scales):
-                    sums["transform_constraint"] += transform_constraint(
-                        out_f.refined[s], out_f.registrations[0], out_f.visibility
-                    ) / len(sources)
-                    sums["transform_smoothness"] += residual_smoothness(
-                        out_f.transforms[s], target, out_f.registrations[s], out_f.visibility
-                    ) / len(sources)
-        # the unwarped sources' errors are the same at every scale (all at full resolution)
-        identity_errors = (
-            [self.photometric(batch.frames[:, i], target) for i, _ in sources]
-            if cfg.automask
-            else []
-        )
-        for s in range(num_scales):
-            errors, masks = [], []
-            for _, offset in sources:
-                reference, mask = target, None
-                if flow_out is not None:
-                    reference, mask = flow_out[offset].refined[s], flow_out[offset].visibility
-                errors.append(self.photometric(out.warped[(offset, s)], reference))
-                masks.append(mask)
-            if cfg.min_reprojection or cfg.automask:
-                error, automask = min_reprojection(errors, identity_errors or None)
-                sums["photometric"] += masked_mean(error, automask if cfg.automask else None)
-            else:
-                sums["photometric"] += sum(masked_mean(e, m) for e, m in zip(errors, masks)) / len(
-                    errors
-                )
-            disp = out.disparities[s]
-            image_s = F.interpolate(target, size=disp.shape[-2:], mode="area")
-            sums["disparity_smoothness"] += edge_aware_smoothness(disp, image_s) / 2**s
-        terms = {k: v / num_scales for k, v in sums.items()}
-        weights = {
-            "photometric": 1.0,
-            "disparity_smoothness": cfg.disparity_smoothness,
-            "transform_constraint": cfg.transform_constraint,
-            "transform_smoothness": cfg.transform_smoothness,
-        }
-        terms["loss"] = sum(weights[k] * v for k, v in terms.items())
-        return terms
+    def losses(self, batch: Batch) -> tuple[dict[str, Tensor], SfMOutput, dict | None]:
+        """The objective's terms for a batch, with the forward outputs they came from."""
+        out = self(batch)
+        flow_out = self.run_flow(batch) if self.flow is not None else None
+        return self.objective(batch, out, flow_out), out, flow_out
 
     # ---------------------------------------------------------------------- Lightning hooks
-    def training_step(self, batch: dict, batch_idx: int) -> Tensor:
-        # the previous step's tensors were for the callbacks of its batch end: free them first
-        self.last_train_output = None
+    def training_step(self, batch: dict, batch_idx: int) -> dict:
+        """One (or AF-SfMLearner's two) optimiser steps.
+
+        Returns:
+            ``{"loss", "batch", "output", "flow"}``: the main loss and the batch's
+            :class:`Batch`, :class:`SfMOutput` and appearance-flow outputs, which Lightning
+            hands to the callbacks' ``on_train_batch_end`` (the image logger draws them).
+        """
         b = Batch.from_dict(batch)
         optimizers = self.optimizers()
         optimizers = optimizers if isinstance(optimizers, list) else [optimizers]
-        out = self(b)
-        flow_out = self.run_flow(b) if self.flow is not None else None
-        terms = self.main_loss(b, out, flow_out)
+        terms, out, flow_out = self.losses(b)
         loss = terms["loss"]
         step = (batch_idx + 1) % self.accumulate_grad_batches == 0 or self.trainer.is_last_batch
-        if flow_out is not None:
-            terms["flow"] = self.flow_loss(b, flow_out)
+        if "flow" in terms:
             # the two objectives share no parameter (the transform net sees the registration
             # detached), so one forward serves both optimiser steps
             if self.alternating:
@@ -342,8 +251,7 @@ class SfMLitModule(L.LightningModule):
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
         if self.intrinsics == "predicted":
             self._log_intrinsics("train", out.K_pred, b)
-        self.last_train_output = (b, out, flow_out)
-        return loss.detach()
+        return {"loss": loss.detach(), "batch": b, "output": out, "flow": flow_out}
 
     def _step(self, optimizer, loss: Tensor, name: str, step: bool = True) -> None:
         if not torch.isfinite(loss):
@@ -380,9 +288,7 @@ class SfMLitModule(L.LightningModule):
     def _eval_step(self, batch: dict, stage: str) -> dict:
         b = Batch.from_dict(batch)
         b.frames_aug = b.frames
-        out = self(b)
-        flow_out = self.run_flow(b) if self.flow is not None else None
-        terms = self.main_loss(b, out, flow_out)
+        terms, out, flow_out = self.losses(b)
         bs = b.frames.shape[0]
         self.log(f"{stage}/loss", terms["loss"], prog_bar=True, batch_size=bs, sync_dist=True)
         self.log(f"{stage}/photometric", terms["photometric"], batch_size=bs, sync_dist=True)
@@ -437,34 +343,3 @@ class SfMLitModule(L.LightningModule):
         torch.set_rng_state(states["torch"])
         if states["cuda"] and len(states["cuda"]) == torch.cuda.device_count():
             torch.cuda.set_rng_state_all(states["cuda"])
-
-
-def load_model(ckpt_path: str, map_location="cpu") -> tuple[SfMLitModule, dict]:
-    """Rebuild a trained model from a checkpoint alone (it stores the resolved config).
-
-    Returns:
-        the model in eval mode and the run's resolved config.
-    """
-    from hydra.utils import instantiate
-
-    checkpoint = torch.load(ckpt_path, map_location=map_location, weights_only=False)
-    if CONFIG_KEY not in checkpoint or "state_dict" not in checkpoint:
-        raise ValueError(
-            f"{ckpt_path} is not an endosfm3d training checkpoint (no '{CONFIG_KEY}' / 'state_dict')"
-        )
-    config = checkpoint[CONFIG_KEY]
-    model_cfg = OmegaConf.create(config["model"])
-    # the state dict holds every weight: skip re-reading pretrained files that may not exist here
-    for node in (
-        model_cfg.get("depth"),
-        model_cfg.get("pose"),
-        *(model_cfg.get("flow") or {}).values(),
-    ):
-        if isinstance(node, DictConfig) and "weights" in node:
-            node.weights = None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", RandomWeightsWarning)
-        model = instantiate(model_cfg, _convert_="partial")
-    model.load_state_dict(checkpoint["state_dict"], strict=True)
-    model.run_config = config
-    return model.eval(), config

@@ -17,7 +17,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from endosfm3d.lit_module import load_model
+from endosfm3d.checkpoint import load_model
 from endosfm3d.recon import (
     FrameSource,
     NetworkPredictor,
@@ -37,7 +37,7 @@ def options_from_config(cfg: DictConfig, size: tuple[int, int] | None) -> Recons
 
 
 def load_checkpoint_model(ckpt_path: str | Path):
-    """:func:`endosfm3d.lit_module.load_model` with errors that name the file."""
+    """:func:`endosfm3d.checkpoint.load_model` with errors that name the file."""
     path = Path(ckpt_path)
     if not path.is_file():
         raise FileNotFoundError(f"ckpt_path {path} does not exist")

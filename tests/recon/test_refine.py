@@ -3,7 +3,7 @@
 The model is a real SfMLitModule whose depth net returns ground-truth disparity and whose
 pose net returns the ground-truth motion with a learnable K (4 parameters, normalised by
 the image size), so refinement runs the same code as with trained networks: the
-NetworkPredictor, the batch layout and the model's own main_loss.
+NetworkPredictor, the batch layout and the model's own objective.
 """
 
 import json
@@ -17,6 +17,7 @@ from torch import nn
 from endosfm3d.data.synthetic.renderer import SequenceConfig, render_sequence
 from endosfm3d.geometry import make_intrinsics, relative_pose
 from endosfm3d.lit_module import SfMLitModule
+from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.models.pose.pose_intrinsics import PoseIntrinsicsOutput
 from endosfm3d.recon import FrameSource, NetworkPredictor, ReconstructOptions, reconstruct
 from endosfm3d.recon.refine import sample_pool
@@ -99,7 +100,7 @@ def test_refinement_moves_K_towards_the_truth(plain_video, tmp_path):
         GroundTruthDepthNet(sequence, lookup),
         GroundTruthMotionLearnableK(sequence, lookup, K_init),
         intrinsics="predicted",
-        loss={"disparity_smoothness": 0.0},
+        objective=Objective({"photometric": PhotometricReprojection()}),
     )
     options = ReconstructOptions(refine_steps=60, refine_lr=0.01, progress=False, device="cpu")
     summary = reconstruct(source, NetworkPredictor(model), tmp_path / "out", options)

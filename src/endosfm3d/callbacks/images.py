@@ -1,7 +1,7 @@
 """Pictures of training and validation, for TensorBoard, W&B and plain PNG files.
 
 :class:`ImageLogger` draws, every ``every_n_steps`` optimiser steps, one row per sample of
-the last training batch (``SfMLitModule.last_train_output``):
+the last training batch (what ``SfMLitModule.training_step`` returns):
 
     target | disparity | warped source | appearance residual (with a flow model) | mask | photometric error
 
@@ -294,17 +294,15 @@ class ImageLogger(L.Callback):
             self._last_step is not None and step - self._last_step < self.every_n_steps
         ):
             return
-        last = getattr(pl_module, "last_train_output", None)
-        if last is None:
+        if not isinstance(outputs, dict) or "batch" not in outputs:
             return
         self._last_step = step
-        b, out, flow = last
         panel = training_panel(
-            b,
-            out,
-            flow,
+            outputs["batch"],
+            outputs["output"],
+            outputs["flow"],
             tuple(pl_module.frame_ids),
-            pl_module.loss_cfg.ssim_alpha,
+            pl_module.objective.ssim_alpha,
             self.max_samples,
         )
         self._publish(trainer, "train/images", panel, "step")

@@ -112,10 +112,7 @@ class NetworkPredictor:
             self.model.intrinsics = intrinsics
 
     def refinement_loss(self, batch: dict) -> Tensor:
-        """The model's own training objective (``main_loss``) on a batch dict in the
+        """The model's own training objective (its main-step loss) on a batch dict in the
         :mod:`endosfm3d.batch` layout."""
-        b = Batch.from_dict(batch)
         with self._autocast():
-            out = self.model(b)
-            flow_out = self.model.run_flow(b) if self.model.flow is not None else None
-            return self.model.main_loss(b, out, flow_out)["loss"].float()
+            return self.model.losses(Batch.from_dict(batch))[0]["loss"].float()
