@@ -29,9 +29,9 @@ from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
+from endosfm3d.checkpoint import load_model
 from endosfm3d.data.base import Trajectory, resize_image
 from endosfm3d.geometry import invert_pose
-from endosfm3d.checkpoint import load_model
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,

@@ -47,8 +47,8 @@ from torch import Tensor
 from torchmetrics.functional import pearson_corrcoef
 
 from endosfm3d import batch as keys
-from endosfm3d.eval import evaluate, predict_trajectory
 from endosfm3d.checkpoint import load_model
+from endosfm3d.eval import evaluate, predict_trajectory
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
     INTRINSICS_COLUMNS,
