@@ -1,4 +1,4 @@
-"""C3VD loader: column-major poses, depth units, Scaramuzza undistortion, splits."""
+"""C3VD loader: column-major poses, depth units, undistorted frames, splits."""
 
 from __future__ import annotations
 
@@ -8,7 +8,6 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from scipy.ndimage import map_coordinates
 
 from endosfm3d import batch as keys
 from endosfm3d.data.base import DatasetLayoutError
@@ -18,10 +17,8 @@ from endosfm3d.data.c3vd import (
     C3VDDataset,
     read_c3vd_depth,
     read_c3vd_poses,
-    scaramuzza_project,
-    scaramuzza_unproject,
-    undistortion_maps,
 )
+from endosfm3d.geometry import scaramuzza_project
 
 SCALE = 0.1  # fixture frames are 135 x 108, the calibration scaled by 0.1
 HEIGHT, WIDTH = 108, 135
@@ -52,16 +49,6 @@ def write_c3vd_sequence(
     return written
 
 
-def _forward(camera, sensor_xy):
-    """Scaramuzza forward model by hand: sensor point -> (ray, pixel)."""
-    x, y = sensor_xy
-    a0, a2, a3, a4 = camera.coefficients
-    rho = np.hypot(x, y)
-    ray = np.array([x, y, a0 + a2 * rho**2 + a3 * rho**3 + a4 * rho**4])
-    c, d, e = camera.stretch
-    return ray, np.array([c * x + d * y + camera.cx, e * x + y + camera.cy])
-
-
 def test_pose_txt_is_column_major_with_translation_in_values_13_to_15(tmp_path):
     path = tmp_path / "pose.txt"
     path.write_text("0,1,0,0, -1,0,0,0, 0,0,1,0, 5,6,7,1\n1,0,0,0,0,1,0,0,0,0,1,0,0,0,0,1\n")
@@ -90,47 +77,10 @@ def test_depth_of_the_wrong_bit_depth_is_named(tmp_path):
         read_c3vd_depth(path)
 
 
-def test_projection_inverts_unprojection_and_matches_the_forward_model():
-    pixels = np.random.default_rng(0).uniform([100, 80], [1250, 1000], (500, 2))
-    back = scaramuzza_project(scaramuzza_unproject(pixels, C3VD_CAMERA), C3VD_CAMERA)
-    np.testing.assert_allclose(back, pixels, atol=1e-6)
-    ray, pixel = _forward(C3VD_CAMERA, (300.0, -200.0))
-    np.testing.assert_allclose(scaramuzza_project(ray, C3VD_CAMERA), pixel, atol=1e-6)
-    np.testing.assert_allclose(
-        scaramuzza_project(np.array([0.0, 0, 1]), C3VD_CAMERA), [679.0448, 543.4759]
-    )
-    # The reference figure: a ray at ~41 degrees lands 500 px off-centre.
-    ray, _ = _forward(C3VD_CAMERA, (500.0, 0.0))
-    assert np.degrees(np.arctan2(500.0, ray[2])) == pytest.approx(41.3, abs=0.1)
-
-
-def test_scaled_calibration_describes_the_resized_image():
-    small = C3VD_CAMERA.scaled(SCALE)
-    pixels = np.random.default_rng(1).uniform([100, 80], [1250, 1000], (50, 2))
-    rays_full = scaramuzza_unproject(pixels, C3VD_CAMERA)
-    rays_small = scaramuzza_unproject(pixels * SCALE, small)
-    np.testing.assert_allclose(
-        rays_small / rays_small[:, 2:], rays_full / rays_full[:, 2:], atol=1e-9
-    )
-
-
-def test_undistortion_maps_centre_to_distortion_centre_and_a_ray_to_its_pinhole_projection():
-    focal, height, width = 769.2436, 1079, 1349  # odd: the centre is a pixel centre
-    map_x, map_y = undistortion_maps(C3VD_CAMERA, focal, width / 2, height / 2, height, width)
-    centre = (height // 2, width // 2)
-    np.testing.assert_allclose(
-        [map_x[centre] + 0.5, map_y[centre] + 0.5], [679.0448, 543.4759], atol=1e-3
-    )
-    ray, raw_pixel = _forward(C3VD_CAMERA, (300.0, -200.0))
-    u, v = focal * ray[0] / ray[2] + width / 2, focal * ray[1] / ray[2] + height / 2
-    at = np.array([[v - 0.5], [u - 0.5]])
-    mapped = [map_coordinates(m.astype(np.float64), at, order=1)[0] + 0.5 for m in (map_x, map_y)]
-    np.testing.assert_allclose(mapped, raw_pixel, atol=0.02)
-
-
 def test_undistorted_frame_moves_a_blob_to_its_pinhole_projection(tmp_path):
     small = C3VD_CAMERA.scaled(SCALE)
-    ray, raw_pixel = _forward(small, (30.0, -20.0))
+    ray = np.array([30.0, -20.0, small.polynomial(np.hypot(30.0, -20.0))])
+    raw_pixel = scaramuzza_project(ray, small)
     folder = tmp_path / "cecum_t1_a"
     folder.mkdir()
     v, u = np.mgrid[:HEIGHT, :WIDTH] + 0.5

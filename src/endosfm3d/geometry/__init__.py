@@ -1,4 +1,4 @@
-"""Pure geometry over tensors: cameras, rigid motion and image warping."""
+"""Pure geometry: pinhole and omnidirectional cameras, rigid motion and image warping."""
 
 from endosfm3d.geometry.camera import (
     backproject,
@@ -10,6 +10,12 @@ from endosfm3d.geometry.camera import (
     project,
     scale_intrinsics,
 )
+from endosfm3d.geometry.omnidirectional import (
+    ScaramuzzaCamera,
+    scaramuzza_project,
+    scaramuzza_unproject,
+    undistortion_maps,
+)
 from endosfm3d.geometry.pose import (
     compose,
     invert_pose,
@@ -18,7 +24,6 @@ from endosfm3d.geometry.pose import (
     transform_points,
 )
 from endosfm3d.geometry.warp import (
-    flow_from_pixels,
     reproject,
     sample,
     warp_by_flow,
@@ -26,10 +31,10 @@ from endosfm3d.geometry.warp import (
 )
 
 __all__ = [
+    "ScaramuzzaCamera",
     "backproject",
     "compose",
     "disp_to_depth",
-    "flow_from_pixels",
     "intrinsics_from_normalized",
     "intrinsics_pyramid",
     "invert_pose",
@@ -41,7 +46,10 @@ __all__ = [
     "reproject",
     "sample",
     "scale_intrinsics",
+    "scaramuzza_project",
+    "scaramuzza_unproject",
     "transform_points",
+    "undistortion_maps",
     "warp_by_flow",
     "warp_image",
 ]

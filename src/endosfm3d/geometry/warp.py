@@ -57,6 +57,7 @@ def warp_image(
     depth: Tensor,
     T_source_from_target: Tensor,
     K: Tensor,
+    K_source: Tensor | None = None,
     padding_mode: str = "border",
 ) -> tuple[Tensor, Tensor]:
     """Synthesise the target view from a source image, the target depth and the motion.
@@ -65,14 +66,17 @@ def warp_image(
         source: (B, C, H, W) source image.
         depth: (B, 1, H, W) target depth.
         T_source_from_target: (B, 4, 4).
-        K: (B, 3, 3) intrinsics at this resolution.
+        K: (B, 3, 3) intrinsics of the target at this resolution (it is backprojected with
+            them).
+        K_source: (B, 3, 3) intrinsics of the source (it is projected with them); None: the
+            same camera, ``K``. A zooming camera has a different K per frame.
         padding_mode: ``grid_sample`` padding.
 
     Returns:
         warped image (B, C, H, W) and a validity mask (B, 1, H, W): the sample fell inside the
         source image in front of the camera.
     """
-    pixels, z = reproject(depth, T_source_from_target, K, K)
+    pixels, z = reproject(depth, T_source_from_target, K, K if K_source is None else K_source)
     warped = sample(source, pixels, padding_mode)
     _, _, h, w = source.shape
     inside = (
@@ -82,13 +86,6 @@ def warp_image(
         & (pixels[:, 1:2] <= h)
     )
     return warped, (inside & (z > 0)).to(source.dtype)
-
-
-def flow_from_pixels(pixels: Tensor) -> Tensor:
-    """Optical flow (B, 2, H, W) in pixels: the sampling positions minus the pixel grid."""
-    _, _, h, w = pixels.shape
-    grid = pixel_grid(h, w, device=pixels.device, dtype=pixels.dtype)[:2]
-    return pixels - grid.unsqueeze(0)
 
 
 def warp_by_flow(image: Tensor, flow: Tensor, padding_mode: str = "border") -> Tensor:
