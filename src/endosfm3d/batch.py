@@ -12,8 +12,11 @@ Image and camera conventions used everywhere in endosfm3d:
   these coordinates. With this convention resizing an image by s scales K's first two rows
   by exactly s, and sampling uses ``grid_sample(..., align_corners=False)``.
 * K is a 3x3 pinhole matrix in pixels of the image it accompanies.
-* Poses are 4x4 camera-to-world matrices; relative poses ``T_target_from_source`` map
-  points in the source camera frame into the target camera frame.
+* Ground-truth poses (``pose_gt``) are 4x4 camera-to-world matrices. A relative pose is
+  named after what it maps: ``T_a_from_b`` takes points in camera b's frame into camera a's.
+  The model predicts ``T_source_from_target``, the motion that
+  ``geometry.warp_image(source, depth, T_source_from_target, K)`` needs to bring a source
+  frame into the target view.
 * Depth is z along the optical axis in millimetres; 0 marks invalid ground truth.
 
 Sample keys (F = number of frame ids, S = number of scales):
@@ -75,28 +78,27 @@ class Batch:
             pose_gt=sample.get(POSE_GT),
         )
 
-    @property
-    def target(self) -> Tensor:
-        """Target frame (B, 3, H, W)."""
-        return self.frames[:, 0]
-
-    @property
-    def num_scales(self) -> int:
-        return self.K.shape[1]
-
 
 @dataclass
 class SfMOutput:
     """What one forward pass of the SfM model produces for a batch.
 
     Attributes:
-        disparities: per scale, sigmoid disparity (B, 1, H / 2**s, W / 2**s).
-        depths: per scale, depth from ``disp_to_depth`` upsampled to full resolution.
-        poses: per source frame id, ``T_target_from_source`` (B, 4, 4).
-        K: intrinsics used for warping at full resolution (B, 3, 3).
-        K_pred: intrinsics predicted by the pose-intrinsics head (B, 3, 3), if any.
-        warped: per (source frame id, scale), the source image warped into the target (B, 3, H, W).
-        extras: everything the optional flow networks add (flows, masks, refined images).
+        disparities: per scale s, the depth net's sigmoid disparity (B, 1, H / 2**s, W / 2**s).
+        depths: per scale s, ``disp_to_depth`` of that disparity bilinearly upsampled to full
+            resolution, (B, 1, H, W).
+        poses: per source frame id (offset), ``T_source_from_target`` (B, 4, 4): maps points in
+            the target camera's frame into the source camera's (see the module docstring).
+        K: the target's intrinsics the warp used, at full resolution (B, 3, 3): the batch's
+            scale-0 K unless the model estimates intrinsics.
+        K_pred: the pose net's intrinsics-head K (B, 3, 3), averaged over the source pairs; set
+            whether or not the warp uses it.
+        warped: per (source frame id, scale s), the source image warped into the target view
+            with ``depths[s]``, (B, 3, H, W).
+        extras: further per-pair tensors, keyed by tuples that start with their name. The model
+            always writes ``("valid", source frame id, scale s)``: the warp-validity mask
+            (B, 1, H, W) of ``warped[(source frame id, s)]``, 1 where the sample fell inside the
+            source image in front of the camera.
     """
 
     disparities: list[Tensor]
