@@ -1,9 +1,10 @@
 """Monocular depth evaluation: per-image alignment, the seven standard errors, a Metric.
 
-The community protocol (Monodepth2 and the endoscopy peers, REFERENCE section 3): resize the
-predicted disparity to the ground-truth resolution, take ``depth = 1 / disp``, keep pixels with
-``min_depth < gt < max_depth``, scale each prediction by ``median(gt) / median(pred)``, clamp it
-to ``[min_depth, max_depth]``, compute the errors per image and average them over images.
+The community protocol (Monodepth2, Godard et al. 2019, as the SCARED peers AF-SfMLearner,
+Shao et al. 2022, and EndoDAC, Cui et al. 2024, run it): resize the predicted disparity to the
+ground-truth resolution, take ``depth = 1 / disp``, keep pixels with ``min_depth < gt <
+max_depth``, scale each prediction by ``median(gt) / median(pred)``, clamp it to
+``[min_depth, max_depth]``, compute the errors per image and average them over images.
 """
 
 from __future__ import annotations
