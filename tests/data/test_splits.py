@@ -5,9 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from endosfm3d.data.c3vd import read_sequence_split
-from endosfm3d.data.scared import check_disjoint_splits, load_gt_poses, read_scared_split
-from endosfm3d.data.splits import read_split, resolve_split_file, shipped_splits_dir
+from endosfm3d.data.scared import check_disjoint_splits, load_gt_poses
+from endosfm3d.data.splits import (
+    read_scared_split,
+    read_sequence_split,
+    read_split,
+    resolve_split_file,
+    shipped_splits_dir,
+)
 
 SHIPPED_SCARED = {
     "train_files.txt": 15351,

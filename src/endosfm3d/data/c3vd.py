@@ -58,7 +58,7 @@ from endosfm3d.data.base import (
     Trajectory,
     read_image,
 )
-from endosfm3d.data.splits import read_split, resolve_split_file
+from endosfm3d.data.splits import read_sequence_split, resolve_split_file
 from endosfm3d.geometry.camera import make_intrinsics, scale_intrinsics
 from endosfm3d.geometry.omnidirectional import ScaramuzzaCamera, undistortion_maps
 from endosfm3d.geometry.pose import relative_pose
@@ -451,8 +451,3 @@ class C3VDDataModule(SfMDataModule):
                 Trajectory(name.removesuffix(_SPLIT_SUFFIX), dataset, gt_relative, K)
             )
         return trajectories
-
-
-def read_sequence_split(path: str | os.PathLike) -> list[str]:
-    """Sequence names, one per line."""
-    return [line.fields[0] for line in read_split(path, num_fields=1)]

@@ -39,9 +39,8 @@ from endosfm3d.data.scared import (
     load_gt_poses,
     read_camera_pose,
     read_scared_depth,
-    read_scared_split,
 )
-from endosfm3d.data.splits import resolve_split_file
+from endosfm3d.data.splits import read_scared_split, resolve_split_file
 
 __all__ = ["export_scared_depths", "export_scared_poses", "load_gt_depths", "load_gt_poses", "main"]
 

@@ -45,11 +45,9 @@ from __future__ import annotations
 import json
 import logging
 import os
-import re
 import struct
 import zipfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -64,7 +62,12 @@ from endosfm3d.data.base import (
     Trajectory,
     read_image,
 )
-from endosfm3d.data.splits import SplitLine, read_split, resolve_split_file
+from endosfm3d.data.splits import (
+    SCARED_FOLDER,
+    ScaredFrame,
+    read_scared_split,
+    resolve_split_file,
+)
 from endosfm3d.geometry.camera import intrinsics_from_normalized
 
 log = logging.getLogger(__name__)
@@ -86,31 +89,7 @@ LAYOUTS: dict[str, dict[str, str]] = {
 
 _CAMERA = {"l": 2, "r": 3}
 _SIDE = {"l": "left", "r": "right"}
-_FOLDER = re.compile(r"dataset(\d+)/keyframe(\d+)$")
 _EXPORT_HINT = "export it with `python -m endosfm3d.data.export_gt scared_depth --root ROOT --split SPLIT --out FILE`"
-
-
-@dataclass(frozen=True)
-class ScaredFrame:
-    """One split line: ``datasetN/keyframeM frame side``."""
-
-    folder: str
-    frame: int
-    side: str
-    line: SplitLine
-
-
-def read_scared_split(path: str | os.PathLike) -> list[ScaredFrame]:
-    """Parse a SCARED split file; errors name the file and line."""
-    frames = []
-    for line in read_split(path, num_fields=3):
-        folder, frame, side = line.fields
-        if not _FOLDER.match(folder) or not frame.isdigit() or side not in _CAMERA:
-            raise ValueError(
-                f"{line.where}: expected 'datasetN/keyframeM <frame> <l|r>', got {' '.join(line.fields)!r}"
-            )
-        frames.append(ScaredFrame(folder, int(frame), side, line))
-    return frames
 
 
 class ScaredLayout:
@@ -139,7 +118,7 @@ class ScaredLayout:
 
     def path(self, kind: str, root: Path, folder: str, frame: int, side: str) -> Path:
         """Path of the ``kind`` ("image", "depth", "pose") file of a frame."""
-        match = _FOLDER.match(folder)
+        match = SCARED_FOLDER.match(folder)
         part = "train" if match and int(match.group(1)) < 8 else "test"
         relative = self.patterns[kind].format(
             folder=folder,
@@ -443,7 +422,7 @@ class ScaredDataset(FrameSequenceDataset):
 
 
 def _renaming_hint(folder: str) -> str:
-    match = _FOLDER.match(folder)
+    match = SCARED_FOLDER.match(folder)
     if match and match.group(1) in ("8", "9"):
         return (
             "; note: datasets 8 and 9 ship keyframes 0..4 but the splits use 1..5, rename them "

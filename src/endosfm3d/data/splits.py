@@ -1,6 +1,8 @@
-"""Split files: parsing them and finding the ones shipped with the package.
+"""Split files of every dataset: parsing them and finding the ones shipped with the package.
 
-A split file lists one sample per line with fields separated by any run of whitespace.
+A split file lists one entry per line with fields separated by any run of whitespace:
+``datasetN/keyframeM frame side`` for SCARED (:func:`read_scared_split`), a sequence name for
+C3VD (:func:`read_sequence_split`); both parse through :func:`read_split`.
 The shipped SCARED files mix tabs and spaces (the first line of ``val_files.txt``), end
 some lines in CRLF (``test_files_sequence*.txt``) and lack a final newline
 (``test_files.txt``), so lines are split with :meth:`str.split` and blank lines skipped.
@@ -14,8 +16,13 @@ from __future__ import annotations
 
 import importlib.resources
 import os
+import re
 from dataclasses import dataclass
 from pathlib import Path
+
+# A SCARED split line's folder and side; the folder's numbers are the dataset and keyframe.
+SCARED_FOLDER = re.compile(r"dataset(\d+)/keyframe(\d+)$")
+SCARED_SIDES = ("l", "r")
 
 
 @dataclass(frozen=True)
@@ -91,3 +98,32 @@ def read_split(path: str | os.PathLike, num_fields: int | None = None) -> list[S
     if not lines:
         raise ValueError(f"split file {path} has no entries")
     return lines
+
+
+@dataclass(frozen=True)
+class ScaredFrame:
+    """One SCARED split line: ``datasetN/keyframeM frame side``."""
+
+    folder: str
+    frame: int
+    side: str
+    line: SplitLine
+
+
+def read_scared_split(path: str | os.PathLike) -> list[ScaredFrame]:
+    """Parse a SCARED split file; errors name the file and line."""
+    frames = []
+    for line in read_split(path, num_fields=3):
+        folder, frame, side = line.fields
+        if not SCARED_FOLDER.match(folder) or not frame.isdigit() or side not in SCARED_SIDES:
+            raise ValueError(
+                f"{line.where}: expected 'datasetN/keyframeM <frame> <l|r>', "
+                f"got {' '.join(line.fields)!r}"
+            )
+        frames.append(ScaredFrame(folder, int(frame), side, line))
+    return frames
+
+
+def read_sequence_split(path: str | os.PathLike) -> list[str]:
+    """Sequence names, one per line (C3VD); errors name the file and line."""
+    return [line.fields[0] for line in read_split(path, num_fields=1)]
