@@ -18,8 +18,12 @@ last_checkpoint:
   filename: last
   save_top_k: 1
   enable_version_counter: false
+# the rich bar on a terminal, plain lines every every_n_steps batches in a log file; nothing
+# with trainer.enable_progress_bar=false (endosfm3d.callbacks.progress)
 progress_bar:
-  _target_: lightning.pytorch.callbacks.RichProgressBar
+  _target_: endosfm3d.callbacks.progress.progress_bar
+  enabled: ${oc.select:trainer.enable_progress_bar,true}
+  every_n_steps: 50
 lr_monitor:
   _target_: lightning.pytorch.callbacks.LearningRateMonitor
   logging_interval: epoch
