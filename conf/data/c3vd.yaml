@@ -1,11 +1,9 @@
+defaults:
+  - shared/datamodule@_here_
+  - _self_
+
 _target_: endosfm3d.data.c3vd.C3VDDataModule
 root: ${paths.data_dir}/C3VD
-height: 256
-width: 320
-frame_ids: [0, -1, 1]
-num_scales: 4
-batch_size: 12
-num_workers: 4
 train_split: train.txt
 val_split: null
 test_split: test.txt
@@ -17,4 +15,3 @@ undistort_size: null
 crop: null
 depth_gt_splits: [val, test]
 test_depth_native: true
-augment: true

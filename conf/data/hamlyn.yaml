@@ -1,11 +1,9 @@
+defaults:
+  - shared/datamodule@_here_
+  - _self_
+
 _target_: endosfm3d.data.hamlyn.HamlynDataModule
 root: ${paths.data_dir}/Hamlyn
-height: 256
-width: 320
-frame_ids: [0, -1, 1]
-num_scales: 4
-batch_size: 12
-num_workers: 4
 test_sequences: null
 train_sequences: []
 val_sequences: []
@@ -16,4 +14,3 @@ intrinsics_file: intrinsics.txt
 intrinsics: null
 crop: null
 test_depth_native: false
-augment: true

@@ -1,11 +1,9 @@
+defaults:
+  - shared/datamodule@_here_
+  - _self_
+
 _target_: endosfm3d.data.scared.ScaredDataModule
 root: ${paths.data_dir}/SCARED
-height: 256
-width: 320
-frame_ids: [0, -1, 1]
-num_scales: 4
-batch_size: 12
-num_workers: 4
 layout: afsfm
 image_ext: .png
 train_split: train_files.txt
@@ -16,4 +14,3 @@ depth_gt_splits: [test]
 pose_gt_splits: []
 gt_depths: null
 test_depth_native: true
-augment: true

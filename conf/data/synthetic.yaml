@@ -1,3 +1,7 @@
+defaults:
+  - shared/datamodule@_here_
+  - _self_
+
 _target_: endosfm3d.data.synthetic.SyntheticDataModule
 scenes: [colon, abdomen]
 num_train_sequences: 4
@@ -10,10 +14,6 @@ intrinsics: fixed
 specular: true
 vignetting: true
 seed: 0
-frame_ids: [0, -1, 1]
-num_scales: 4
-augment: true
 batch_size: 8
 num_workers: 0
-eval_batch_size: null
 cache_dir: null

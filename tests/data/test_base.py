@@ -1,8 +1,10 @@
-"""Sample assembly shared by every dataset: resizing with K, flips, colour jitter."""
+"""What every dataset shares: resizing with K, flips, colour jitter, the DataModule arguments."""
 
+import pytest
 import torch
 
-from endosfm3d.data.base import FrameSequenceDataset, _grey, _rotate_hue
+from endosfm3d import batch as keys
+from endosfm3d.data.base import SPLITS, FrameSequenceDataset, SfMDataModule, _grey, _rotate_hue
 from endosfm3d.geometry import make_intrinsics, pose_from_axis_angle
 
 
@@ -72,3 +74,45 @@ def test_hue_rotation_keeps_luma_and_full_turn_is_identity():
     assert torch.allclose(_grey(_rotate_hue(x, 0.1)), _grey(x), atol=1e-6)
     assert torch.allclose(_rotate_hue(x, 1.0), x, atol=1e-5)
     assert not torch.allclose(_rotate_hue(x, 0.1), x, atol=1e-3)
+
+
+class _ConstantDataModule(SfMDataModule):
+    def make_dataset(self, split):
+        arguments = self.sample_arguments(split)
+        assert (arguments.pop("height"), arguments.pop("width")) == (10, 12)
+        return _Constant(**arguments)
+
+
+def test_datamodule_gives_every_split_the_shared_arguments():
+    dm = _ConstantDataModule(
+        batch_size=3,
+        eval_batch_size=2,
+        height=10,
+        width=12,
+        frame_ids=(0, -2, 1),
+        test_frame_ids=(0, 1),
+        num_scales=2,
+        flip_prob=1.0,
+        jitter=(0.0, 0.0, 0.0, 0.0),
+    )
+    train, val, test = (dm.dataset(split) for split in SPLITS)
+    assert train.frame_ids == val.frame_ids == (0, -2, 1) and test.frame_ids == (0, 1)
+    assert train.augment and not val.augment and not test.augment
+    assert train.flip_prob == 1.0 and train.num_scales == test.num_scales == 2
+    val.image = train.image
+    torch.testing.assert_close(train[0][keys.FRAMES], val[0][keys.FRAMES].flip(-1))
+    assert next(iter(dm.train_dataloader()))[keys.FRAMES].shape == (3, 3, 3, 10, 12)
+    assert next(iter(dm.test_dataloader()))[keys.FRAMES].shape == (2, 2, 3, 10, 12)
+    with pytest.raises(
+        ValueError, match=r"unknown split 'predict'; expected one of \['train', 'val', 'test'\]"
+    ):
+        dm.make_dataset("predict")
+
+
+def test_datamodule_takes_the_loader_arguments_by_position():
+    # SyntheticDataModule passes (batch_size, num_workers, eval_batch_size) positionally
+    dm = SfMDataModule(8, 2, None)
+    assert (dm.batch_size, dm.num_workers, dm.eval_batch_size) == (8, 2, 8)
+    assert (dm.height, dm.width, dm.frame_ids, dm.test_frame_ids) == (256, 320, (0, -1, 1), (0,))
+    with pytest.raises(TypeError, match="positional"):
+        SfMDataModule(8, 2, None, 256)

@@ -225,27 +225,77 @@ class Trajectory:
             )
 
 
+SPLITS = ("train", "val", "test")
+
+
 class SfMDataModule(L.LightningDataModule):
     """Serves train / val / test splits of one dataset; subclasses build the datasets.
+
+    Holds the arguments every dataset shares; a subclass takes its own arguments and passes
+    the rest on (``**kwargs``), and builds each split's dataset in :meth:`make_dataset` from
+    :meth:`sample_arguments`.
 
     Args:
         batch_size: training batch size (validation and test use ``eval_batch_size``).
         num_workers: DataLoader workers.
-        eval_batch_size: batch size for validation and test.
+        eval_batch_size: batch size for validation and test; None for ``batch_size``.
+        height, width: network input size.
+        frame_ids: frame offsets of train and validation samples, target (0) first.
+        test_frame_ids: frame offsets of test samples.
+        num_scales: pyramid levels of K / inv_K in a sample.
+        augment: colour jitter and horizontal flips on the training split.
+        flip_prob, jitter: augmentation strengths (see :class:`FrameSequenceDataset`).
     """
 
     def __init__(
-        self, batch_size: int = 12, num_workers: int = 0, eval_batch_size: int | None = None
+        self,
+        batch_size: int = 12,
+        num_workers: int = 0,
+        eval_batch_size: int | None = None,
+        *,
+        height: int = 256,
+        width: int = 320,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        test_frame_ids: Sequence[int] = (0,),
+        num_scales: int = 4,
+        augment: bool = True,
+        flip_prob: float = 0.5,
+        jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
     ):
         super().__init__()
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
         self.num_workers = num_workers
+        self.height, self.width = height, width
+        self.frame_ids, self.test_frame_ids = tuple(frame_ids), tuple(test_frame_ids)
+        self.num_scales = num_scales
+        self.augment, self.flip_prob, self.jitter = augment, flip_prob, tuple(jitter)
         self.datasets: dict[str, Dataset] = {}
 
     def make_dataset(self, split: str) -> Dataset:
         """The dataset of ``split`` in {"train", "val", "test"}."""
         raise NotImplementedError
+
+    def sample_arguments(self, split: str) -> dict:
+        """The :class:`FrameSequenceDataset` arguments of ``split``.
+
+        Test samples take ``test_frame_ids``, the others ``frame_ids``; only the training
+        split is augmented.
+
+        Raises:
+            ValueError: ``split`` is not one of :data:`SPLITS`.
+        """
+        if split not in SPLITS:
+            raise ValueError(f"unknown split {split!r}; expected one of {list(SPLITS)}")
+        return dict(
+            height=self.height,
+            width=self.width,
+            frame_ids=self.test_frame_ids if split == "test" else self.frame_ids,
+            num_scales=self.num_scales,
+            augment=self.augment and split == "train",
+            flip_prob=self.flip_prob,
+            jitter=self.jitter,
+        )
 
     def trajectories(self) -> list[Trajectory]:
         """Test trajectories with GT poses for the pose protocol; none by default."""

@@ -341,48 +341,34 @@ class C3VDDataModule(SfMDataModule):
 
     Args:
         root: folder holding the sequence folders.
-        height, width, frame_ids, num_scales: sample geometry (frame_ids for train / val).
-        batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
         train_split, test_split: split files (paths or shipped names) of sequence names.
         val_split: split file of validation sequences; if None, the last ``val_fraction``
             of every training sequence is held out for validation.
         val_fraction: see ``val_split``.
-        test_frame_ids: frame ids of test samples.
         camera, undistort_focal, undistort_size, crop: see :class:`C3VDDataset`.
         depth_gt_splits: splits whose samples carry GT depth.
         test_depth_native: keep test GT depth at the frame size rather than height x width.
-        augment, flip_prob, jitter: train augmentation.
+        **kwargs: the arguments every dataset shares (sample size, frame ids, augmentation,
+            batch sizes), see :class:`SfMDataModule`.
     """
 
     def __init__(
         self,
         root: str,
-        height: int = 256,
-        width: int = 320,
-        frame_ids: Sequence[int] = (0, -1, 1),
-        num_scales: int = 4,
-        batch_size: int = 12,
-        num_workers: int = 0,
-        eval_batch_size: int | None = None,
         train_split: str = "train.txt",
         val_split: str | None = None,
         test_split: str = "test.txt",
         val_fraction: float = 0.1,
-        test_frame_ids: Sequence[int] = (0,),
         camera: str = "undistort",
         undistort_focal: float | None = None,
         undistort_size: Sequence[int] | None = None,
         crop: Sequence[int] | None = None,
         depth_gt_splits: Sequence[str] = ("val", "test"),
         test_depth_native: bool = True,
-        augment: bool = True,
-        flip_prob: float = 0.5,
-        jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
+        **kwargs,
     ):
-        super().__init__(batch_size, num_workers, eval_batch_size)
+        super().__init__(**kwargs)
         self.root = root
-        self.height, self.width, self.num_scales = height, width, num_scales
-        self.frame_ids, self.test_frame_ids = tuple(frame_ids), tuple(test_frame_ids)
         train = read_sequence_split(resolve_split_file("c3vd", train_split))
         test = read_sequence_split(resolve_split_file("c3vd", test_split))
         if val_split is not None:
@@ -408,24 +394,16 @@ class C3VDDataModule(SfMDataModule):
         )
         self.depth_gt_splits = tuple(depth_gt_splits)
         self.test_depth_native = test_depth_native
-        self.augment, self.flip_prob, self.jitter = augment, flip_prob, tuple(jitter)
 
     def make_dataset(self, split: str) -> C3VDDataset:
-        if split not in self.sequences:
-            raise ValueError(f"unknown split {split!r}; expected one of {sorted(self.sequences)}")
+        sample_arguments = self.sample_arguments(split)  # refuses an unknown split first
         return C3VDDataset(
             self.root,
             self.sequences[split],
-            self.height,
-            self.width,
-            self.test_frame_ids if split == "test" else self.frame_ids,
-            self.num_scales,
-            augment=self.augment and split == "train",
             with_depth=split in self.depth_gt_splits,
             frame_range=self.ranges[split],
             depth_gt_native=self.test_depth_native and split == "test",
-            flip_prob=self.flip_prob,
-            jitter=self.jitter,
+            **sample_arguments,
             **self.camera_kwargs,
         )
 

@@ -237,53 +237,31 @@ class FolderDataModule(SfMDataModule):
 
     Args:
         path: folder of frames or video file.
-        height, width, frame_ids, num_scales: sample geometry (frame_ids for train / val).
-        batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
-        test_frame_ids: frame ids of test / prediction samples.
         intrinsics, intrinsics_normalized, cache_size: see :class:`FolderDataset`.
-        augment, flip_prob, jitter: train augmentation.
+        **kwargs: the arguments every dataset shares (sample size, frame ids, augmentation,
+            batch sizes), see :class:`SfMDataModule`; ``test_frame_ids`` are the frame ids
+            of test / prediction samples.
     """
 
     def __init__(
         self,
         path: str,
-        height: int = 256,
-        width: int = 320,
-        frame_ids: Sequence[int] = (0, -1, 1),
-        num_scales: int = 4,
-        batch_size: int = 12,
-        num_workers: int = 0,
-        eval_batch_size: int | None = None,
-        test_frame_ids: Sequence[int] = (0,),
         intrinsics: Sequence[float] | None = None,
         intrinsics_normalized: bool = False,
         cache_size: int = 8,
-        augment: bool = True,
-        flip_prob: float = 0.5,
-        jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
+        **kwargs,
     ):
-        super().__init__(batch_size, num_workers, eval_batch_size)
+        super().__init__(**kwargs)
         self.path = path
-        self.height, self.width, self.num_scales = height, width, num_scales
-        self.frame_ids, self.test_frame_ids = tuple(frame_ids), tuple(test_frame_ids)
         self.intrinsics = None if intrinsics is None else tuple(intrinsics)
         self.intrinsics_normalized = intrinsics_normalized
         self.cache_size = cache_size
-        self.augment, self.flip_prob, self.jitter = augment, flip_prob, tuple(jitter)
 
     def make_dataset(self, split: str) -> FolderDataset:
-        if split not in ("train", "val", "test"):
-            raise ValueError(f"unknown split {split!r}; expected train, val or test")
         return FolderDataset(
             self.path,
-            self.height,
-            self.width,
-            self.test_frame_ids if split == "test" else self.frame_ids,
-            self.num_scales,
-            augment=self.augment and split == "train",
             intrinsics=self.intrinsics,
             intrinsics_normalized=self.intrinsics_normalized,
             cache_size=self.cache_size,
-            flip_prob=self.flip_prob,
-            jitter=self.jitter,
+            **self.sample_arguments(split),
         )

@@ -247,50 +247,36 @@ class HamlynDataModule(SfMDataModule):
 
     Args:
         root: Hamlyn root folder.
-        height, width, frame_ids, num_scales: sample geometry (frame_ids for train / val).
-        batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
         test_sequences: sequences of the test split; None for all found.
         train_sequences, val_sequences: sequences for training / validation (none by default;
             validation may not share a sequence with the test split).
-        test_frame_ids: frame ids of test samples.
         image_dir, depth_dir, intrinsics_file, intrinsics, crop: see :class:`HamlynDataset`.
         test_depth_native: keep test GT depth at the frame size (sizes differ between
             sequences, so only with ``eval_batch_size=1`` or one sequence).
-        augment, flip_prob, jitter: train augmentation.
+        **kwargs: the arguments every dataset shares (sample size, frame ids, augmentation,
+            batch sizes), see :class:`SfMDataModule`.
     """
 
     def __init__(
         self,
         root: str,
-        height: int = 256,
-        width: int = 320,
-        frame_ids: Sequence[int] = (0, -1, 1),
-        num_scales: int = 4,
-        batch_size: int = 12,
-        num_workers: int = 0,
-        eval_batch_size: int | None = None,
         test_sequences: Sequence[str] | None = None,
         train_sequences: Sequence[str] = (),
         val_sequences: Sequence[str] = (),
-        test_frame_ids: Sequence[int] = (0,),
         image_dir: str = "image01",
         depth_dir: str = "depth01",
         intrinsics_file: str = "intrinsics.txt",
         intrinsics: Sequence[float] | None = None,
         crop: Sequence[int] | None = None,
         test_depth_native: bool = False,
-        augment: bool = True,
-        flip_prob: float = 0.5,
-        jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
+        **kwargs,
     ):
-        super().__init__(batch_size, num_workers, eval_batch_size)
+        super().__init__(**kwargs)
         if test_sequences is not None and set(val_sequences) & set(test_sequences):
             raise ValueError(
                 f"validation sequences {sorted(set(val_sequences) & set(test_sequences))} are in the test split"
             )
         self.root = root
-        self.height, self.width, self.num_scales = height, width, num_scales
-        self.frame_ids, self.test_frame_ids = tuple(frame_ids), tuple(test_frame_ids)
         self.sequences = {
             "train": list(train_sequences),
             "val": list(val_sequences),
@@ -304,11 +290,9 @@ class HamlynDataModule(SfMDataModule):
             crop=None if crop is None else tuple(crop),
         )
         self.test_depth_native = test_depth_native
-        self.augment, self.flip_prob, self.jitter = augment, flip_prob, tuple(jitter)
 
     def make_dataset(self, split: str) -> HamlynDataset:
-        if split not in self.sequences:
-            raise ValueError(f"unknown split {split!r}; expected one of {sorted(self.sequences)}")
+        sample_arguments = self.sample_arguments(split)  # refuses an unknown split first
         sequences = self.sequences[split]
         if split != "test" and not sequences:
             raise ValueError(
@@ -321,14 +305,8 @@ class HamlynDataModule(SfMDataModule):
         return HamlynDataset(
             self.root,
             sequences,
-            self.height,
-            self.width,
-            self.test_frame_ids if split == "test" else self.frame_ids,
-            self.num_scales,
-            augment=self.augment and split == "train",
             with_depth=split != "train",
             depth_gt_native=self.test_depth_native and split == "test",
-            flip_prob=self.flip_prob,
-            jitter=self.jitter,
+            **sample_arguments,
             **self.layout_kwargs,
         )

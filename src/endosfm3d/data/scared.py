@@ -436,52 +436,36 @@ class ScaredDataModule(SfMDataModule):
 
     Args:
         root: SCARED root folder.
-        height, width, frame_ids, num_scales: sample geometry (frame_ids for train / val).
-        batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
         layout, image_ext: see :class:`ScaredLayout`.
         train_split, val_split, test_split: split file paths or shipped split names; the
             validation split may never share a line with the test split.
-        test_frame_ids: frame ids of test samples; ``(0,)`` for depth evaluation,
-            ``(0, 1)`` with ``test_files_sequence{1,2}.txt`` for pose evaluation.
         depth_gt_splits, pose_gt_splits: splits whose samples carry GT depth / poses.
         gt_depths: exported ``gt_depths.npz`` of the test split (else the TIFFs are read).
         test_depth_native: keep test GT depth at 1280 x 1024 (the community protocol).
         pose_sequences: test trajectories of :meth:`trajectories` (1 = dataset5/keyframe4,
             2 = dataset3/keyframe4), scored against the shipped ``gt_poses_sq{1,2}.npz``.
-        augment: colour jitter and flips for the train split.
-        flip_prob, jitter: augmentation strengths.
+        **kwargs: the arguments every dataset shares (sample size, frame ids, augmentation,
+            batch sizes), see :class:`SfMDataModule`. ``test_frame_ids`` is ``(0,)`` for
+            depth evaluation, ``(0, 1)`` with ``test_files_sequence{1,2}.txt`` for poses.
     """
 
     def __init__(
         self,
         root: str,
-        height: int = 256,
-        width: int = 320,
-        frame_ids: Sequence[int] = (0, -1, 1),
-        num_scales: int = 4,
-        batch_size: int = 12,
-        num_workers: int = 0,
-        eval_batch_size: int | None = None,
         layout: str | Mapping[str, str] = "afsfm",
         image_ext: str = ".png",
         train_split: str = "train_files.txt",
         val_split: str = "val_files.txt",
         test_split: str = "test_files.txt",
-        test_frame_ids: Sequence[int] = (0,),
         depth_gt_splits: Sequence[str] = ("test",),
         pose_gt_splits: Sequence[str] = (),
         gt_depths: str | None = None,
         test_depth_native: bool = True,
         pose_sequences: Sequence[int] = (1, 2),
-        augment: bool = True,
-        flip_prob: float = 0.5,
-        jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
+        **kwargs,
     ):
-        super().__init__(batch_size, num_workers, eval_batch_size)
+        super().__init__(**kwargs)
         self.root = root
-        self.height, self.width = height, width
-        self.frame_ids, self.test_frame_ids = tuple(frame_ids), tuple(test_frame_ids)
-        self.num_scales = num_scales
         self.layout = layout if isinstance(layout, str) else dict(layout)
         self.image_ext = image_ext
         self.split_files = {
@@ -493,29 +477,20 @@ class ScaredDataModule(SfMDataModule):
         self.gt_depths = gt_depths
         self.test_depth_native = test_depth_native
         self.pose_sequences = tuple(pose_sequences)
-        self.augment = augment
-        self.flip_prob, self.jitter = flip_prob, tuple(jitter)
         check_disjoint_splits(self.split_files["val"], self.split_files["test"])
 
     def make_dataset(self, split: str) -> ScaredDataset:
-        if split not in self.split_files:
-            raise ValueError(f"unknown split {split!r}; expected one of {sorted(self.split_files)}")
+        sample_arguments = self.sample_arguments(split)  # refuses an unknown split first
         return ScaredDataset(
             self.root,
             self.split_files[split],
-            self.height,
-            self.width,
-            self.test_frame_ids if split == "test" else self.frame_ids,
-            self.num_scales,
-            augment=self.augment and split == "train",
             layout=self.layout,
             image_ext=self.image_ext,
             with_depth=split in self.depth_gt_splits,
             with_pose=split in self.pose_gt_splits,
             gt_depths=self.gt_depths if split == "test" else None,
             depth_gt_native=self.test_depth_native and split == "test",
-            flip_prob=self.flip_prob,
-            jitter=self.jitter,
+            **sample_arguments,
         )
 
     def trajectories(self) -> list[Trajectory]:
