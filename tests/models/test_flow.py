@@ -6,12 +6,16 @@ from pathlib import Path
 
 import pytest
 import torch
+from config_helpers import CONF_DIR
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 from omegaconf import OmegaConf
 
 from endosfm3d.geometry import warp_by_flow
 from endosfm3d.models.flow import (
     AppearanceFlow,
+    PairEncoderDecoder,
     PositionNet,
     TransformNet,
     occlusion_mask,
@@ -159,8 +163,38 @@ def test_scale_mismatch_rejected():
 
 def test_flow_configs():
     assert OmegaConf.to_container(OmegaConf.load(CONF / "none.yaml")) == {"flow": None}
-    assert (CONF / "none.yaml").read_text().startswith("# @package model\n")
     model = instantiate(OmegaConf.load(CONF / "af.yaml"))
     assert isinstance(model, AppearanceFlow)
     assert isinstance(model.position, PositionNet) and isinstance(model.transform, TransformNet)
     assert model.occlusion_threshold == 0.95 and model.num_scales == 4
+
+
+@pytest.mark.parametrize(("option", "flow_class"), [("none", None), ("af", AppearanceFlow)])
+def test_flow_option_sets_the_models_flow(option, flow_class):
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=[f"model/flow={option}"])
+    if flow_class is None:
+        assert cfg.model.flow is None
+    else:
+        assert isinstance(instantiate(cfg.model.flow), flow_class)
+
+
+def test_both_flow_nets_are_the_pair_encoder_decoder_with_their_own_output():
+    torch.manual_seed(0)
+    position = PositionNet(init_std=1.0)
+    torch.manual_seed(0)
+    transform = TransformNet(init_std=1.0)
+    assert isinstance(position, PairEncoderDecoder) and isinstance(transform, PairEncoderDecoder)
+    # the keys of checkpoints written before the two nets shared their class
+    for net, channels in ((position, 2), (transform, 3)):
+        state = net.state_dict()
+        assert len(state) == 148 and {key.split(".")[0] for key in state} == {"encoder", "decoder"}
+        assert state["decoder.outconvs.3.weight"].shape[0] == channels
+    encoder = {k: v for k, v in position.state_dict().items() if k.startswith("encoder.")}
+    assert all(torch.equal(v, transform.state_dict()[k]) for k, v in encoder.items())
+    images = torch.rand(1, 3, H, W), torch.rand(1, 3, H, W)
+    with torch.no_grad():
+        flow, residual = position(*images)[0], transform(*images)[0]
+    assert flow.abs().max() > 1.0  # the flow is linear, the residual tanh-bounded
+    assert residual.abs().max() <= 1.0

@@ -10,12 +10,14 @@ from torch import Tensor, nn
 
 from endosfm3d.geometry import warp_by_flow
 from endosfm3d.models.flow.occlusion import occlusion_mask, splat_weights
+from endosfm3d.models.flow.pair_net import PairEncoderDecoder
 from endosfm3d.models.flow.position import PositionNet, upsample_flow
 from endosfm3d.models.flow.transform import TransformNet, refine_target
 
 __all__ = [
     "AppearanceFlow",
     "AppearanceFlowOutput",
+    "PairEncoderDecoder",
     "PositionNet",
     "TransformNet",
     "occlusion_mask",
