@@ -172,3 +172,26 @@ def test_missing_files_fail_before_writing_and_name_the_line(scared, tmp_path):
                 str(tmp_path / "p.npz"),
             ]
         )
+
+
+def test_missing_root_is_named_rather_than_its_first_file(scared, tmp_path):
+    _, _, split, _ = scared
+    root = tmp_path / "no_such_root"
+    for command in ("scared_depth", "scared_poses"):
+        with pytest.raises(SystemExit, match=rf"error: SCARED root {root} is not a folder"):
+            main([command, "--root", str(root), "--split", str(split), "--out", str(root)])
+
+
+def test_failed_depth_export_keeps_the_earlier_file(scared, tmp_path):
+    root, _, split, _ = scared
+    out = tmp_path / "out" / "gt_depths.npz"
+    export_scared_depths(root, split, out, rows=HEIGHT, progress=False)
+    good = out.read_bytes()
+    # the last split line (frame 5): read after three maps are already streamed out
+    corrupt = root / "dataset3/keyframe4/image_02/data/groundtruth/scene_points000004.tiff"
+    corrupt.write_bytes(b"II*\x00" + b"\x00" * 64)
+    with pytest.raises(DatasetLayoutError, match=rf"cannot read SCARED point map {corrupt}"):
+        export_scared_depths(root, split, out, rows=HEIGHT, progress=False)
+    assert out.read_bytes() == good
+    assert [p.name for p in out.parent.iterdir()] == ["gt_depths.npz"]
+    assert load_gt_depths(out, expected_count=4).shape == (4, HEIGHT, WIDTH)

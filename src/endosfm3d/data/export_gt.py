@@ -25,8 +25,10 @@ source f, in mm.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import zipfile
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +70,7 @@ def export_scared_depths(
     Returns:
         ``out`` as a Path. Every map must have the same width; errors name the TIFF.
     """
+    _check_root(root)
     lines = read_scared_split(split_file)
     layout_paths = ScaredLayout(layout)
     paths = [layout_paths.path("depth", Path(root), x.folder, x.frame, x.side) for x in lines]
@@ -75,25 +78,45 @@ def export_scared_depths(
     first = read_scared_depth(paths[0], rows)
     shape = (len(paths), *first.shape)
     out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    with zipfile.ZipFile(out, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive:
-        with archive.open("data.npy", "w", force_zip64=True) as member:
-            header = {
-                "descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
-                "fortran_order": False,
-                "shape": shape,
-            }
-            np.lib.format.write_array_header_1_0(member, header)
-            bar = tqdm(zip(paths, lines), total=len(paths), disable=not progress, desc="gt depths")
-            for i, (path, line) in enumerate(bar):
-                depth = first if i == 0 else read_scared_depth(path, rows)
-                if depth.shape != first.shape:
-                    raise ValueError(
-                        f"{line.line.where}: point map {path} gives a {depth.shape} depth map, the first "
-                        f"of the split gives {first.shape}"
-                    )
-                member.write(depth.tobytes())
+    with (
+        _replaced_on_success(out) as partial,
+        zipfile.ZipFile(partial, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as archive,
+        archive.open("data.npy", "w", force_zip64=True) as member,
+    ):
+        header = {
+            "descr": np.lib.format.dtype_to_descr(np.dtype(np.float32)),
+            "fortran_order": False,
+            "shape": shape,
+        }
+        np.lib.format.write_array_header_1_0(member, header)
+        bar = tqdm(zip(paths, lines), total=len(paths), disable=not progress, desc="gt depths")
+        for i, (path, line) in enumerate(bar):
+            depth = first if i == 0 else read_scared_depth(path, rows)
+            if depth.shape != first.shape:
+                raise ValueError(
+                    f"{line.line.where}: point map {path} gives a {depth.shape} depth map, the first "
+                    f"of the split gives {first.shape}"
+                )
+            member.write(depth.tobytes())
     return out
+
+
+@contextlib.contextmanager
+def _replaced_on_success(out: Path) -> Iterator[Path]:
+    """A temporary file beside ``out`` that replaces ``out`` only if the block succeeds.
+
+    A failure half-way (a corrupt map late in the split) then leaves an earlier ``out``
+    intact instead of truncated; the temporary file is removed.
+    """
+    out.parent.mkdir(parents=True, exist_ok=True)
+    # in out's folder so that the rename is atomic; created like out would be (umask modes)
+    partial = out.with_name(f".{out.name}.{os.getpid()}.partial")
+    try:
+        yield partial
+        os.replace(partial, out)
+    except BaseException:
+        partial.unlink(missing_ok=True)
+        raise
 
 
 def export_scared_poses(
@@ -107,6 +130,7 @@ def export_scared_poses(
     Returns:
         The exported array.
     """
+    _check_root(root)
     scared_layout = ScaredLayout(layout)
     lines = read_scared_split(split_file)
     pairs = [
@@ -124,6 +148,12 @@ def export_scared_poses(
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     np.savez(out, data=data)
     return data
+
+
+def _check_root(root: str | os.PathLike) -> None:
+    """Fail naming the root, rather than its first missing file, when it is not a folder."""
+    if not Path(root).is_dir():
+        raise DatasetLayoutError(f"SCARED root {root} is not a folder")
 
 
 def _check_exist(lines_and_paths, what: str) -> None:
