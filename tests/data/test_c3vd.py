@@ -237,3 +237,20 @@ def test_trajectories_hold_consecutive_relative_poses_of_each_test_sequence(tmp_
         [769.2436 * SCALE * 68 / WIDTH, 0, 679.0448 * SCALE * 68 / WIDTH],
         rtol=1e-5,
     )
+
+
+def test_a_root_without_sequence_folders_lists_its_files(tmp_path):
+    (tmp_path / "c3vd_registered_videos.zip").write_bytes(b"PK")
+    (tmp_path / "README.txt").write_text("unzip me")
+    with pytest.raises(
+        DatasetLayoutError,
+        match=r"no C3VD sequence folder for 'cecum_t1_a'.* holds "
+        r"\['README\.txt', 'c3vd_registered_videos\.zip'\]$",
+    ):
+        C3VDDataset(tmp_path, ["cecum_t1_a"], frame_ids=(0,))
+    for i in range(30):
+        (tmp_path / f"frame_{i:02d}.png").write_bytes(b"")
+    with pytest.raises(
+        DatasetLayoutError, match=r"holds \['README\.txt', .*'frame_09\.png'\] and 20 more$"
+    ):
+        C3VDDataset(tmp_path, ["cecum_t1_a"], frame_ids=(0,))

@@ -110,3 +110,15 @@ def test_bad_inputs_are_named(tmp_path):
     (tmp_path / "two" / "1.png").write_bytes(b"corrupt")
     with pytest.raises(DatasetLayoutError, match=r"cannot read image .*two/1\.png"):
         FolderDataset(tmp_path / "two", frame_ids=(0, 1))[0]
+
+
+def test_a_frame_of_another_size_is_named_by_file_and_position(tmp_path):
+    _write_frames(tmp_path, ["frame1.png", "frame2.png", "frame10.png"], [0, 0, 0])
+    odd = tmp_path / "frame2.png"
+    assert cv2.imwrite(str(odd), np.zeros((HEIGHT // 2, WIDTH, 3), np.uint8))
+    dataset = FolderDataset(tmp_path, height=24, width=32)
+    with pytest.raises(
+        DatasetLayoutError,
+        match=rf"frame 1 \({odd}\) is \({HEIGHT // 2}, {WIDTH}\), the first is \({HEIGHT}, {WIDTH}\)",
+    ):
+        dataset[0]

@@ -7,6 +7,7 @@ on-disk layout; this module turns them into the sample dict of :mod:`endosfm3d.b
 from __future__ import annotations
 
 import logging
+import os
 from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -31,6 +32,16 @@ _FLIP = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
 
 class DatasetLayoutError(FileNotFoundError):
     """The files on disk do not match the layout a dataset expects."""
+
+
+def folder_contents(folder: str | os.PathLike, limit: int = 12) -> str:
+    """What ``folder`` holds, files and folders, for error messages: the first ``limit``
+    names in sorted order, then how many more; ``nothing`` for an empty folder."""
+    names = sorted(os.listdir(folder))
+    if not names:
+        return "nothing"
+    more = f" and {len(names) - limit} more" if len(names) > limit else ""
+    return f"{names[:limit]}{more}"
 
 
 def read_image(path) -> Tensor:

@@ -56,6 +56,7 @@ from endosfm3d.data.base import (
     FrameSequenceDataset,
     SfMDataModule,
     Trajectory,
+    folder_contents,
     read_image,
 )
 from endosfm3d.data.splits import read_sequence_split, resolve_split_file
@@ -128,11 +129,12 @@ def find_sequence_folder(root: Path, name: str) -> Path:
     prefixed = [f for f in folders if f.startswith(stem + "_")]
     if len(prefixed) == 1:
         return root / prefixed[0]
-    reason = (
-        f"several folders start with {stem}_: {prefixed}"
-        if prefixed
-        else f"{root} holds {folders[:20]}"
-    )
+    if prefixed:
+        reason = f"several folders start with {stem}_: {prefixed}"
+    elif root.is_dir():
+        reason = f"{root} holds {folder_contents(root)}"
+    else:
+        reason = f"{root} is not a folder"
     raise DatasetLayoutError(f"no C3VD sequence folder for {name!r} under {root}; {reason}")
 
 

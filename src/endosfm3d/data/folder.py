@@ -168,12 +168,18 @@ class FrameReader:
     def _decode(self, position: int) -> Tensor:
         return read_image(self.files[position]) if self.video is None else self.video[position]
 
+    def describe(self, position: int) -> str:
+        """The frame at ``position`` for messages: its file, or its index in the video."""
+        if self.video is None:
+            return f"frame {position} ({self.files[position]})"
+        return f"frame {position} of video {self.path}"
+
     def __getitem__(self, position: int) -> Tensor:
         """Frame ``position`` as float RGB (3, H, W) in [0, 1]."""
         image = self._decode(position)
         if tuple(image.shape[-2:]) != self.native_size:
             raise DatasetLayoutError(
-                f"frame {position} of {self.path} is {tuple(image.shape[-2:])}, the first is {self.native_size}"
+                f"{self.describe(position)} is {tuple(image.shape[-2:])}, the first is {self.native_size}"
             )
         return image
 

@@ -30,7 +30,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from endosfm3d.data.base import DatasetLayoutError, FrameSequenceDataset, SfMDataModule, read_image
+from endosfm3d.data.base import (
+    DatasetLayoutError,
+    FrameSequenceDataset,
+    SfMDataModule,
+    folder_contents,
+    read_image,
+)
 from endosfm3d.data.folder import natural_key
 from endosfm3d.geometry.camera import make_intrinsics
 
@@ -88,7 +94,7 @@ def find_hamlyn_sequences(root: Path, image_dir: str = "image01") -> dict[str, P
     if not found:
         raise DatasetLayoutError(
             f"no Hamlyn sequence under {root}: expected ROOT/rectifiedXX/{image_dir}/ (or one level deeper); "
-            f"{root} holds {sorted(os.listdir(root))[:12]}"
+            f"{root} holds {folder_contents(root)}"
         )
     return dict(sorted(found.items(), key=lambda item: natural_key(item[0])))
 

@@ -60,6 +60,7 @@ from endosfm3d.data.base import (
     FrameSequenceDataset,
     SfMDataModule,
     Trajectory,
+    folder_contents,
     read_image,
 )
 from endosfm3d.data.splits import (
@@ -355,10 +356,9 @@ class ScaredDataset(FrameSequenceDataset):
                         f"but {found} exists, which is {other.describe()}; "
                         f"pass layout={name} image_ext={ext}"
                     )
-        contents = sorted(os.listdir(self.root))[:12]
         raise DatasetLayoutError(
             f"{first.line.where}: expected {expected} in {self.layout.describe()}, and no other known "
-            f"layout ({sorted(LAYOUTS)}) matches either; {self.root} contains {contents}"
+            f"layout ({sorted(LAYOUTS)}) matches either; {self.root} contains {folder_contents(self.root)}"
             f"{_renaming_hint(first.folder)}"
         )
 
