@@ -7,15 +7,23 @@ checkpoint holds torch's generator state.
 """
 
 import csv
+import os
+import shlex
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import lightning as L
 import pytest
 import torch
-from config_helpers import compose_train
+from config_helpers import TINY_OVERRIDES, compose_train
 from omegaconf import open_dict
 
-from endosfm3d.train import resolve_ckpt_path, train
+from endosfm3d.train import SIGTERM_EXIT_STATUS, resolve_ckpt_path, train
+
+TESTS = Path(__file__).resolve().parent
 
 
 class KillAtStep(L.Callback):
@@ -104,3 +112,83 @@ def test_killed_run_with_alternating_optimisers_resumes_exactly(tmp_path):
 def test_resume_without_a_checkpoint_says_how_to_resume(tmp_path):
     with pytest.raises(FileNotFoundError, match="hydra.run.dir=<the interrupted run's folder>"):
         resolve_ckpt_path("last", tmp_path)
+
+
+def _train_until_sigterm(tmp_path: Path, step: int) -> tuple[int, str, Path]:
+    """Start a tiny 2-epoch training (2 steps per epoch), SIGTERM it after ``step`` steps."""
+    run, ready = tmp_path / "run", tmp_path / "ready"
+    command = [
+        sys.executable,
+        "-m",
+        "endosfm3d.train",
+        *TINY_OVERRIDES,
+        "~callbacks.images",
+        "trainer.max_epochs=2",
+        "trainer.limit_train_batches=2",
+        "trainer.limit_val_batches=1",
+        "validate_before_training=false",
+        "+callbacks.sigterm._target_=sigterm_helpers.WaitForSigterm",
+        f"+callbacks.sigterm.ready={ready}",
+        f"+callbacks.sigterm.step={step}",
+        f"hydra.run.dir={run}",
+        f"data.cache_dir={tmp_path / 'cache'}",
+    ]
+    env = dict(os.environ, PYTHONPATH=str(TESTS), OMP_NUM_THREADS="1")
+    process = subprocess.Popen(
+        command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while not ready.exists():
+            assert process.poll() is None, process.communicate()[0][-3000:]
+            assert time.monotonic() < deadline, "training never reached the step"
+            time.sleep(0.1)
+        process.send_signal(signal.SIGTERM)
+        output, _ = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    return process.returncode, output, run
+
+
+def _sigterm_in_the_second_epoch(tmp_path: Path) -> tuple[Path, list[str]]:
+    # step 3 is in the second epoch: last.ckpt holds the first
+    status, output, run = _train_until_sigterm(tmp_path, step=3)
+    assert status == SIGTERM_EXIT_STATUS == 143, output[-3000:]
+    assert not (run / "metrics.json").exists()
+    assert "training interrupted by SIGTERM at epoch 1, step 3" in output
+    resume = output.split("with:\n", 1)[1].splitlines()[0].strip()
+    assert f"\"hydra.run.dir='{run}'\" ckpt_path=last" in resume
+    args = shlex.split(resume)
+    assert args[:3] == ["python", "-m", "endosfm3d.train"]
+    assert "+callbacks.sigterm.step=3" in args and not any(
+        a.startswith("hydra.run") for a in args[3:-2]
+    )
+    return run, args
+
+
+def test_sigterm_mid_training_exits_143_and_says_how_to_resume(tmp_path):
+    _sigterm_in_the_second_epoch(tmp_path)
+
+
+@pytest.mark.slow
+def test_the_command_printed_at_sigterm_resumes_the_run(tmp_path):
+    run, args = _sigterm_in_the_second_epoch(tmp_path)
+    done = subprocess.run(
+        [sys.executable, *args[1:]],
+        cwd=tmp_path,
+        env=dict(os.environ, PYTHONPATH=str(TESTS), OMP_NUM_THREADS="1"),
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert (run / "metrics.json").is_file()
+    last = torch.load(run / "checkpoints" / "last.ckpt", weights_only=True)
+    assert last["epoch"] == 1 and last["global_step"] == 4
+
+
+def test_sigterm_in_the_first_epoch_exits_143_saying_there_is_nothing_to_resume(tmp_path):
+    status, output, run = _train_until_sigterm(tmp_path, step=1)
+    assert status == 143, output[-3000:]
+    assert "before the first epoch-end checkpoint" in output and "start the run again" in output
+    assert not (run / "metrics.json").exists() and not (run / "checkpoints").exists()

@@ -7,10 +7,13 @@ and ``metrics.json`` with the validation metrics before and after training.
 
 from __future__ import annotations
 
+import importlib
 import json
 import logging
 import math
-from collections.abc import Sequence
+import shlex
+import signal
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import hydra
@@ -20,18 +23,24 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.core.hydra_config import HydraConfig
 from hydra.utils import instantiate
+from lightning.pytorch.utilities.exceptions import SIGTERMException
 from omegaconf import DictConfig, OmegaConf
 
 from endosfm3d.batch import DEPTH_GT
+from endosfm3d.checkpoint import RESUME_KEYS, read_checkpoint
 
 log = logging.getLogger(__name__)
 
 CONFIG_DIR = str(Path(__file__).resolve().parents[2] / "conf")
+# what a shell reports for a process killed by SIGTERM; a scheduler must not see success
+SIGTERM_EXIT_STATUS = 128 + signal.SIGTERM
 
 
 def compose_config(name: str, overrides: Sequence[str] = ()) -> DictConfig:
     """The project's Hydra config ``name`` ("train", "eval", ...) with ``overrides``, outside
     a Hydra application (benchmarks, scripts)."""
+    # the entry point's module registers its config schema, if any, in Hydra's ConfigStore
+    importlib.import_module(f"endosfm3d.{name}")
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=CONFIG_DIR, version_base="1.3"):
         return compose(name, overrides=list(overrides))
@@ -45,7 +54,14 @@ def instantiate_group(cfg: DictConfig | None) -> list:
 
 
 def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
-    """``last`` means this run folder's last checkpoint; anything else must exist."""
+    """The checkpoint to resume from, checked to be one (before any training or validation).
+
+    ``last`` means this run folder's last checkpoint; anything else is a path.
+
+    Raises:
+        FileNotFoundError: no such checkpoint (the message says how to resume).
+        endosfm3d.checkpoint.CheckpointError: a file that is not a resumable checkpoint.
+    """
     if ckpt_path is None:
         return None
     if ckpt_path == "last":
@@ -55,10 +71,9 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
                 f"ckpt_path=last but {candidate} does not exist; resume with "
                 "hydra.run.dir=<the interrupted run's folder> or give the checkpoint path"
             )
-        return str(candidate)
-    if not Path(ckpt_path).exists():
-        raise FileNotFoundError(f"ckpt_path {ckpt_path} does not exist")
-    return ckpt_path
+        ckpt_path = str(candidate)
+    read_checkpoint(ckpt_path, RESUME_KEYS)
+    return str(ckpt_path)
 
 
 def _scalar_metrics(metrics: list[dict]) -> dict[str, float]:
@@ -81,6 +96,7 @@ def train(cfg: DictConfig) -> dict:
     L.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
 
     datamodule = instantiate(cfg.data)
     model = instantiate(cfg.model, _convert_="partial")
@@ -95,15 +111,19 @@ def train(cfg: DictConfig) -> dict:
     loggers = instantiate_group(cfg.get("logger"))
     trainer: L.Trainer = instantiate(cfg.trainer, callbacks=callbacks, logger=loggers or False)
 
+    overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
+
+    def stage(fn: Callable, **kwargs):
+        return _unless_terminated(trainer, fn, output_dir, overrides, model, datamodule, **kwargs)
+
     results: dict[str, dict] = {}
     if cfg.get("validate_before_training") and not cfg.trainer.get("fast_dev_run"):
-        results["val_before"] = _scalar_metrics(trainer.validate(model, datamodule, verbose=False))
-    trainer.fit(model, datamodule, ckpt_path=resolve_ckpt_path(cfg.get("ckpt_path"), output_dir))
-    results["val_after"] = _scalar_metrics(trainer.validate(model, datamodule, verbose=False))
+        results["val_before"] = _scalar_metrics(stage(trainer.validate, verbose=False))
+    stage(trainer.fit, ckpt_path=ckpt_path, weights_only=True)
+    results["val_after"] = _scalar_metrics(stage(trainer.validate, verbose=False))
     if cfg.get("test_after_training"):
-        results["test"] = _scalar_metrics(trainer.test(model, datamodule, verbose=False))
+        results["test"] = _scalar_metrics(stage(trainer.test, verbose=False))
 
-    overrides = list(HydraConfig.get().overrides.task) if HydraConfig.initialized() else []
     results["config"] = {"overrides": overrides}
     if trainer.is_global_zero:
         with open(output_dir / "metrics.json", "w") as f:
@@ -117,15 +137,60 @@ def train(cfg: DictConfig) -> dict:
     return results
 
 
+def _unless_terminated(trainer: L.Trainer, fn: Callable, output_dir: Path, overrides, *args, **kw):
+    """``fn(*args, **kw)`` (a trainer stage); a SIGTERM during it ends the process with
+    :data:`SIGTERM_EXIT_STATUS` and a message saying how to resume.
+
+    Lightning turns a SIGTERM into a ``SystemExit`` with status 0 (or ignores it at the last
+    batch), which a job scheduler would report as success.
+    """
+    try:
+        result = fn(*args, **kw)
+    except SIGTERMException:
+        pass
+    except BaseException:
+        # e.g. data-loader workers killed by the same signal: the signal is the cause
+        if not trainer.received_sigterm:
+            raise
+    else:
+        if not trainer.received_sigterm:
+            return result
+    log.error(_resume_message(trainer, output_dir, overrides))
+    raise SystemExit(SIGTERM_EXIT_STATUS)
+
+
+def _resume_message(trainer: L.Trainer, output_dir: Path, overrides: Sequence[str]) -> str:
+    where = f"epoch {trainer.current_epoch}, step {trainer.global_step}"
+    last = output_dir / "checkpoints" / "last.ckpt"
+    if not last.is_file():
+        return (
+            f"training interrupted by SIGTERM at {where}, before the first epoch-end checkpoint; "
+            f"no metrics.json written; start the run again (run folder {output_dir})"
+        )
+    kept = [
+        o
+        for o in overrides
+        if not o.split("=", 1)[0].lstrip("+~").startswith(("ckpt_path", "hydra."))
+    ]
+    command = " ".join(
+        ["python -m endosfm3d.train", *map(shlex.quote, kept)]
+        + [f"\"hydra.run.dir='{output_dir}'\" ckpt_path=last"]
+    )
+    return (
+        f"training interrupted by SIGTERM at {where}; no metrics.json written. Resume from the "
+        f"last epoch-end checkpoint {last} with:\n  {command}"
+    )
+
+
 def _print_summary(results: dict, output_dir: Path) -> None:
     before = results.get("val_before", {})
     after = results.get("val_after", {})
-    shown = ("val/abs_rel", "val/rmse", "val/a1", "val/ate_snippet", "val/fx_err", "val/loss")
+    shown = ("val/abs_rel", "val/rmse", "val/a1", "val/snippet_ate", "val/fx_err", "val/loss")
     keys = [k for k in shown if k in after]
-    lines = [f"{'metric':<14}{'before':>12}{'after':>12}"]
+    lines = [f"{'metric':<16}{'before':>12}{'after':>12}"]
     for k in keys:
         b = before.get(k, math.nan)
-        lines.append(f"{k:<14}{b:>12.4f}{after[k]:>12.4f}")
+        lines.append(f"{k:<16}{b:>12.4f}{after[k]:>12.4f}")
     print("validation (median-scaled depth)\n" + "\n".join(lines) + f"\nrun folder: {output_dir}")
 
 
