@@ -21,7 +21,8 @@ from endosfm3d.models.depth.depth_anything import (
 
 FIXTURES = Path(__file__).resolve().parents[2].parent / "shared" / "fixtures" / "da2"
 CONF = Path(__file__).resolve().parents[2] / "conf" / "model" / "depth"
-# The fixture README: a correct port matches to ~2e-7; a LayerNorm eps of 1e-5 moves it by ~3e-6.
+# A correct port matches the official outputs to ~2e-7; a LayerNorm eps of 1e-5 instead of 1e-6
+# moves them by ~3e-6.
 OFFICIAL_ATOL = 2e-6
 
 
@@ -137,6 +138,48 @@ def test_transformers_folder_and_state_dict_round_trips(tmp_path):
         for loaded in (from_folder, from_state):
             for got, want in zip(loaded(images), expected, strict=True):
                 torch.testing.assert_close(got, want, atol=0, rtol=0)
+
+
+def _save_in_float16(net: DepthAnythingDepthNet, folder: Path) -> None:
+    state = {key: value.half() for key, value in net.model.state_dict().items()}
+    net.model.save_pretrained(folder, state_dict=state)
+
+
+def test_float16_transformers_folder_loads_in_float32(tmp_path):
+    torch.manual_seed(0)
+    net = _random_net()
+    _save_in_float16(net, tmp_path / "fp16")
+    rounded = _random_net()
+    rounded.load_state_dict({k: v.half().float() for k, v in net.state_dict().items()})
+    loaded = DepthAnythingDepthNet("tiny", weights=tmp_path / "fp16").eval()
+    assert {p.dtype for p in loaded.parameters()} == {torch.float32}
+    images = torch.rand(2, 3, 42, 56)
+    with torch.no_grad():
+        got, want, exact = (m.forward_relative(images) for m in (loaded, net, rounded))
+    # the float32 model of the stored values, and the original up to the weights' rounding
+    torch.testing.assert_close(got, exact, atol=0, rtol=0)
+    torch.testing.assert_close(got, want, atol=1e-3 * want.abs().max().item(), rtol=0)
+    as_stored = DepthAnythingDepthNet("tiny", weights=tmp_path / "fp16", dtype="float16")
+    assert {p.dtype for p in as_stored.parameters()} == {torch.float16}
+
+
+def test_float16_transformers_folder_reproduces_the_official_outputs(
+    official_net, reference, tmp_path
+):
+    # the fixture's weights are float16 values, so storing them in float16 loses nothing
+    _save_in_float16(official_net, tmp_path / "fp16")
+    loaded = DepthAnythingDepthNet("vits", weights=tmp_path / "fp16").eval()
+    assert {p.dtype for p in loaded.parameters()} == {torch.float32}
+    with torch.no_grad():
+        output = loaded.forward_relative(reference["input_224x280"][:1])
+    assert (output - reference["output_224x280"][:1]).abs().max() < OFFICIAL_ATOL
+
+
+def test_dtype_must_be_a_floating_point_dtype():
+    with pytest.raises(ValueError, match=r"floating-point torch dtype .* got 'int8'"):
+        _random_net(dtype="int8")
+    with pytest.raises(ValueError, match=r"floating-point torch dtype .* got 'float23'"):
+        _random_net(dtype="float23")
 
 
 def test_own_state_dict_with_missing_key_is_refused(tmp_path):

@@ -161,6 +161,17 @@ def _is_transformers_source(weights: str) -> bool:
     return True
 
 
+def _floating_dtype(dtype: str | torch.dtype) -> torch.dtype:
+    """The torch dtype named by ``dtype``; a ValueError unless it is a floating-point one."""
+    resolved = getattr(torch, dtype, None) if isinstance(dtype, str) else dtype
+    if not isinstance(resolved, torch.dtype) or not resolved.is_floating_point:
+        raise ValueError(
+            f"dtype must name a floating-point torch dtype (float32, bfloat16, float16), "
+            f"got {dtype!r}"
+        )
+    return resolved
+
+
 def _from_pretrained(weights: str, config: DepthAnythingConfig) -> DepthAnythingForDepthEstimation:
     try:
         model, info = DepthAnythingForDepthEstimation.from_pretrained(
@@ -198,6 +209,10 @@ class DepthAnythingDepthNet(nn.Module):
         official_pos_embed: interpolate position embeddings as the official code does (see
             :class:`OfficialPosEmbedDinov2Embeddings`); needed to reproduce official outputs at
             sizes other than 518x518. False keeps transformers' interpolation.
+        dtype: floating-point dtype of the weights ("float32", "bfloat16", "float16" or a
+            ``torch.dtype``), whatever dtype the weights are stored in: transformers would
+            otherwise load a folder saved in float16 as a float16 model, which computes in
+            float16 (outputs off by its rounding) and trains float16 weights.
 
     Attributes:
         num_scales: number of disparity scales returned by :meth:`forward` (4).
@@ -211,8 +226,10 @@ class DepthAnythingDepthNet(nn.Module):
         weights: str | Path | None = None,
         imagenet_norm: bool = False,
         official_pos_embed: bool = True,
+        dtype: str | torch.dtype = "float32",
     ) -> None:
         super().__init__()
+        weights_dtype = _floating_dtype(dtype)
         config = depth_anything_config(encoder)
         self.encoder = encoder
         self.imagenet_norm = imagenet_norm
@@ -236,6 +253,7 @@ class DepthAnythingDepthNet(nn.Module):
             )
         elif not from_transformers:
             self._load_state_file(Path(weights))
+        self.model.to(weights_dtype)
 
     def _reset_decoder(self) -> None:
         # transformers draws decoder convs from N(0, 0.02) with zero bias, which makes the random
