@@ -8,6 +8,8 @@ from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
+from endosfm3d.lit_module import INTRINSICS_SOURCES
+
 GROUPS = [
     "data",
     "model",
@@ -40,7 +42,9 @@ def test_config_composes_and_resolves(override):
     cfg.paths.output_dir = "/tmp/endosfm3d-compose"
     container = OmegaConf.to_container(cfg.model, resolve=True)
     assert container["_target_"] == "endosfm3d.lit_module.SfMLitModule"
-    assert container["intrinsics"] in ("fixed", "predicted")
+    assert container["intrinsics"] in INTRINSICS_SOURCES
+    # a learnable camera exactly when the intrinsics are "global"
+    assert ("camera" in container) == (container["intrinsics"] == "global")
     assert "_target_" in cfg.data
 
 

@@ -81,14 +81,14 @@ def test_batched_pose_and_flow_calls_equal_per_pair_calls(tmp_path):
         torch.nn.init.normal_(block.out.weight, 0.0, 0.1)
     frames, batch = _batch(cfg)
     with torch.no_grad():
-        poses, Ks = model.predict_motions(frames[:, 0], [frames[:, 1], frames[:, 2]], [-1, 1])
+        pairs = model.predict_motions(frames[:, 0], [frames[:, 1], frames[:, 2]], [-1, 1])
         flows = model.run_flow(batch)
         # the earlier frame goes first; the motion of a frame before the target is inverted
         for index, (first, second, invert) in enumerate(((1, 0, True), (0, 2, False))):
             direct = model.pose(frames[:, first], frames[:, second])
             T = pose_from_axis_angle(direct.axis_angle, direct.translation, invert=invert)
-            torch.testing.assert_close(poses[index], T, rtol=1e-4, atol=1e-5)
-            torch.testing.assert_close(Ks[index], direct.K, rtol=1e-4, atol=1e-3)
+            torch.testing.assert_close(pairs[index].T_source_from_target, T, rtol=1e-4, atol=1e-5)
+            torch.testing.assert_close(pairs[index].K_target, direct.K, rtol=1e-4, atol=1e-3)
         for i, offset in ((1, -1), (2, 1)):
             single = model.flow(frames[:, 0], frames[:, i])
             for name in ("flows", "registrations", "transforms", "refined"):

@@ -11,8 +11,12 @@ frames_per_sequence: 40
 height: 128
 width: 160
 intrinsics: fixed
+# camera motion per sequence (cycled): default | rotating | forward
+motions: default
 specular: true
 vignetting: true
+# rays per pixel side (odd): 3 renders anti-aliased frames, 9x the render time
+supersampling: 1
 seed: 0
 batch_size: 8
 num_workers: 0

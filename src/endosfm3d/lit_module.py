@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 
 import lightning as L
 import torch
@@ -33,10 +34,39 @@ from endosfm3d.models.flow import AppearanceFlowOutput
 
 log = logging.getLogger(__name__)
 
-INTRINSICS_SOURCES = ("fixed", "predicted")
+INTRINSICS_SOURCES = ("fixed", "predicted", "global")
 # checkpoint entries beside Lightning's: the resolved run config and the RNG states
 CONFIG_KEY = "endosfm3d_config"
 RNG_KEY = "endosfm3d_rng_states"
+
+
+@dataclass
+class PairMotion:
+    """The geometry of one (target, source) pair, batched.
+
+    Attributes:
+        T_source_from_target: (B, 4, 4) rigid motion from the target to the source camera.
+        K_target: (B, 3, 3) intrinsics the target is backprojected with.
+        K_source: (B, 3, 3) intrinsics the source is projected with (K_target zoomed by the
+            relative zoom, else K_target).
+        K_head: (B, 3, 3) the pose net's intrinsics head's prediction (logged, and used as
+            K_target with ``intrinsics="predicted"``).
+        log_zoom: (B,) ``log(f_source / f_target)``, or None without a zoom head.
+    """
+
+    T_source_from_target: Tensor
+    K_target: Tensor
+    K_source: Tensor
+    K_head: Tensor
+    log_zoom: Tensor | None = None
+
+
+def zoom_intrinsics(K: Tensor, log_zoom: Tensor) -> Tensor:
+    """K (B, 3, 3) with both focal lengths scaled by ``exp(log_zoom)`` (B,), about the
+    principal point (an optical zoom)."""
+    scale = torch.ones_like(K)
+    scale[:, :2, :2] = log_zoom.exp()[:, None, None]
+    return K * scale
 
 
 def _under(name: str, path: str) -> bool:
@@ -50,7 +80,10 @@ class SfMLitModule(L.LightningModule):
     Args:
         depth: depth net; ``forward(images) -> list`` of sigmoid disparities per scale.
         pose: pose-intrinsics net; ``forward(a, b)`` -> axis_angle, translation, K.
-        intrinsics: "fixed" warps with the dataset's K; "predicted" with the head's K.
+        intrinsics: what warps a target frame: "fixed" the dataset's K, "predicted" the pose
+            net's per-pair head (the paper), "global" the learnable ``camera``.
+        camera: the learnable camera (:class:`endosfm3d.models.camera.PinholeCamera`) of
+            ``intrinsics="global"``, in its own optimiser group at its own learning rate.
         adapter: applied to the depth net once (``adapter.apply(depth)``); None trains all.
         flow: optional AF-SfMLearner appearance-flow model (position + transform nets).
         objective: the training objective (:class:`endosfm3d.losses.Objective`); None: the
@@ -76,6 +109,7 @@ class SfMLitModule(L.LightningModule):
         depth: nn.Module,
         pose: nn.Module,
         intrinsics: str = "fixed",
+        camera: nn.Module | None = None,
         adapter=None,
         flow: nn.Module | None = None,
         objective: Objective | None = None,
@@ -95,10 +129,16 @@ class SfMLitModule(L.LightningModule):
             raise ValueError(
                 f"model.intrinsics must be one of {INTRINSICS_SOURCES}, got {intrinsics!r}"
             )
+        if (intrinsics == "global") != (camera is not None):
+            raise ValueError(
+                "model.intrinsics=global needs model.camera (model/intrinsics=global sets both); "
+                f"got intrinsics={intrinsics!r} with camera={type(camera).__name__}"
+            )
         if adapter is not None:
             adapter.apply(depth)
         self.depth = depth
         self.pose = pose
+        self.camera = camera
         self.flow = flow
         self.intrinsics = intrinsics
         self.objective = objective or Objective({"photometric": PhotometricReprojection()})
@@ -140,19 +180,45 @@ class SfMLitModule(L.LightningModule):
             depths.append(disp_to_depth(disp_full, self.min_depth, self.max_depth)[1])
         return disparities, depths
 
-    def predict_motion(self, target: Tensor, source: Tensor, offset: int):
-        """``T_source_from_target`` (B, 4, 4) and the predicted K (B, 3, 3) for one pair.
+    def predict_motion(
+        self, target: Tensor, source: Tensor, offset: int, K: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """``T_source_from_target`` (B, 4, 4) and the target's K (B, 3, 3) for one pair.
 
         The earlier frame always goes first into the pose net and the motion of the later
         one is inverted, as Monodepth2 does, so the net sees pairs in temporal order.
+
+        Args:
+            K: (B, 3, 3) the dataset's K of the target (needed with fixed intrinsics when the
+                pose net predicts motion in image units).
         """
-        (T,), (K,) = self.predict_motions(target, [source], [offset])
-        return T, K
+        (pair,) = self.predict_motions(target, [source], [offset], K)
+        return pair.T_source_from_target, pair.K_target
+
+    def intrinsics_of(
+        self, K_head: Tensor, K_given: Tensor | None, height: int, width: int
+    ) -> Tensor:
+        """The K (B, 3, 3) that warps a target frame: the dataset's, the head's or the camera's."""
+        if self.intrinsics == "predicted":
+            return K_head
+        if self.intrinsics == "global":
+            return self.camera(height, width).expand_as(K_head)
+        if K_given is None:
+            raise ValueError(
+                "this model warps with the dataset's K (model.intrinsics=fixed) and its pose net "
+                "predicts motion in image units: pass K to predict_motion"
+            )
+        return K_given
 
     def predict_motions(
-        self, target: Tensor, sources: Sequence[Tensor], offsets: Sequence[int]
-    ) -> tuple[list[Tensor], list[Tensor]]:
-        """:meth:`predict_motion` of every (target, source) pair in one batched pose-net call.
+        self,
+        target: Tensor,
+        sources: Sequence[Tensor],
+        offsets: Sequence[int],
+        K: Tensor | None = None,
+    ) -> list[PairMotion]:
+        """The motion and intrinsics of every (target, source) pair in one batched pose-net
+        call (see :meth:`predict_motion`).
 
         One call of batch ``len(sources) * B`` instead of one per source: fewer, larger
         convolutions; in training mode the pose net's batch-norm statistics are then taken over
@@ -164,38 +230,56 @@ class SfMLitModule(L.LightningModule):
         second = torch.cat([target if o < 0 else s for s, o in zip(sources, offsets)])
         out = self.pose(first, second)
         n = len(sources)
-        poses = [
-            pose_from_axis_angle(axis_angle, translation, invert=offset < 0)
-            for axis_angle, translation, offset in zip(
-                out.axis_angle.chunk(n), out.translation.chunk(n), offsets
-            )
-        ]
-        return poses, list(out.K.chunk(n))
+        height, width = target.shape[-2:]
+        K_given = None if K is None else K.repeat(n, 1, 1)
+        K_target = self.intrinsics_of(out.K, K_given, height, width)
+        axis_angle, translation = self.pose.metric_motion(
+            out.axis_angle, out.translation, K_target, width
+        )
+        pairs = []
+        for i, offset in enumerate(offsets):
+            rows = slice(i * target.shape[0], (i + 1) * target.shape[0])
+            K_t = K_target[rows]
+            K_s = K_t
+            log_zoom = None
+            if out.log_zoom is not None:
+                # the head gives log(f_second / f_first); the source comes first for offset < 0
+                log_zoom = out.log_zoom[rows] * (1 if offset > 0 else -1)
+                K_s = zoom_intrinsics(K_t, log_zoom)
+            T = pose_from_axis_angle(axis_angle[rows], translation[rows], invert=offset < 0)
+            pairs.append(PairMotion(T, K_t, K_s, out.K[rows], log_zoom))
+        return pairs
 
-    def forward(self, batch: Batch, registrations: dict | None = None) -> SfMOutput:
+    def forward(self, batch: Batch) -> SfMOutput:
         """Depth, motion, K and warped sources for a batch (the main step's forward)."""
         disparities, depths = self.predict_depth(batch.frames_aug[:, 0])
         out = SfMOutput(disparities=disparities, depths=depths)
         offsets = self.frame_ids[1:]
-        poses, K_preds = self.predict_motions(
+        pairs = self.predict_motions(
             batch.frames_aug[:, 0],
             [batch.frames_aug[:, i] for i in range(1, len(self.frame_ids))],
             offsets,
+            batch.K[:, 0],
         )
-        for i, (offset, T, K_pred) in enumerate(zip(offsets, poses, K_preds), start=1):
-            K = K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
-            out.poses[offset] = T
+        for i, (offset, pair) in enumerate(zip(offsets, pairs), start=1):
+            out.poses[offset] = pair.T_source_from_target
+            if pair.log_zoom is not None:
+                out.extras[("log_zoom", offset)] = pair.log_zoom
             # geometry in float32 even under bf16 autocast: bf16 pixel coordinates are off by
             # up to a pixel past coordinate 256
             with torch.autocast(batch.frames.device.type, enabled=False):
                 for s, depth in enumerate(depths):
                     warped, valid = warp_image(
-                        batch.frames[:, i].float(), depth, T.float(), K.float()
+                        batch.frames[:, i].float(),
+                        depth,
+                        pair.T_source_from_target.float(),
+                        pair.K_target.float(),
+                        pair.K_source.float(),
                     )
                     out.warped[(offset, s)] = warped
                     out.extras[("valid", offset, s)] = valid
-        out.K_pred = torch.stack(K_preds).mean(0)
-        out.K = out.K_pred if self.intrinsics == "predicted" else batch.K[:, 0]
+        out.K_pred = torch.stack([p.K_head for p in pairs]).mean(0)
+        out.K = torch.stack([p.K_target for p in pairs]).mean(0)
         return out
 
     def run_flow(self, batch: Batch) -> dict[int, AppearanceFlowOutput]:
@@ -249,8 +333,8 @@ class SfMLitModule(L.LightningModule):
             batch_size=bs,
         )
         self.log("train/loss", loss.detach(), prog_bar=True, batch_size=bs)
-        if self.intrinsics == "predicted":
-            self._log_intrinsics("train", out.K_pred, b)
+        if self.intrinsics != "fixed":
+            self._log_intrinsics("train", out.K, b)
         return {"loss": loss.detach(), "batch": b, "output": out, "flow": flow_out}
 
     def _step(self, optimizer, loss: Tensor, name: str, step: bool = True) -> None:
@@ -261,8 +345,17 @@ class SfMLitModule(L.LightningModule):
             )
         self.manual_backward(loss / self.accumulate_grad_batches)
         if step:
+            if self.camera is not None and self.camera.frozen_at(self.optimizer_steps):
+                for p in self.camera.parameters():
+                    p.grad = None
             optimizer.step()
             optimizer.zero_grad(set_to_none=True)
+
+    @property
+    def optimizer_steps(self) -> int:
+        """Steps taken by the main optimiser (``global_step`` counts every optimiser's)."""
+        optimizers = self.trainer.optimizers if self._trainer is not None else []
+        return self.global_step // max(1, len(optimizers))
 
     def on_train_epoch_end(self) -> None:
         schedulers = self.lr_schedulers()
@@ -305,9 +398,17 @@ class SfMLitModule(L.LightningModule):
         return [{"params": ps, "lr_multiplier": f} for f, ps in groups.items()]
 
     def _optimizer(self, factory: Callable, params: list[nn.Parameter]) -> torch.optim.Optimizer:
-        optimizer = factory(self._param_groups(params))
+        camera = {id(p) for p in self.camera.parameters()} if self.camera is not None else set()
+        groups = self._param_groups([p for p in params if id(p) not in camera])
+        camera_params = [p for p in params if id(p) in camera]
+        if camera_params:
+            groups.append({"params": camera_params, "lr_multiplier": 1.0, "camera": True})
+        optimizer = factory(groups)
         for group in optimizer.param_groups:
-            group["lr"] *= group["lr_multiplier"]
+            if group.get("camera") and self.camera.lr is not None:
+                group["lr"] = self.camera.lr
+            else:
+                group["lr"] *= group["lr_multiplier"]
         return optimizer
 
     def configure_optimizers(self):

@@ -196,3 +196,82 @@ def test_pose_configs_instantiate(name, layers):
     net = instantiate(OmegaConf.load(CONF / f"{name}.yaml"))
     assert isinstance(net, PoseIntrinsicsNet)
     assert list(net.attention) == [f"layer{i}" for i in layers]
+
+
+def _flow(axis_angle: torch.Tensor, translation: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Pixel displacement (B, 2, H, W) of a plane at 40 mm under a motion."""
+    from endosfm3d.geometry import pixel_grid, pose_from_axis_angle, reproject
+
+    depth = torch.full((len(K), 1, H, W), 40.0, dtype=K.dtype)
+    pixels, _ = reproject(depth, pose_from_axis_angle(axis_angle, translation), K, K)
+    return pixels - pixel_grid(H, W, dtype=K.dtype)[:2]
+
+
+def _K(focal_px: float) -> torch.Tensor:
+    from endosfm3d.geometry import make_intrinsics
+
+    f = torch.tensor([focal_px], dtype=torch.float64)
+    return make_intrinsics(f, f, torch.tensor([W / 2.0]).double(), torch.tensor([H / 2.0]).double())
+
+
+def test_image_unit_motion_is_the_plain_motion_at_the_reference_focal():
+    net = PoseIntrinsicsNet(attention_after=[], motion_in_image_units=True, reference_focal=0.8)
+    torch.manual_seed(0)
+    axis_angle, translation = torch.randn(3, 3).double(), torch.randn(3, 3).double()
+    K = _K(0.8 * W).expand(3, 3, 3)
+    metric = net.metric_motion(axis_angle, translation, K, W)
+    torch.testing.assert_close(metric[0], axis_angle, rtol=0, atol=0)
+    torch.testing.assert_close(metric[1], translation, rtol=0, atol=0)
+    # at another focal: pitch and yaw, t_x and t_y divided by f / f_ref; roll and t_z kept
+    metric = net.metric_motion(axis_angle, translation, _K(1.6 * W).expand(3, 3, 3), W)
+    torch.testing.assert_close(metric[0], axis_angle * torch.tensor([0.5, 0.5, 1.0]).double())
+    torch.testing.assert_close(metric[1], translation * torch.tensor([0.5, 0.5, 1.0]).double())
+
+
+def test_image_unit_motion_keeps_the_first_order_flow_when_f_changes():
+    """At fixed net outputs a 20 % focal change scales the whole flow by 20 % in the plain
+    parameterisation; in image units the flow at the principal point (where only the
+    first-order terms act) does not move, and elsewhere only the quadratic rotation terms
+    ``omega (u - c)^2 / f`` change."""
+    torch.manual_seed(0)
+    raw = torch.randn(1, 6).double() * 1e-2
+    changes = {}
+    for image_units in (True, False):
+        net = PoseIntrinsicsNet(attention_after=[], motion_in_image_units=image_units)
+        flows = []
+        for focal in (0.8 * W, 0.96 * W):
+            K = _K(focal)
+            axis_angle, translation = net.metric_motion(raw[:, :3], raw[:, 3:] * 40.0, K, W)
+            flows.append(_flow(axis_angle, translation, K))
+        difference = flows[1] - flows[0]
+        centre = (
+            slice(None),
+            slice(None),
+            slice(H // 2 - 1, H // 2 + 1),
+            slice(W // 2 - 1, W // 2 + 1),
+        )
+        changes[image_units] = (
+            float(difference[centre].norm() / flows[0][centre].norm()),
+            float(difference.norm() / flows[0].norm()),
+        )
+    (centre_units, whole_units), (centre_plain, whole_plain) = changes[True], changes[False]
+    assert centre_plain == pytest.approx(0.2, rel=0.05) and whole_plain > 0.1
+    assert centre_units < 1e-3, changes
+    assert whole_units < 0.25 * whole_plain, changes
+
+
+def test_zoom_head_is_antisymmetric_and_starts_at_no_zoom():
+    torch.manual_seed(0)
+    net = PoseIntrinsicsNet(attention_after=[], predict_zoom=True).eval()
+    a, b = torch.rand(2, 3, H, W), torch.rand(2, 3, H, W)
+    assert torch.equal(net(a, b).log_zoom, torch.zeros(2))
+    torch.nn.init.normal_(net.zoom_head[-1].weight, 0.0, 0.1)
+    forward, backward = net(a, b).log_zoom, net(b, a).log_zoom
+    assert forward.abs().min() > 1e-4
+    torch.testing.assert_close(forward, -backward, rtol=1e-5, atol=1e-6)
+    # the motion is that of the forward order alone, as without the zoom head
+    plain = PoseIntrinsicsNet(attention_after=[]).eval()
+    plain.load_state_dict(
+        {k: v for k, v in net.state_dict().items() if not k.startswith("zoom_head")}
+    )
+    torch.testing.assert_close(net(a, b).axis_angle, plain(a, b).axis_angle, rtol=1e-4, atol=1e-6)

@@ -116,8 +116,11 @@ class SyntheticDataModule(SfMDataModule):
         intrinsics: "fixed", "offcentre" or "zoom" (see :class:`SequenceConfig`), or a list
             of modes to cycle through: ``[fixed, fixed, zoom, zoom]`` with two scenes gives
             every (scene, mode) pair.
+        motions: camera motion "default", "rotating" or "forward" (see
+            :class:`SequenceConfig`), or a list to cycle through like ``intrinsics``.
         specular: render the specular lobe.
         vignetting: render radial vignetting.
+        supersampling: rays per pixel side (odd; see :class:`SequenceConfig`).
         seed: base seed of all splits.
         frame_ids: offsets of the frames in a sample, target (0) first.
         num_scales: pyramid levels of K in a sample.
@@ -136,8 +139,10 @@ class SyntheticDataModule(SfMDataModule):
         height: int = 128,
         width: int = 160,
         intrinsics: Sequence[str] | str = "fixed",
+        motions: Sequence[str] | str = "default",
         specular: bool = True,
         vignetting: bool = True,
+        supersampling: int = 1,
         seed: int = 0,
         frame_ids: Sequence[int] = (0, -1, 1),
         num_scales: int = 4,
@@ -161,7 +166,11 @@ class SyntheticDataModule(SfMDataModule):
         self.intrinsics = (intrinsics,) if isinstance(intrinsics, str) else tuple(intrinsics)
         if not self.intrinsics:
             raise ValueError("intrinsics must name at least one mode")
+        self.motions = (motions,) if isinstance(motions, str) else tuple(motions)
+        if not self.motions:
+            raise ValueError("motions must name at least one camera motion")
         self.specular, self.vignetting = specular, vignetting
+        self.supersampling = supersampling
         self.seed = seed
         self.frame_ids = tuple(frame_ids)
         self.num_scales = num_scales
@@ -179,8 +188,10 @@ class SyntheticDataModule(SfMDataModule):
                 height=self.height,
                 width=self.width,
                 intrinsics=self.intrinsics[index % len(self.intrinsics)],
+                motion=self.motions[index % len(self.motions)],
                 specular=self.specular,
                 vignetting=self.vignetting,
+                supersampling=self.supersampling,
                 seed=sequence_seed(self.seed, split, index),
             )
             for index in range(self.num_sequences[split])

@@ -23,8 +23,13 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endosfm3d.data.synthetic.scenes import SCENES, Scene, SumOfSines, make_scene
-from endosfm3d.geometry.camera import backproject, intrinsics_from_normalized, make_intrinsics
+from endosfm3d.data.synthetic.scenes import CAMERA_MOTIONS, SCENES, Scene, SumOfSines, make_scene
+from endosfm3d.geometry.camera import (
+    backproject,
+    intrinsics_from_normalized,
+    make_intrinsics,
+    scale_intrinsics,
+)
 
 MAX_DEPTH = 150.0
 TRACE_TOLERANCE = 1e-3
@@ -40,7 +45,8 @@ SHININESS = 30.0
 VIGNETTING_STRENGTH = 0.35
 EXPOSURE = 1.6
 GAMMA = 2.2
-# normalised (fx, fy, cx, cy): the SCARED average camera of REFERENCE.md section 3
+# normalised (fx, fy, cx, cy): the SCARED average camera (the normalised K that AF-SfMLearner
+# and its successors use for all of SCARED: fx = 0.82 W, fy = 1.02 H, centred; square pixels)
 BASE_INTRINSICS = (0.82, 1.02, 0.5, 0.5)
 INTRINSICS_MODES = ("fixed", "offcentre", "zoom")
 
@@ -407,6 +413,13 @@ class SequenceConfig:
         specular: render the specular lobe.
         vignetting: render radial vignetting.
         seed: the sequence's random seed.
+        motion: camera motion, one of :data:`~endosfm3d.data.synthetic.scenes.CAMERA_MOTIONS`
+            ("default", "rotating": 3-5 degrees of pitch and yaw per frame, "forward": no
+            rotation at all).
+        supersampling: odd number s of rays per pixel side: colours are the mean of the s x s
+            sub-pixel samples (a camera integrates light over the pixel; one ray per pixel
+            aliases the texture's fine detail, which doubles the residual of an exact warp),
+            depth and normals are the middle sample, exactly at the pixel centre.
     """
 
     scene: str = "colon"
@@ -417,6 +430,8 @@ class SequenceConfig:
     specular: bool = True
     vignetting: bool = True
     seed: int = 0
+    motion: str = "default"
+    supersampling: int = 1
 
     def __post_init__(self):
         if self.scene not in SCENES:
@@ -427,6 +442,12 @@ class SequenceConfig:
             raise ValueError(
                 f"unknown intrinsics mode {self.intrinsics!r}; expected one of {INTRINSICS_MODES}"
             )
+        if self.motion not in CAMERA_MOTIONS:
+            raise ValueError(
+                f"unknown camera motion {self.motion!r}; expected one of {CAMERA_MOTIONS}"
+            )
+        if self.supersampling < 1 or self.supersampling % 2 == 0:
+            raise ValueError(f"supersampling must be an odd number >= 1, got {self.supersampling}")
         if self.num_frames < 1 or self.height < 1 or self.width < 1:
             raise ValueError(f"num_frames, height and width must be positive: {asdict(self)}")
 
@@ -494,20 +515,24 @@ def _one_thread():
 def _render_sequence(config: SequenceConfig) -> SyntheticSequence:
     generator = torch.Generator().manual_seed(config.seed)
     scene = make_scene(config.scene, generator)
-    poses = scene.camera_path(config.num_frames, generator).float()
+    poses = scene.camera_path(config.num_frames, generator, config.motion).float()
     intrinsics = draw_intrinsics(
         config.intrinsics, config.num_frames, config.height, config.width, generator
     )
-    batch = max(1, RAYS_PER_BATCH // (config.height * config.width))
+    s = config.supersampling
+    batch = max(1, RAYS_PER_BATCH // (config.height * config.width * s * s))
     parts = [
-        render_frames(
-            scene,
-            poses[start : start + batch],
-            intrinsics[start : start + batch],
-            config.height,
-            config.width,
-            config.specular,
-            config.vignetting,
+        _downsampled(
+            render_frames(
+                scene,
+                poses[start : start + batch],
+                scale_intrinsics(intrinsics[start : start + batch], s, s),
+                config.height * s,
+                config.width * s,
+                config.specular,
+                config.vignetting,
+            ),
+            s,
         )
         for start in range(0, config.num_frames, batch)
     ]
@@ -519,6 +544,20 @@ def _render_sequence(config: SequenceConfig) -> SyntheticSequence:
         intrinsics=intrinsics,
         albedos=torch.cat([p.albedo for p in parts]),
         scene=scene,
+    )
+
+
+def _downsampled(frames: RenderedFrames, s: int) -> RenderedFrames:
+    """Frames rendered at s times the size -> pixel means of colour, middle samples of depth
+    and normals (for odd s the middle sub-pixel lies on the pixel centre)."""
+    if s == 1:
+        return frames
+    middle = s // 2
+    return RenderedFrames(
+        image=F.avg_pool2d(frames.image, s),
+        depth=frames.depth[..., middle::s, middle::s].contiguous(),
+        albedo=F.avg_pool2d(frames.albedo, s),
+        normal=frames.normal[..., middle::s, middle::s].contiguous(),
     )
 
 

@@ -20,6 +20,8 @@ from torch import Tensor
 from endosfm3d.data.synthetic.texture import TissueTexture
 from endosfm3d.geometry.pose import compose
 
+CAMERA_MOTIONS = ("default", "rotating", "forward")
+
 
 def _uniform(generator: torch.Generator, low: float, high: float) -> float:
     return low + (high - low) * torch.rand((), generator=generator, dtype=torch.float64).item()
@@ -112,8 +114,20 @@ class Scene(ABC):
         """RGB albedo (N, 3) of surface points."""
 
     @abstractmethod
-    def camera_path(self, num_frames: int, generator: torch.Generator) -> Tensor:
-        """Smooth camera-to-world poses (num_frames, 4, 4), float64, mm."""
+    def camera_path(
+        self, num_frames: int, generator: torch.Generator, motion: str = "default"
+    ) -> Tensor:
+        """Smooth camera-to-world poses (num_frames, 4, 4), float64, mm.
+
+        Args:
+            num_frames: frames of the path.
+            generator: source of its random shape.
+            motion: one of :data:`CAMERA_MOTIONS`: "default" (the scene's usual path, a few
+                degrees of rotation per frame), "rotating" (the same translation with 3-5
+                degrees of pitch and yaw per frame, where the focal length is well determined)
+                or "forward" (the same translation at a fixed orientation: no rotation, where
+                the focal length is not determined at all).
+        """
 
 
 class ColonScene(Scene):
@@ -211,7 +225,9 @@ class ColonScene(Scene):
             grad2 = grad2 + ((self.field(*plus) - self.field(*minus)) / (2 * step)).square()
         return max(1.15 * grad2.sqrt().max().item(), (radius.max() / radius.min()).item())
 
-    def camera_path(self, num_frames: int, generator: torch.Generator) -> Tensor:
+    def camera_path(
+        self, num_frames: int, generator: torch.Generator, motion: str = "default"
+    ) -> Tensor:
         g = generator
         frames = torch.arange(num_frames, dtype=torch.float64)
         speed = _uniform(g, 1.5, 3.0)
@@ -229,6 +245,14 @@ class ColonScene(Scene):
         yaw = SumOfSines(g, math.radians(_uniform(g, 12.0, 24.0)), 20.0, 60.0)
         pitch = SumOfSines(g, math.radians(_uniform(g, 12.0, 24.0)), 20.0, 60.0)
         roll = SumOfSines(g, math.radians(_uniform(g, 15.0, 40.0)), 40.0, 120.0)
+        if motion == "forward":
+            # on the centreline, looking along its first tangent: translation only
+            centre = torch.stack([self.centre_x(z), self.centre_y(z), z], -1)
+            return compose(base[:1].expand(num_frames, 3, 3), centre)
+        if motion == "rotating":
+            # drawn after every default draw, so the default path stays bit for bit the same
+            yaw = SumOfSines(g, math.radians(_uniform(g, 22.0, 30.0)), 14.0, 30.0)
+            pitch = SumOfSines(g, math.radians(_uniform(g, 22.0, 30.0)), 14.0, 30.0)
         R = (
             base
             @ _rotations(1, yaw(frames))
@@ -286,7 +310,9 @@ class AbdomenScene(Scene):
     def albedo(self, x: Tensor, y: Tensor, z: Tensor) -> Tensor:
         return self.texture(x, y)
 
-    def camera_path(self, num_frames: int, generator: torch.Generator) -> Tensor:
+    def camera_path(
+        self, num_frames: int, generator: torch.Generator, motion: str = "default"
+    ) -> Tensor:
         g = generator
         frames = torch.arange(num_frames, dtype=torch.float64)
         speed = _uniform(g, 1.5, 3.0)
@@ -301,9 +327,22 @@ class AbdomenScene(Scene):
         yaw = SumOfSines(g, math.radians(_uniform(g, 8.0, 14.0)), 15.0, 50.0)
         pitch = SumOfSines(g, math.radians(_uniform(g, 8.0, 14.0)), 15.0, 50.0)
         roll = SumOfSines(g, math.radians(30.0), 40.0, 120.0)
+        heading_angle = _uniform(g, 0.0, 2.0 * math.pi)
+        if motion == "forward":
+            # straight down onto the tissue from the path's first height, no rotation
+            descent = torch.linspace(
+                0.0, 0.45 * self.camera_height, num_frames, dtype=torch.float64
+            )
+            centre = centre[:1].repeat(num_frames, 1)
+            centre[:, 2] -= descent
+            R = looking_down @ _rotations(2, torch.full((1,), heading_angle, dtype=torch.float64))
+            return compose(R.expand(num_frames, 3, 3), centre)
+        if motion == "rotating":
+            yaw = SumOfSines(g, math.radians(_uniform(g, 18.0, 24.0)), 14.0, 30.0)
+            pitch = SumOfSines(g, math.radians(_uniform(g, 18.0, 24.0)), 14.0, 30.0)
         R = (
             looking_down
-            @ _rotations(2, _uniform(g, 0.0, 2.0 * math.pi) + roll(frames))
+            @ _rotations(2, heading_angle + roll(frames))
             @ _rotations(1, yaw(frames))
             @ _rotations(0, pitch(frames))
         )

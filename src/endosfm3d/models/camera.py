@@ -1,0 +1,109 @@
+"""A learnable pinhole camera shared by every frame of a video (``model/intrinsics=global``).
+
+Self-calibration from video works where the camera is one unknown shared by all frames
+(Fang et al., "Self-Supervised Camera Self-Calibration from Video", ICRA 2022): the gradient
+on its few parameters is averaged over every pixel of every frame pair, so the per-pair
+nuisance of the depth and pose nets averages out, while a per-pair head (Gordon et al. 2019,
+the ``predicted`` option) must infer the focal length from each pair's appearance.
+
+Parameterisation, for an image of W x H pixels:
+
+* ``fx = exp(log_focal) * W * exp(log_aspect / 2)``, ``fy = exp(log_focal) * W * exp(-log_aspect / 2)``:
+  square pixels (``log_aspect = 0``) unless the aspect is learned; log units make a learning
+  rate a relative step (an Adam step changes f by at most about ``lr`` in relative terms);
+* ``cx = (0.5 + principal_offset_x) * W``, ``cy = (0.5 + principal_offset_y) * H``: the image
+  centre unless released. A principal-point shift is to first order a pitch or yaw, which is
+  why classical bundle adjustment keeps it fixed (COLMAP's ``refine_principal_point = false``).
+
+The initial focal is a field-of-view prior: ``initial_focal = f / W = 1 / (2 tan(hfov / 2))``
+(0.82 for the SCARED average camera, hfov 62.7 degrees; 0.5 for 90 degrees).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor, nn
+
+from endosfm3d.geometry import make_intrinsics
+
+
+def focal_from_fov(hfov_deg: float) -> float:
+    """``f / W`` of a pinhole camera with horizontal field of view ``hfov_deg`` degrees."""
+    if not 0.0 < hfov_deg < 180.0:
+        raise ValueError(f"the field of view must be in (0, 180) degrees, got {hfov_deg}")
+    return 0.5 / math.tan(math.radians(hfov_deg) / 2)
+
+
+class PinholeCamera(nn.Module):
+    """One learnable zero-skew pinhole camera per camera id.
+
+    Args:
+        initial_focal: ``f / W`` at the start, e.g. from :func:`focal_from_fov`.
+        num_cameras: distinct cameras (a sample's ``camera`` id picks one); 1 for one video
+            or one endoscope.
+        learn_aspect: learn ``fx / fy`` (else square pixels).
+        learn_principal_point: learn the principal point (else the image centre).
+        lr: learning rate of the camera's own optimiser group (None: the main optimiser's).
+        freeze_steps: the camera stays fixed for this many optimiser steps, while the depth
+            and pose nets leave their random start (the caller skips its update; see
+            :meth:`frozen_at`).
+    """
+
+    def __init__(
+        self,
+        initial_focal: float = 0.8,
+        num_cameras: int = 1,
+        learn_aspect: bool = False,
+        learn_principal_point: bool = False,
+        lr: float | None = 1e-3,
+        freeze_steps: int = 0,
+    ):
+        super().__init__()
+        if initial_focal <= 0 or num_cameras < 1 or freeze_steps < 0:
+            raise ValueError(
+                "need initial_focal > 0, num_cameras >= 1 and freeze_steps >= 0, got "
+                f"{initial_focal}, {num_cameras}, {freeze_steps}"
+            )
+        self.initial_focal = float(initial_focal)
+        self.lr = lr
+        self.freeze_steps = int(freeze_steps)
+        self.log_focal = nn.Parameter(torch.full((num_cameras,), math.log(initial_focal)))
+        self.log_aspect = nn.Parameter(torch.zeros(num_cameras), requires_grad=learn_aspect)
+        self.principal_offset = nn.Parameter(
+            torch.zeros(num_cameras, 2), requires_grad=learn_principal_point
+        )
+
+    @property
+    def num_cameras(self) -> int:
+        return self.log_focal.shape[0]
+
+    def frozen_at(self, step: int) -> bool:
+        """Whether the camera must not change at optimiser step ``step``."""
+        return step < self.freeze_steps
+
+    def forward(self, height: int, width: int, camera_ids: Tensor | None = None) -> Tensor:
+        """K (B, 3, 3) in pixels of an H x W image for each sample's camera.
+
+        Args:
+            height, width: image size.
+            camera_ids: (B,) camera of each sample, or None for (1, 3, 3) of camera 0.
+        """
+        ids = torch.zeros(1, dtype=torch.long, device=self.log_focal.device)
+        if camera_ids is not None:
+            ids = camera_ids.long()
+            if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.num_cameras):
+                raise ValueError(
+                    f"camera ids {sorted(set(ids.tolist()))} outside the {self.num_cameras} "
+                    "cameras of model.camera.num_cameras"
+                )
+        focal = self.log_focal[ids].exp() * width
+        half_aspect = 0.5 * self.log_aspect[ids]
+        offset = self.principal_offset[ids]
+        return make_intrinsics(
+            focal * half_aspect.exp(),
+            focal * (-half_aspect).exp(),
+            (0.5 + offset[:, 0]) * width,
+            (0.5 + offset[:, 1]) * height,
+        )
