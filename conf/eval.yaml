@@ -1,5 +1,7 @@
 # python -m endosfm3d.eval ckpt_path=CKPT [data=NAME data.root=...]
 defaults:
+  # endosfm3d.eval: lets ext_poses.NAME=FILE add a key without Hydra's +
+  - eval_schema
   - data: null
   - paths: default
   - hydra: default
@@ -10,7 +12,9 @@ ckpt_path: null
 device: auto
 # score another method's saved predictions under the same protocol
 ext_depth: null
+# depth | disp
 ext_depth_kind: depth
+# NAME: FILE per test trajectory, e.g. ext_poses.sequence1=poses_sq1.npy
 ext_poses: {}
 
 eval:

@@ -2,6 +2,7 @@
 
 from types import SimpleNamespace
 
+import pytest
 import torch
 
 from endosfm3d.batch import Batch, SfMOutput
@@ -11,6 +12,7 @@ from endosfm3d.callbacks.metrics import (
     SnippetPoseCallback,
 )
 from endosfm3d.geometry import invert_pose, make_intrinsics, pose_from_axis_angle, relative_pose
+from endosfm3d.metrics import rotation_error, snippet_ate_stats
 
 
 def _batch(B=2, H=8, W=10):
@@ -56,13 +58,37 @@ def test_snippet_ate_zero_for_gt_motion_up_to_scale_and_positive_otherwise():
     batch = _batch()
     out = SfMOutput(disparities=[], depths=[batch.depth_gt], poses=_gt_motion(batch, scale=0.01))
     logged = _run(SnippetPoseCallback(), batch, out)
-    assert logged["val/ate_snippet"] < 1e-6 and logged["val/rot_err"] < 1e-5
+    assert logged["val/snippet_ate"] < 1e-6 and logged["val/rotation_error"] < 1e-5
     wrong = SfMOutput(
         disparities=[],
         depths=[batch.depth_gt],
         poses={k: torch.eye(4).expand(2, 4, 4) for k in (-1, 1)},
     )
-    assert _run(SnippetPoseCallback(), batch, wrong)["val/ate_snippet"] > 1e-3
+    assert _run(SnippetPoseCallback(), batch, wrong)["val/snippet_ate"] > 1e-3
+
+
+def test_validation_snippet_metrics_are_the_eval_formulas_on_three_frame_snippets():
+    torch.manual_seed(3)
+    batch = _batch()
+    poses = {k: pose_from_axis_angle(torch.randn(2, 3) * 0.1, torch.randn(2, 3)) for k in (-1, 1)}
+    logged = _run(SnippetPoseCallback(), batch, SfMOutput(disparities=[], depths=[], poses=poses))
+    # each sample is the trajectory (-1, 0, +1): relative poses T_k_from_k+1 as eval has them
+    ates, angles = [], []
+    for b in range(2):
+        gt_rel = torch.stack(
+            [
+                relative_pose(batch.pose_gt[b, 1], batch.pose_gt[b, 0]),
+                relative_pose(batch.pose_gt[b, 0], batch.pose_gt[b, 2]),
+            ]
+        )
+        pred_rel = torch.stack([poses[-1][b], invert_pose(poses[1][b])])
+        mean, std = snippet_ate_stats(gt_rel, pred_rel, snippet_length=3)
+        ates.append(mean)
+        angles.append(rotation_error(gt_rel, pred_rel).item())
+        assert std == 0.0  # one snippet per sample
+    assert logged["val/snippet_ate"] == pytest.approx(sum(ates) / 2, rel=1e-5)
+    assert logged["val/snippet_ate_std"] == pytest.approx(abs(ates[0] - ates[1]) / 2, rel=1e-5)
+    assert logged["val/rotation_error"] == pytest.approx(sum(angles) / 2, rel=1e-4)
 
 
 def test_depth_callback_median_scaling_and_resize():

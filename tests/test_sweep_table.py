@@ -2,6 +2,7 @@
 experiment scripts, and the tables of endosfm3d.table."""
 
 import json
+import math
 import os
 import re
 import subprocess
@@ -125,7 +126,7 @@ def test_ablation_multirun_writes_every_cell_and_the_table_holds_their_metrics(
         run = json.loads(
             (sweep_dir / f"{adapter}_{pose}_{intrinsics}K/seed=0/metrics.json").read_text()
         )
-        for column in ("abs_rel", "rmse", "a1", "ate_snippet"):
+        for column in ("abs_rel", "rmse", "a1", "snippet_ate", "rotation_error"):
             assert row.mean(column) == run["val_after"][f"val/{column}"]
         assert (intrinsics == "predicted") == ("fx_err" in row.runs[0].metrics)
     markdown = (sweep_dir / "table.md").read_text().splitlines()
@@ -181,7 +182,7 @@ def test_rows_group_seeds_into_mean_and_sample_std_with_the_best_bold(tmp_path):
                 ["model/adapter=lora", f"seed={seed}", "data.height=64"], abs_rel=bad, a1=0.9
             ),
         )
-    result = table.build_table(table.load_runs(tmp_path), "abs_rel,a1")
+    result = table.build_table(table.load_runs(tmp_path)[0], "abs_rel,a1")
     # data.height is shared, the seed is not a row: one label column
     assert result.label_keys == ["model/adapter"]
     dora, lora = result.rows
@@ -211,23 +212,25 @@ def test_eval_files_are_rows_of_their_training_runs(tmp_path):
                 "ckpt_path": str(run / "checkpoints/best-000.ckpt"),
                 "depth": {"abs_rel": 0.05 + seed / 100, "a1": 0.97},
                 "pose": {
-                    "sequence1": {"ate_mean": ate, "ate_std": 0.01},
-                    "sequence2": {"ate_mean": ate / 2},
+                    "sequence1": {"snippet_ate": ate, "snippet_ate_std": 0.01},
+                    "sequence2": {"snippet_ate": ate / 2},
                 },
                 "intrinsics": {
-                    "sequence1": {"fx": 1.0, "fy": 2.0, "cx": 3.0, "cy": 4.0, "gt": [1, 2, 3, 4]},
-                    "sequence2": {"fx": 3.0, "fy": 2.0, "cx": 1.0, "cy": 0.0, "gt": [1, 2, 3, 4]},
+                    "sequence1": {"fx_err": 1.0, "fy_err": 2.0, "cx_err": 3.0, "cy_err": 4.0},
+                    "sequence2": {"fx_err": 3.0, "fy_err": 2.0, "cx_err": 1.0, "cy_err": 0.0},
                 },
+                "details": {"depth": {"num_images": 4}},
             },
         )
-    runs = table.load_runs(tmp_path)
-    assert [r.path.parent.name for r in runs] == ["eval_scared", "eval_scared"]
+    runs, skipped = table.load_runs(tmp_path)
+    assert [r.path.parent.name for r in runs] == ["eval_scared", "eval_scared"] and skipped == []
     result = table.build_table(runs)
     assert result.columns == [
         "abs_rel",
         "a1",
-        "sequence1/ate_mean",
-        "sequence2/ate_mean",
+        "sequence1/snippet_ate",
+        "sequence2/snippet_ate",
+        "sequence1/snippet_ate_std",
         "fx_err",
         "fy_err",
         "cx_err",
@@ -236,11 +239,15 @@ def test_eval_files_are_rows_of_their_training_runs(tmp_path):
     (row,) = result.rows
     assert row.label == ("all",) and sorted(r.seed for r in row.runs) == [0, 1]
     assert row.mean("abs_rel") == pytest.approx(0.055) and row.mean(
-        "sequence1/ate_mean"
+        "sequence1/snippet_ate"
     ) == pytest.approx(0.07)
     assert row.mean("fx_err") == pytest.approx(2.0) and row.mean("cy_err") == pytest.approx(2.0)
-    # the training files are still there for the validation metrics
-    assert table.load_runs(tmp_path, source="train")[0].metrics == {"abs_rel": 1.0}
+    # the training files are still there for the validation metrics; the eval files are not
+    # training runs, so a training table lists them as skipped
+    train_runs, skipped = table.load_runs(tmp_path, source="train")
+    assert [r.metrics for r in train_runs] == [{"abs_rel": 1.0}, {"abs_rel": 1.0}]
+    assert sorted(s.path.parent.name for s in skipped) == ["eval_scared", "eval_scared"]
+    assert all("eval metrics.json in a table of training runs" in s.reason for s in skipped)
 
 
 def test_rows_follow_the_given_order_then_their_labels(tmp_path):
@@ -248,7 +255,9 @@ def test_rows_follow_the_given_order_then_their_labels(tmp_path):
         _write(
             tmp_path / name / "metrics.json", _train_results([f"+experiment={name}"], abs_rel=0.1)
         )
-    result = table.build_table(table.load_runs(tmp_path), "abs_rel", order=["monodepth2", "dares"])
+    result = table.build_table(
+        table.load_runs(tmp_path)[0], "abs_rel", order=["monodepth2", "dares"]
+    )
     assert [row.label[0] for row in result.rows] == [
         "monodepth2",
         "dares",
@@ -264,13 +273,13 @@ def test_two_runs_of_one_row_and_seed_are_refused_naming_both(tmp_path):
             _train_results(["seed=0", "model/pose=resnet"], abs_rel=0.1),
         )
     with pytest.raises(ValueError, match=r"a/metrics.json and .*b/metrics.json .* same seed 0"):
-        table.build_table(table.load_runs(tmp_path))
+        table.build_table(table.load_runs(tmp_path)[0])
 
 
 def test_unknown_columns_list_what_is_available(tmp_path):
     _write(tmp_path / "r/metrics.json", _train_results([], abs_rel=0.1))
     with pytest.raises(KeyError, match="available: \\['abs_rel'\\]"):
-        table.build_table(table.load_runs(tmp_path), "rmse")
+        table.build_table(table.load_runs(tmp_path)[0], "rmse")
     with pytest.raises(FileNotFoundError, match="no \\*\\*/metrics.json"):
         table.load_runs(tmp_path / "empty")
 
@@ -278,7 +287,77 @@ def test_unknown_columns_list_what_is_available(tmp_path):
 def test_stage_auto_prefers_test_metrics_when_every_run_has_them(tmp_path):
     results = _train_results(["seed=0"], abs_rel=0.3) | {"test": {"test/abs_rel": 0.2}}
     _write(tmp_path / "r/metrics.json", results)
-    assert table.load_runs(tmp_path)[0].metrics == {"abs_rel": 0.2}
-    assert table.load_runs(tmp_path, stage="val_after")[0].metrics == {"abs_rel": 0.3}
+    assert table.load_runs(tmp_path)[0][0].metrics == {"abs_rel": 0.2}
+    assert table.load_runs(tmp_path, stage="val_after")[0][0].metrics == {"abs_rel": 0.3}
     with pytest.raises(KeyError, match="no 'val_before' section"):
         table.load_runs(tmp_path, stage="val_before")
+
+
+def test_a_nan_seed_shows_as_nan_is_never_bold_and_is_warned_about(tmp_path, capsys):
+    for seed, value in enumerate([0.10, float("nan")]):
+        _write(
+            tmp_path / f"dora/seed={seed}/metrics.json",
+            _train_results(["model/adapter=dora", f"seed={seed}"], abs_rel=value),
+        )
+    for seed in range(2):
+        _write(
+            tmp_path / f"lora/seed={seed}/metrics.json",
+            _train_results(["model/adapter=lora", f"seed={seed}"], abs_rel=0.30),
+        )
+    result = table.main([str(tmp_path), "--columns", "abs_rel"])
+    dora, lora = result.rows
+    assert math.isnan(dora.mean("abs_rel")) and dora.finite("abs_rel") == 1
+    lines = (tmp_path / "table.md").read_text().splitlines()
+    # the row still has two seeds, and its cell does not pretend one seed is the mean
+    assert lines[2] == "| dora | 2 | NaN (1/2 finite) |"
+    assert lines[3] == "| lora | 2 | **0.300 ± 0.000** |"
+    assert "NaN (1/2 finite)" in (tmp_path / "table.tex").read_text()
+    saved = json.loads((tmp_path / "table.json").read_text())
+    assert saved["rows"][0]["mean"]["abs_rel"] is None
+    assert saved["rows"][0]["finite_seeds"]["abs_rel"] == 1
+    (warning,) = saved["warnings"]
+    assert "dora / abs_rel: 1 of 2 seeds finite" in warning and "seed=1" in warning
+    assert "warning: dora / abs_rel: 1 of 2 seeds finite" in capsys.readouterr().err
+
+
+def test_a_seed_lacking_a_metric_is_counted_and_not_compared(tmp_path):
+    _write(tmp_path / "a/seed=0/metrics.json", _train_results(["x=a", "seed=0"], abs_rel=0.1))
+    _write(tmp_path / "a/seed=1/metrics.json", _train_results(["x=a", "seed=1"], rmse=1.0))
+    _write(tmp_path / "b/seed=0/metrics.json", _train_results(["x=b", "seed=0"], abs_rel=0.2))
+    result = table.build_table(table.load_runs(tmp_path)[0], "abs_rel")
+    lines = table.to_markdown(result).splitlines()
+    assert lines[2] == "| a | 2 | 0.100 (1/2 seeds) |" and lines[3] == "| b | 1 | **0.200** |"
+    assert any("only 1 of 2 seeds have it" in w for w in result.warnings())
+
+
+def test_unfinished_empty_and_foreign_metrics_files_are_listed_as_skipped(tmp_path, capsys):
+    _write(tmp_path / "ok/seed=0/metrics.json", _train_results(["x=ok", "seed=0"], abs_rel=0.1))
+    (tmp_path / "ok/seed=0/.hydra").mkdir()
+    # killed before writing metrics.json: only Hydra's folder is there
+    (tmp_path / "killed/seed=0/.hydra").mkdir(parents=True)
+    (tmp_path / "empty/seed=0").mkdir(parents=True)
+    (tmp_path / "empty/seed=0/metrics.json").write_text("")
+    _write(tmp_path / "other/seed=0/metrics.json", {"hello": 1})
+    # an eval file inside a training sweep whose other runs have no eval file
+    _write(
+        tmp_path / "ok/seed=0/eval/metrics.json",
+        {"ckpt_path": None, "depth": {"abs_rel": 0.2}},
+    )
+    result = table.main([str(tmp_path), "--source", "train", "--columns", "abs_rel"])
+    assert [len(row.runs) for row in result.rows] == [1]
+    reasons = {str(s.path.relative_to(tmp_path.resolve())): s.reason for s in result.skipped}
+    assert set(reasons) == {
+        "killed/seed=0",
+        "empty/seed=0/metrics.json",
+        "other/seed=0/metrics.json",
+        "ok/seed=0/eval/metrics.json",
+    }
+    assert "no metrics.json" in reasons["killed/seed=0"]
+    assert "empty file" in reasons["empty/seed=0/metrics.json"]
+    assert "neither a training nor an eval" in reasons["other/seed=0/metrics.json"]
+    assert "eval metrics.json in a table of training runs" in reasons["ok/seed=0/eval/metrics.json"]
+    saved = json.loads((tmp_path / "table.json").read_text())
+    assert len(saved["skipped"]) == 4
+    out = capsys.readouterr().out
+    assert f"skipped {tmp_path.resolve()}/killed/seed=0: no metrics.json" in out
+    assert "1 runs, 1 rows, 4 skipped" in out

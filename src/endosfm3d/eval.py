@@ -4,15 +4,23 @@ Runs the full protocol of a dataset's test split and writes ``metrics.json``:
 
 * depth: disparity resized to the GT resolution, depth = 1 / disp, GT range mask, per-image
   alignment (median by default), errors per image then averaged (REFERENCE.md section 3);
-* pose, for every test trajectory the data module offers: the 5-frame snippet ATE (mean and
-  std over snippets), the full-trajectory Sim(3)-aligned APE RMSE (``ape_sim3_rmse``, what
-  the reference code calls ATE) and the rotation error;
-* intrinsics, when the model predicts them: per-trajectory median estimate vs the GT K.
+* pose, for every test trajectory the data module offers: ``snippet_ate`` and
+  ``snippet_ate_std`` (the 5-frame snippet ATE, mean and population std over snippets),
+  ``ape_sim3_rmse`` (the full-trajectory Sim(3)-aligned APE RMSE, what the reference code
+  calls ATE) and ``rotation_error`` (mean residual rotation angle of the relative poses, in
+  radians);
+* intrinsics, when the model predicts them: ``fx_err``, ``fy_err``, ``cx_err``, ``cy_err``,
+  the % error of the per-trajectory median estimate against the GT K.
+
+``metrics.json`` holds exactly these metrics in ``depth``, ``pose.<trajectory>`` and
+``intrinsics.<trajectory>`` (the names validation logs and ``endosfm3d.table`` shows), and
+counts, alignment scales and the K estimates under ``details``.
 
 Without ``data=...`` the checkpoint's own data config is used. External predictions of any
 method can be scored the same way: ``ext_depth=FILE.npy|npz`` ((N, H, W) depths, or
-disparities with ``ext_depth_kind=disp``) and ``ext_poses.NAME=FILE`` ((N - 1, 4, 4)
-relative poses in the ``gt_relative`` convention of :class:`endosfm3d.data.base.Trajectory`).
+disparities with ``ext_depth_kind=disp``; every value finite and > 0) and
+``ext_poses.NAME=FILE`` ((N - 1, 4, 4) relative poses in the ``gt_relative`` convention of
+:class:`endosfm3d.data.base.Trajectory`, for a test trajectory called NAME).
 """
 
 from __future__ import annotations
@@ -24,41 +32,95 @@ from pathlib import Path
 import hydra
 import numpy as np
 import torch
+from hydra.core.config_store import ConfigStore
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
 from tqdm import tqdm
 
-from endosfm3d.checkpoint import load_model
+from endosfm3d import batch as keys
+from endosfm3d.checkpoint import check_targets, load_model
 from endosfm3d.data.base import Trajectory, resize_image
 from endosfm3d.geometry import invert_pose
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
+    INTRINSICS_COLUMNS,
     DepthMetrics,
     IntrinsicsMetrics,
     PoseMetrics,
+    intrinsics_parameters,
     pred_disp_to_gt_depth,
 )
 from endosfm3d.train import CONFIG_DIR
 
 log = logging.getLogger(__name__)
 
-POSE_COLUMNS = ("ate_mean", "ate_std", "ape_sim3_rmse", "rotation_error")
+# metrics.json's pose metrics and the PoseMetrics values they are
+POSE_COLUMNS = {
+    "snippet_ate": "ate_mean",
+    "snippet_ate_std": "ate_std",
+    "ape_sim3_rmse": "ape_sim3_rmse",
+    "rotation_error": "rotation_error",
+}
+INTRINSICS_ERRORS = tuple(f"{k}_err" for k in INTRINSICS_COLUMNS)
+EXT_DEPTH_KINDS = ("depth", "disp")
+# frames per block when scanning an external prediction file
+_SCAN_FRAMES = 16
+
+
+def _eval_schema() -> DictConfig:
+    """Base of conf/eval.yaml: ``ext_poses`` takes new keys, so the command line's
+    ``ext_poses.NAME=FILE`` works without Hydra's ``+`` (the rest of the config is strict)."""
+    node = OmegaConf.create({"ext_poses": {}})
+    OmegaConf.set_struct(node.ext_poses, False)
+    return node
+
+
+ConfigStore.instance().store(name="eval_schema", node=_eval_schema())
 
 
 def load_array(path: str | Path) -> np.ndarray:
-    """An array from ``.npy`` or ``.npz`` (key ``data``, or its only member)."""
+    """An array from ``.npy`` or ``.npz`` (key ``data``, or its only member); never unpickled."""
     path = Path(path)
-    if not path.exists():
+    if not path.is_file():
         raise FileNotFoundError(f"predictions file {path} does not exist")
-    if path.suffix == ".npz":
-        with np.load(path) as f:
-            key = "data" if "data" in f.files else (f.files[0] if len(f.files) == 1 else None)
-            if key is None:
-                raise KeyError(f"{path} has members {f.files}; expected 'data'")
-            return f[key]
-    return np.load(path, mmap_mode="r")
+    try:
+        if path.suffix == ".npz":
+            with np.load(path, allow_pickle=False) as f:
+                key = "data" if "data" in f.files else (f.files[0] if len(f.files) == 1 else None)
+                if key is None:
+                    raise KeyError(f"{path} has members {f.files}; expected 'data'")
+                return f[key]
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except (ValueError, OSError, EOFError) as error:
+        raise ValueError(
+            f"cannot read predictions file {path} as a .npy / .npz array: {error}"
+        ) from None
+
+
+def check_values(array: np.ndarray, path, what: str, positive: bool) -> None:
+    """Refuse NaN, infinite (and, if ``positive``, non-positive) values before any use.
+
+    Raises:
+        ValueError: naming ``path``, the first bad index (frame first) and its value.
+    """
+    if not np.issubdtype(array.dtype, np.number) or np.iscomplexobj(array):
+        raise ValueError(f"{path}: {what} must be a real numeric array, got dtype {array.dtype}")
+    for start in range(0, max(len(array), 1), _SCAN_FRAMES):
+        block = np.asarray(array[start : start + _SCAN_FRAMES])
+        good = np.isfinite(block)
+        if positive:
+            good &= block > 0
+        if not good.all():
+            index = np.unravel_index(np.argmin(good), block.shape)
+            value = block[index]
+            frame, rest = start + int(index[0]), tuple(int(i) for i in index[1:])
+            need = "finite and > 0" if positive else "finite"
+            raise ValueError(
+                f"{path}: {what} value {value} at index {(frame, *rest)} (frame {frame}); "
+                f"every value must be {need}"
+            )
 
 
 @torch.no_grad()
@@ -77,9 +139,12 @@ def evaluate_depth(
         dataset: test dataset; ``dataset.load_depth(i)`` gives the native GT.
         metric: configured :class:`DepthMetrics`.
         model: the network to evaluate, or None with ``external``.
-        external: (N, H, W) predicted depths or disparities, one per test sample.
+        external: (N, H, W) predicted depths or disparities, one per test sample, finite and
+            > 0 (:func:`check_values`).
         external_kind: "depth" or "disp".
     """
+    if external_kind not in EXT_DEPTH_KINDS:
+        raise ValueError(f"ext_depth_kind={external_kind!r}; expected one of {EXT_DEPTH_KINDS}")
     n = len(dataset)
     if external is not None and (external.ndim != 3 or len(external) != n):
         raise ValueError(
@@ -107,7 +172,7 @@ def evaluate_depth(
             maps = torch.tensor(
                 np.array(external[indices[0] : indices[-1] + 1]), dtype=torch.float32
             )
-            disp = maps if external_kind == "disp" else 1.0 / maps.clamp_min(1e-6)
+            disp = maps if external_kind == "disp" else 1.0 / maps
             disp = disp[:, None].to(device)
         for b, gt in enumerate(gts):
             pred = pred_disp_to_gt_depth(disp[b : b + 1], tuple(gt.shape[-2:]))
@@ -121,24 +186,61 @@ def predict_trajectory(
 ):
     """Relative poses ``rel[k]`` (pose of frame k + 1 in frame k) and per-pair K predictions.
 
-    The net sees each pair in temporal order (frame k, frame k + 1), as in training.
+    The net sees each pair in temporal order (frame k, frame k + 1), as in training, with the
+    dataset's K of frame k where the model does not predict K (as in training).
     """
     rels, Ks = [], []
     loader = DataLoader(trajectory.dataset, batch_size=batch_size)
     for sample in tqdm(loader, desc=f"pose {trajectory.name}", leave=False):
-        frames = sample["frames"].to(device)
-        T_next_from_this, K = model.predict_motion(frames[:, 0], frames[:, 1], offset=1)
+        frames = sample[keys.FRAMES].to(device)
+        T_next_from_this, K = model.predict_motion(
+            frames[:, 0], frames[:, 1], offset=1, K=sample[keys.K][:, 0].to(device)
+        )
         rels.append(invert_pose(T_next_from_this).cpu())
         Ks.append(K.cpu())
     return torch.cat(rels), torch.cat(Ks)
 
 
+def load_external_poses(ext_poses, trajectories: list[Trajectory]) -> dict[str, torch.Tensor]:
+    """The ``ext_poses.NAME=FILE`` relative poses by trajectory, checked before any scoring.
+
+    Raises:
+        ValueError: a NAME that is no test trajectory (the message lists the valid ones), a
+            file of the wrong shape, or with NaN / infinite values.
+    """
+    by_name = {t.name: t for t in trajectories}
+    poses = {}
+    for name, path in (ext_poses or {}).items():
+        if name not in by_name:
+            raise ValueError(
+                f"ext_poses.{name}={path}: the test split has no trajectory {name!r}; "
+                f"its trajectories are {sorted(by_name)}"
+            )
+        rel = np.array(load_array(path))
+        expected = tuple(by_name[name].gt_relative.shape)
+        if rel.shape != expected:
+            raise ValueError(
+                f"{path}: shape {tuple(rel.shape)}, expected {expected} for trajectory {name} "
+                "(relative poses T_k_from_k+1, one per consecutive frame pair)"
+            )
+        check_values(rel, path, f"ext_poses.{name}", positive=False)
+        poses[name] = torch.as_tensor(rel, dtype=torch.float64)
+    return poses
+
+
 def evaluate(cfg: DictConfig) -> dict:
     """Run the protocol configured by ``cfg`` and return the metrics (also written to disk)."""
+    kind = cfg.get("ext_depth_kind", "depth")
+    if kind not in EXT_DEPTH_KINDS:
+        raise ValueError(f"ext_depth_kind={kind!r}; expected one of {EXT_DEPTH_KINDS}")
+    external = None
+    if cfg.get("ext_depth"):
+        external = load_array(cfg.ext_depth)
+        check_values(external, cfg.ext_depth, f"ext_depth ({kind})", positive=True)
     model, train_cfg = (None, None)
     if cfg.get("ckpt_path"):
         model, train_cfg = load_model(cfg.ckpt_path)
-    elif cfg.get("ext_depth") is None and not cfg.get("ext_poses"):
+    elif external is None and not cfg.get("ext_poses"):
         raise ValueError(
             "give ckpt_path=... or external predictions (ext_depth=..., ext_poses.NAME=...)"
         )
@@ -146,7 +248,11 @@ def evaluate(cfg: DictConfig) -> dict:
     if model is not None:
         model.to(device)
 
-    data_cfg = cfg.get("data") or (train_cfg or {}).get("data")
+    data_cfg = cfg.get("data")
+    if data_cfg is None and train_cfg is not None:
+        data_cfg = train_cfg.get("data")
+        if data_cfg is not None:
+            check_targets(data_cfg, str(cfg.ckpt_path), "data")
     if data_cfg is None:
         raise ValueError("no data config: pass data=NAME (and data.root=...)")
     datamodule = instantiate(
@@ -155,14 +261,16 @@ def evaluate(cfg: DictConfig) -> dict:
         else OmegaConf.create(data_cfg)
     )
     datamodule.setup("test")
+    trajectories = list(datamodule.trajectories())
+    ext_poses = load_external_poses(cfg.get("ext_poses"), trajectories)
     results: dict = {
         "ckpt_path": cfg.get("ckpt_path"),
         "data": OmegaConf.to_container(OmegaConf.create(data_cfg)),
     }
+    details: dict = {"pose": {}, "intrinsics": {}}
 
     ev = cfg.eval
     dataset = datamodule.dataset("test")
-    external = load_array(cfg.ext_depth) if cfg.get("ext_depth") else None
     if model is not None or external is not None:
         metric = DepthMetrics(
             alignment=ev.alignment,
@@ -170,36 +278,25 @@ def evaluate(cfg: DictConfig) -> dict:
             max_depth=ev.max_depth,
             crop=ev.get("crop"),
         )
-        results["depth"] = evaluate_depth(
-            dataset,
-            metric,
-            model,
-            external,
-            cfg.get("ext_depth_kind", "depth"),
-            ev.batch_size,
-            device,
-        )
+        values = evaluate_depth(dataset, metric, model, external, kind, ev.batch_size, device)
+        results["depth"] = {k: values[k] for k in DEPTH_COLUMNS}
+        details["depth"] = {k: v for k, v in values.items() if k not in DEPTH_COLUMNS}
 
     results["pose"], results["intrinsics"] = {}, {}
-    ext_poses = cfg.get("ext_poses") or {}
-    for trajectory in datamodule.trajectories():
+    for trajectory in trajectories:
         pose_metric = PoseMetrics(snippet_length=ev.snippet_length)
         if trajectory.name in ext_poses:
-            rel = torch.as_tensor(
-                np.asarray(load_array(ext_poses[trajectory.name])), dtype=torch.float64
-            )
-            if rel.shape != trajectory.gt_relative.shape:
-                raise ValueError(
-                    f"{ext_poses[trajectory.name]}: shape {tuple(rel.shape)}, expected "
-                    f"{tuple(trajectory.gt_relative.shape)} for trajectory {trajectory.name}"
-                )
-            K_pred = None
+            rel, K_pred = ext_poses[trajectory.name], None
         elif model is not None:
             rel, K_pred = predict_trajectory(model, trajectory, ev.batch_size, device)
         else:
             continue
         pose_metric.update(rel, trajectory.gt_relative)
-        results["pose"][trajectory.name] = {k: float(v) for k, v in pose_metric.compute().items()}
+        values = pose_metric.compute()
+        results["pose"][trajectory.name] = {
+            name: float(values[key]) for name, key in POSE_COLUMNS.items()
+        }
+        details["pose"][trajectory.name] = {"num_pairs": int(values["num_pairs"])}
         if K_pred is not None and model.intrinsics == "predicted" and trajectory.K is not None:
             k_metric = IntrinsicsMetrics(rescale_focal=ev.rescale_focal)
             k_metric.update(
@@ -207,8 +304,20 @@ def evaluate(cfg: DictConfig) -> dict:
             )
             row = k_metric.compute_per_sequence()[0]
             results["intrinsics"][trajectory.name] = {
-                k: float(v) for k, v in row.items() if k != "num_frames"
-            } | {"gt": [float(trajectory.K[r, c]) for r, c in ((0, 0), (1, 1), (0, 2), (1, 2))]}
+                f"{k}_err": float(row[k]) for k in INTRINSICS_COLUMNS
+            }
+            gt = dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(trajectory.K).tolist()))
+            details["intrinsics"][trajectory.name] = {
+                "units": "estimate, gt and spread in pixels; *_err_per_frame in %",
+                "estimate": {k: float(row[f"{k}_estimate"]) for k in INTRINSICS_COLUMNS},
+                "gt": gt,
+                "spread_std": {k: float(row[f"{k}_std"]) for k in INTRINSICS_COLUMNS},
+                "err_per_frame": {
+                    f"{k}_err": float(row[f"{k}_per_frame"]) for k in INTRINSICS_COLUMNS
+                },
+                "num_frames": int(row["num_frames"]),
+            }
+    results["details"] = details
 
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
@@ -226,8 +335,9 @@ def format_table(results: dict) -> str:
         d = results["depth"]
         lines += ["| " + " | ".join(DEPTH_COLUMNS) + " |", "|" + "---|" * len(DEPTH_COLUMNS)]
         lines.append("| " + " | ".join(f"{d[c]:.4f}" for c in DEPTH_COLUMNS) + " |")
-        if d.get("skipped"):
-            lines.append(f"({int(d['skipped'])} images without valid GT skipped)")
+        skipped = results.get("details", {}).get("depth", {}).get("skipped")
+        if skipped:
+            lines.append(f"({int(skipped)} images without valid GT skipped)")
     if results.get("pose"):
         lines += [
             "",
@@ -236,12 +346,18 @@ def format_table(results: dict) -> str:
         ]
         for name, p in results["pose"].items():
             lines.append(f"| {name} | " + " | ".join(f"{p[c]:.4f}" for c in POSE_COLUMNS) + " |")
+        lines.append("(rotation_error in radians)")
     if results.get("intrinsics"):
-        lines += ["", "| trajectory | fx % | fy % | cx % | cy % |", "|---|---|---|---|---|"]
+        lines += [
+            "",
+            "| trajectory | " + " | ".join(INTRINSICS_ERRORS) + " |",
+            "|---|" + "---|" * len(INTRINSICS_ERRORS),
+        ]
         for name, k in results["intrinsics"].items():
             lines.append(
-                f"| {name} | " + " | ".join(f"{k[c]:.2f}" for c in ("fx", "fy", "cx", "cy")) + " |"
+                f"| {name} | " + " | ".join(f"{k[c]:.2f}" for c in INTRINSICS_ERRORS) + " |"
             )
+        lines.append("(% error of the per-trajectory median estimate)")
     return "\n".join(lines)
 
 

@@ -6,7 +6,7 @@ every seed, then scores the held-out test sequences of the benchmark data with
 :func:`endosfm3d.eval.evaluate` (the last checkpoint; no selection on the test set):
 
 * depth: the test protocol's median-scaled AbsRel (and the other depth columns);
-* ``ate_snippet``: the 5-frame snippet ATE averaged over the test trajectories;
+* ``snippet_ate``: the 5-frame snippet ATE averaged over the test trajectories;
 * ``fx_err`` .. ``cy_err``: % error of the median predicted fx, fy, cx, cy on the FIXED-K test
   sequences (predicted-K rows only);
 * ``zoom/fx_corr``, ``zoom/fx_err`` (and fy): on the ZOOMING test sequences, the Pearson
@@ -83,7 +83,7 @@ COLUMNS = (
     "abs_rel",
     "rmse",
     "a1",
-    "ate_snippet",
+    "snippet_ate",
     *(f"{k}_err" for k in INTRINSICS_COLUMNS),
     *ZOOM_COLUMNS,
 )
@@ -175,12 +175,12 @@ def zoom_tracking(model, datamodule) -> dict[str, dict]:
 def flat_metrics(eval_results: dict, zoom: dict[str, dict]) -> dict[str, float]:
     """The table's columns (see the module docstring) from one run's eval and zoom results."""
     metrics = {k: float(eval_results["depth"][k]) for k in DEPTH_COLUMNS}
-    ates = [p["ate_mean"] for p in eval_results["pose"].values()]
-    metrics["ate_snippet"] = statistics.fmean(ates) if ates else math.nan
+    ates = [p["snippet_ate"] for p in eval_results["pose"].values()]
+    metrics["snippet_ate"] = statistics.fmean(ates) if ates else math.nan
     fixed = eval_results.get("intrinsics", {})
     if fixed:
         for k in INTRINSICS_COLUMNS:
-            metrics[f"{k}_err"] = statistics.fmean(v[k] for v in fixed.values())
+            metrics[f"{k}_err"] = statistics.fmean(v[f"{k}_err"] for v in fixed.values())
     if zoom:
         for column in ZOOM_COLUMNS:
             metrics[column] = statistics.fmean(v[column.split("/")[1]] for v in zoom.values())
@@ -364,7 +364,7 @@ def run_benchmark(
         shown = ", ".join(
             f"{k} {v:.3f}"
             for k, v in result["metrics"].items()
-            if k in ("abs_rel", "ate_snippet", "fx_err", "zoom/fx_corr")
+            if k in ("abs_rel", "snippet_ate", "fx_err", "zoom/fx_corr")
         )
         elapsed = (time.perf_counter() - start) / 60
         print(

@@ -6,14 +6,22 @@ Reads every ``metrics.json`` under the folder, either written by ``endosfm3d.tra
 ``intrinsics.<trajectory>``). Runs are grouped into rows by their command-line overrides
 (the seed, paths and the overrides every run shares left out), and every cell is the mean
 +- sample standard deviation over the row's seeds; the best mean of each column is bold
-(lowest, except the accuracies a1, a2, a3 and the correlations fx_corr, fy_corr). Writes
-``table.md``, ``table.tex``, ``table.json`` (full precision) and ``table.png`` (bar plot of
-the first column) next to the runs, or at ``--out PREFIX``.
+(lowest, except the accuracies a1, a2, a3 and the correlations fx_corr, fy_corr). A cell
+with a NaN seed shows ``NaN`` and how many seeds were finite, one with seeds lacking the
+metric shows how many had it; neither is ever bold, and both are warned about. Run folders
+without a ``metrics.json``, and files that are empty, unreadable or of the other kind (an
+eval file in a table of training runs), are listed as skipped, on the terminal and in
+``table.json``. Writes ``table.md``, ``table.tex``, ``table.json`` (full precision) and
+``table.png`` (bar plot of the first column) next to the runs, or at ``--out PREFIX``.
 
-Columns are chosen with ``--columns``: comma-separated presets (``depth``, ``pose``,
-``intrinsics``, ``all``), metric names (``abs_rel``, ``sequence1/ate_mean``) or glob patterns
-(``*/ape_sim3_rmse``). Eval files give the pose columns per trajectory and the intrinsics
-columns ``fx_err``.. as the mean over trajectories of the per-trajectory estimate errors.
+Metric names are those of validation and ``endosfm3d.eval``: depth ``abs_rel sq_rel rmse
+rmse_log a1 a2 a3``; pose ``snippet_ate`` (mean snippet ATE), ``snippet_ate_std``,
+``ape_sim3_rmse``, ``rotation_error`` (radians); intrinsics ``fx_err fy_err cx_err cy_err``
+(% error). Columns are chosen with ``--columns``: comma-separated presets (``depth``,
+``pose``, ``intrinsics``, ``all``), metric names (``abs_rel``, ``sequence1/snippet_ate``) or
+glob patterns (``*/ape_sim3_rmse``). Eval files give the pose columns per trajectory and the
+intrinsics columns ``fx_err``.. as the mean over trajectories of the per-trajectory estimate
+errors.
 """
 
 from __future__ import annotations
@@ -41,10 +49,13 @@ IGNORED_OVERRIDES = (
     "hydra.*",
 )
 HIGHER_IS_BETTER = ("a1", "a2", "a3", "fx_corr", "fy_corr")
+POSE_METRICS = ("snippet_ate", "snippet_ate_std", "ape_sim3_rmse", "rotation_error")
+INTRINSICS_ERRORS = tuple(f"{k}_err" for k in INTRINSICS_COLUMNS)
 PRESETS = {
     "depth": DEPTH_COLUMNS,
-    "pose": ("*/ate_mean", "ate_snippet", "rot_err"),
-    "intrinsics": tuple(f"{k}_err" for k in INTRINSICS_COLUMNS),
+    # validation logs them flat, eval per trajectory
+    "pose": tuple(p for m in POSE_METRICS for p in (m, f"*/{m}")),
+    "intrinsics": INTRINSICS_ERRORS,
 }
 DEFAULT_COLUMNS = "depth,pose,intrinsics"
 DISPLAY = {
@@ -55,9 +66,10 @@ DISPLAY = {
     "a1": ("δ<1.25", r"$\delta<1.25$"),
     "a2": ("δ<1.25²", r"$\delta<1.25^2$"),
     "a3": ("δ<1.25³", r"$\delta<1.25^3$"),
-    "ate_mean": ("ATE", "ATE"),
-    "ate_snippet": ("ATE (snippet)", "ATE (snippet)"),
-    "rot_err": ("RE", "RE"),
+    "snippet_ate": ("ATE (snippet)", "ATE (snippet)"),
+    "snippet_ate_std": ("ATE std", "ATE std"),
+    "ape_sim3_rmse": ("APE Sim(3)", "APE Sim(3)"),
+    "rotation_error": ("RE (rad)", "RE (rad)"),
     "fx_err": ("fx %", r"$f_x$ \%"),
     "fy_err": ("fy %", r"$f_y$ \%"),
     "cx_err": ("cx %", r"$c_x$ \%"),
@@ -97,6 +109,14 @@ class Run:
 
 
 @dataclass
+class Skipped:
+    """A run left out of the table: its ``metrics.json`` (or run folder) and why."""
+
+    path: Path
+    reason: str
+
+
+@dataclass
 class Row:
     """Runs sharing every row-defining override; ``label`` holds their values."""
 
@@ -104,37 +124,83 @@ class Row:
     runs: list[Run] = field(default_factory=list)
 
     def values(self, column: str) -> list[float]:
-        return [
-            r.metrics[column]
-            for r in self.runs
-            if column in r.metrics and not math.isnan(r.metrics[column])
-        ]
+        """The column's value of every run that has it, NaN included."""
+        return [r.metrics[column] for r in self.runs if column in r.metrics]
+
+    def finite(self, column: str) -> int:
+        """How many runs have a finite value of the column."""
+        return sum(math.isfinite(v) for v in self.values(column))
+
+    def complete(self, column: str) -> bool:
+        """Every run of the row has a finite value: the only rows a mean may be bold in."""
+        return bool(self.runs) and self.finite(column) == len(self.runs)
 
     def mean(self, column: str) -> float:
+        """Mean over the runs that have the column; NaN if none has it or any is NaN."""
         values = self.values(column)
-        return statistics.fmean(values) if values else math.nan
+        if not values or not all(math.isfinite(v) for v in values):
+            return math.nan
+        return statistics.fmean(values)
 
     def std(self, column: str) -> float:
-        """Sample standard deviation over seeds (0 for a single run)."""
+        """Sample standard deviation over seeds (0 for a single run), NaN as :meth:`mean`."""
         values = self.values(column)
-        if not values:
+        if not values or not all(math.isfinite(v) for v in values):
             return math.nan
         return statistics.stdev(values) if len(values) > 1 else 0.0
 
 
 @dataclass
 class Table:
-    """Rows, their label columns and the metric columns shown."""
+    """Rows, their label columns, the metric columns shown and the runs left out."""
 
     label_keys: list[str]
     rows: list[Row]
     columns: list[str]
+    skipped: list[Skipped] = field(default_factory=list)
 
     def best(self, column: str) -> float:
-        means = [m for m in (row.mean(column) for row in self.rows) if not math.isnan(m)]
+        """The best mean over the rows whose every seed has a finite value."""
+        means = [row.mean(column) for row in self.rows if row.complete(column)]
         if not means:
             return math.nan
         return max(means) if higher_is_better(column) else min(means)
+
+    def is_best(self, row: Row, column: str, decimals: int | None = None) -> bool:
+        """``row`` has the best mean of ``column`` (ties at ``decimals`` included)."""
+        best = self.best(column)
+        if not row.complete(column) or math.isnan(best):
+            return False
+        if decimals is None:
+            return row.mean(column) == best
+        return round(row.mean(column), decimals) == round(best, decimals)
+
+    def warnings(self) -> list[str]:
+        """One line per cell whose seeds are not all there and finite."""
+        lines = []
+        for row in self.rows:
+            for column in self.columns:
+                values = row.values(column)
+                if not values or row.complete(column):
+                    continue
+                label = ", ".join(row.label)
+                if row.finite(column) < len(values):
+                    bad = [
+                        str(r.path)
+                        for r in row.runs
+                        if not math.isfinite(r.metrics.get(column, 0.0))
+                    ]
+                    lines.append(
+                        f"{label} / {column}: {row.finite(column)} of {len(row.runs)} seeds "
+                        f"finite; shown as NaN (non-finite in {', '.join(bad)})"
+                    )
+                else:
+                    lacking = [str(r.path) for r in row.runs if column not in r.metrics]
+                    lines.append(
+                        f"{label} / {column}: only {len(values)} of {len(row.runs)} seeds have it "
+                        f"(missing in {', '.join(lacking)}); not compared for best"
+                    )
+        return lines
 
 
 def higher_is_better(column: str) -> bool:
@@ -163,20 +229,22 @@ def flatten_train_metrics(results: dict, stage: str, path: Path) -> dict[str, fl
 
 
 def flatten_eval_metrics(results: dict) -> dict[str, float]:
-    """An eval ``metrics.json`` as flat columns (see the module docstring)."""
-    flat = {key: float(value) for key, value in results.get("depth", {}).items()}
+    """An eval ``metrics.json`` as flat columns (see the module docstring); its ``details``
+    (counts, scales, estimates) are not metrics and are left out."""
+
+    def numbers(values: dict) -> dict[str, float]:
+        return {k: float(v) for k, v in values.items() if isinstance(v, (int, float))}
+
+    flat = numbers(results.get("depth", {}))
     for trajectory, values in results.get("pose", {}).items():
-        flat |= {f"{trajectory}/{key}": float(v) for key, v in values.items()}
+        flat |= {f"{trajectory}/{key}": v for key, v in numbers(values).items()}
     intrinsics = results.get("intrinsics", {})
     for trajectory, values in intrinsics.items():
-        flat |= {
-            f"{trajectory}/{key}": float(v)
-            for key, v in values.items()
-            if isinstance(v, (int, float))
-        }
-    if intrinsics:
-        for key in INTRINSICS_COLUMNS:
-            flat[f"{key}_err"] = statistics.fmean(v[key] for v in intrinsics.values())
+        flat |= {f"{trajectory}/{key}": v for key, v in numbers(values).items()}
+    for key in INTRINSICS_ERRORS:
+        per_trajectory = [v[key] for v in intrinsics.values() if key in v]
+        if per_trajectory:
+            flat[key] = statistics.fmean(per_trajectory)
     return flat
 
 
@@ -184,7 +252,7 @@ def is_eval_metrics(results: dict) -> bool:
     return "val_after" not in results and any(k in results for k in ("depth", "pose", "intrinsics"))
 
 
-def _training_run_of(path: Path, results: dict, root: Path) -> dict | None:
+def _training_run_of(path: Path, results: dict, root: Path) -> tuple[Path, dict] | None:
     """The training ``metrics.json`` of the checkpoint an eval file scored, if found: the
     checkpoint's run folder, else the nearest folder above the eval file inside ``root``."""
     candidates = []
@@ -196,9 +264,12 @@ def _training_run_of(path: Path, results: dict, root: Path) -> dict | None:
         folder = folder.parent
     for candidate in candidates:
         if candidate.is_file():
-            train_results = json.loads(candidate.read_text())
-            if not is_eval_metrics(train_results):
-                return train_results
+            try:
+                train_results = json.loads(candidate.read_text())
+            except json.JSONDecodeError:
+                continue
+            if isinstance(train_results, dict) and "val_after" in train_results:
+                return candidate.resolve(), train_results
     return None
 
 
@@ -209,10 +280,40 @@ def _seed_from_path(path: Path, root: Path) -> int | None:
     return None
 
 
+def _read_metrics(path: Path) -> tuple[dict | None, str]:
+    """A metrics file's content, or None and why it cannot be a run."""
+    try:
+        text = path.read_text()
+    except OSError as error:
+        return None, f"cannot read it ({error})"
+    if not text.strip():
+        return None, "empty file (the run was killed while writing it?)"
+    try:
+        results = json.loads(text)
+    except json.JSONDecodeError as error:
+        return None, f"not valid JSON ({error})"
+    if not isinstance(results, dict):
+        return None, f"not a metrics file (a JSON {type(results).__name__})"
+    if "val_after" in results:
+        return results, "train"
+    if is_eval_metrics(results):
+        return results, "eval"
+    return None, f"neither a training nor an eval metrics.json (keys {sorted(results)})"
+
+
+def _unfinished_runs(root: Path) -> list[Skipped]:
+    """Run folders (they hold Hydra's ``.hydra``) below ``root`` without a metrics.json."""
+    return [
+        Skipped(hydra.parent, "no metrics.json: the run did not finish (killed or failed?)")
+        for hydra in sorted(root.glob("**/.hydra"))
+        if hydra.is_dir() and not (hydra.parent / "metrics.json").exists()
+    ]
+
+
 def load_runs(
     root: Path, pattern: str = "**/metrics.json", source: str = "auto", stage: str = "auto"
-) -> list[Run]:
-    """Every run under ``root``.
+) -> tuple[list[Run], list[Skipped]]:
+    """Every run under ``root``, and the runs left out with the reason.
 
     Args:
         root: the sweep (or any) folder.
@@ -220,30 +321,44 @@ def load_runs(
         source: "train", "eval" or "auto" (eval files if there are any, else training files).
         stage: section of the training files: "val_after", "test", "val_before" or "auto"
             ("test" when every training file has it, else "val_after").
+
+    Returns:
+        the runs, and what was skipped: run folders without a metrics file, files that are
+        empty, not JSON or of neither kind, files of the kind not tabled.
     """
     root = Path(root).resolve()
     files = sorted(p.resolve() for p in root.glob(pattern) if p.is_file())
+    skipped = _unfinished_runs(root)
     if not files:
-        raise FileNotFoundError(f"no {pattern} under {root}")
-    loaded = []
+        raise FileNotFoundError(
+            f"no {pattern} under {root}" + (f" ({len(skipped)} unfinished runs)" if skipped else "")
+        )
+    by_kind: dict[str, list[tuple[Path, dict]]] = {"train": [], "eval": []}
     for path in files:
-        try:
-            loaded.append((path, json.loads(path.read_text())))
-        except json.JSONDecodeError as error:
-            raise ValueError(f"{path}: not valid JSON ({error})") from error
-    evals = [(p, r) for p, r in loaded if is_eval_metrics(r)]
-    trains = [(p, r) for p, r in loaded if "val_after" in r]
+        results, kind = _read_metrics(path)
+        if results is None:
+            skipped.append(Skipped(path, kind))
+        else:
+            by_kind[kind].append((path, results))
     if source == "auto":
-        source = "eval" if evals else "train"
-    chosen = evals if source == "eval" else trains
+        source = "eval" if by_kind["eval"] else "train"
+    chosen = by_kind[source]
     if not chosen:
-        raise FileNotFoundError(f"no {source} metrics.json under {root} ({len(files)} other files)")
+        raise FileNotFoundError(
+            f"no {source} metrics.json under {root} ({len(files)} other files; skipped: "
+            + "; ".join(f"{s.path}: {s.reason}" for s in skipped)
+            + ")"
+        )
     if source == "train" and stage == "auto":
         stage = "test" if all("test" in r for _, r in chosen) else "val_after"
-    runs = []
+    runs, used = [], set()
     for path, results in chosen:
         if source == "eval":
-            train_results = _training_run_of(path, results, root) or {}
+            found = _training_run_of(path, results, root)
+            train_results = {}
+            if found is not None:
+                used.add(found[0])
+                train_results = found[1]
             metrics = flatten_eval_metrics(results)
         else:
             train_results = results
@@ -262,7 +377,14 @@ def load_runs(
         runs.append(
             Run(path, {k: v for k, v in overrides.items() if not _ignored(k)}, seed, metrics)
         )
-    return runs
+    other = "train" if source == "eval" else "eval"
+    why = {
+        "eval": "an eval metrics.json in a table of training runs (--source eval tables them)",
+        "train": "a training run without an eval metrics.json below it (--source train "
+        "tables validation metrics)",
+    }[other]
+    skipped += [Skipped(path, why) for path, _ in by_kind[other] if path not in used]
+    return runs, skipped
 
 
 def group_rows(
@@ -327,9 +449,10 @@ def build_table(
     columns: str = DEFAULT_COLUMNS,
     order: list[str] | None = None,
     name: str = "all",
+    skipped: list[Skipped] | None = None,
 ) -> Table:
     label_keys, rows = group_rows(runs, order, name)
-    return Table(label_keys, rows, select_columns(runs, columns))
+    return Table(label_keys, rows, select_columns(runs, columns), list(skipped or []))
 
 
 def _short_keys(keys: list[str]) -> list[str]:
@@ -356,14 +479,21 @@ def _escape(text: str) -> str:
 
 
 def _cell(table: Table, row: Row, column: str, decimals: int, latex: bool) -> str:
-    mean = row.mean(column)
-    if math.isnan(mean):
+    values = row.values(column)
+    if not values:
         return "-"
+    finite = row.finite(column)
+    if finite < len(values):
+        # a NaN seed is never dropped from a mean: the cell says so
+        return f"NaN ({finite}/{len(row.runs)} finite)"
+    mean = row.mean(column)
     text = f"{mean:.{decimals}f}"
-    if len(row.values(column)) > 1:
+    if len(values) > 1:
         text += (" $\\pm$ " if latex else " ± ") + f"{row.std(column):.{decimals}f}"
+    if len(values) < len(row.runs):
+        text += f" ({len(values)}/{len(row.runs)} seeds)"
     # ties at the shown precision are all best
-    if round(mean, decimals) == round(table.best(column), decimals):
+    if table.is_best(row, column, decimals):
         text = f"\\textbf{{{text}}}" if latex else f"**{text}**"
     return text
 
@@ -422,12 +552,15 @@ def to_json(table: Table) -> dict:
                 "label": dict(zip(table.label_keys, row.label)),
                 "seeds": [r.seed for r in row.runs],
                 "runs": [str(r.path) for r in row.runs],
-                # null where no run of the row has the metric
+                # null where no run of the row has the metric or a run's value is not finite
                 "mean": {c: _or_none(row.mean(c)) for c in table.columns},
                 "std": {c: _or_none(row.std(c)) for c in table.columns},
+                "finite_seeds": {c: row.finite(c) for c in table.columns},
             }
             for row in table.rows
         ],
+        "warnings": table.warnings(),
+        "skipped": [{"path": str(s.path), "reason": s.reason} for s in table.skipped],
     }
 
 
@@ -442,11 +575,10 @@ def bar_plot(table: Table, path: Path, column: str | None = None) -> Path:
     labels = [", ".join(row.label) for row in table.rows]
     means = [row.mean(column) for row in table.rows]
     stds = [row.std(column) for row in table.rows]
-    best = table.best(column)
     figure = Figure(figsize=(max(4.0, 0.9 * len(labels) + 1.5), 4.0), layout="constrained")
     FigureCanvasAgg(figure)
     ax = figure.add_subplot()
-    colours = ["tab:orange" if m == best else "tab:blue" for m in means]
+    colours = ["tab:orange" if table.is_best(row, column) else "tab:blue" for row in table.rows]
     ax.bar(range(len(labels)), means, yerr=stds, color=colours, capsize=4)
     ax.set_xticks(range(len(labels)), labels, rotation=30, ha="right", fontsize=8)
     ax.set_ylabel(_column_title(column, latex=False))
@@ -496,14 +628,22 @@ def main(argv: list[str] | None = None) -> Table:
     )
     args = parser.parse_args(argv)
 
-    runs = load_runs(args.sweep_dir, args.pattern, args.source, args.stage)
+    runs, skipped = load_runs(args.sweep_dir, args.pattern, args.source, args.stage)
     table = build_table(
-        runs, args.columns, [o for o in args.order.split(",") if o], args.sweep_dir.resolve().name
+        runs,
+        args.columns,
+        [o for o in args.order.split(",") if o],
+        args.sweep_dir.resolve().name,
+        skipped,
     )
     paths = write_table(table, args.out or args.sweep_dir / "table", args.decimals, args.plot)
     print(to_markdown(table, args.decimals))
+    for line in table.warnings():
+        print(f"warning: {line}", file=sys.stderr)
+    for s in skipped:
+        print(f"skipped {s.path}: {s.reason}")
     print(
-        f"{len(runs)} runs, {len(table.rows)} rows; wrote "
+        f"{len(runs)} runs, {len(table.rows)} rows, {len(skipped)} skipped; wrote "
         + ", ".join(str(p) for p in paths.values())
     )
     return table

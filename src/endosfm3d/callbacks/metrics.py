@@ -152,12 +152,15 @@ class IntrinsicsMetricsCallback(_StageMetricCallback):
 
 
 class SnippetPoseCallback(_StageMetricCallback):
-    """ATE and rotation error of each sample's own frames (a snippet of len(frame_ids)).
+    """Snippet ATE and rotation error of each sample's own frames (a snippet of len(frame_ids)).
 
     The camera centres of frames (-1, 0, +1) in the target frame, predicted and GT, are
     aligned and scored with :func:`endosfm3d.metrics.snippet_ate`, the 5-frame protocol's
-    formula on the sample's 3-frame snippet; logged as ``ate_snippet`` and ``rot_err``
-    (radians, mean over source frames). The full 5-frame protocol runs in ``endosfm3d.eval``.
+    formula on the sample's 3-frame snippet. Logged as ``snippet_ate`` and ``snippet_ate_std``
+    (mean and population std over the snippets) and ``rotation_error`` (radians: the mean
+    angle of the residual rotation of each target-to-source relative pose, as ``eval``'s
+    ``rotation_error`` of consecutive frames). The full 5-frame protocol runs in
+    ``endosfm3d.eval``.
     """
 
     def reset(self, device):
@@ -190,7 +193,9 @@ class SnippetPoseCallback(_StageMetricCallback):
         return True
 
     def results(self):
+        ates = torch.tensor(self.ates, dtype=torch.float64)
         return {
-            "ate_snippet": torch.tensor(self.ates).mean(),
-            "rot_err": torch.tensor(self.rot).mean(),
+            "snippet_ate": ates.mean(),
+            "snippet_ate_std": ates.std(correction=0),
+            "rotation_error": torch.tensor(self.rot, dtype=torch.float64).mean(),
         }
