@@ -1,6 +1,8 @@
 """A PNG sheet to judge a reconstruction without a 3D viewer, and depth colour maps.
 
-Drawn with matplotlib's Agg canvas on a figure object (no pyplot state, no display).
+Drawn with matplotlib's Agg canvas on a figure object (no pyplot state, no display). Every
+panel has a title; the depth row has a colour bar in depth units (mm) and the plots name
+their axes, units and frame.
 """
 
 from __future__ import annotations
@@ -12,11 +14,14 @@ import matplotlib
 import numpy as np
 import torch
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.cm import ScalarMappable
+from matplotlib.colors import Normalize
 from matplotlib.figure import Figure
 from torch import Tensor
 
 DEPTH_COLORMAP = "turbo"
 CLOUD_POINTS_SHOWN = 40_000
+DEPTH_LABEL = "depth (mm, network units; colour by 1 / depth)"
 
 
 def depth_range(depths: Tensor, low: float = 2.0, high: float = 98.0) -> tuple[float, float]:
@@ -54,8 +59,23 @@ def _view_rotation(elevation_deg: float, azimuth_deg: float) -> np.ndarray:
     return pitch @ yaw
 
 
-def write_preview(
-    path: str | Path,
+def depth_colorbar(figure: Figure, axes, near: float, far: float):
+    """A colour bar of :func:`colorize_depth`'s scale beside ``axes``, ticked in depth.
+
+    The colours are linear in inverse depth, so the bar spans [1 / far, 1 / near]; its ticks
+    are evenly spaced in inverse depth and labelled with depths rounded to 2 digits.
+    """
+    mappable = ScalarMappable(Normalize(1.0 / far, 1.0 / near), DEPTH_COLORMAP)
+    bar = figure.colorbar(mappable, ax=axes, fraction=0.05, pad=0.02)
+    rounded = {float(f"{1.0 / inv:.2g}") for inv in np.linspace(1.0 / far, 1.0 / near, 6)}
+    depths = sorted(d for d in rounded if near <= d <= far)
+    bar.set_ticks([1.0 / d for d in depths], labels=[f"{d:g}" for d in depths])
+    bar.ax.tick_params(labelsize=7)
+    bar.set_label(DEPTH_LABEL, fontsize=7)
+    return bar
+
+
+def preview_figure(
     frames: list[Tensor],
     depths: list[Tensor],
     labels: list[str],
@@ -64,7 +84,7 @@ def write_preview(
     colours: Tensor,
     depth_limits: tuple[float, float],
     title: str = "",
-) -> None:
+) -> Figure:
     """The sheet: a strip of frames over their depths, a top view of the trajectory over
     the cloud, and an oblique rendering of the cloud.
 
@@ -77,18 +97,23 @@ def write_preview(
         depth_limits: (near, far) of the depth colour scale.
     """
     columns = max(len(frames), 2)
-    figure = Figure(figsize=(2.4 * columns, 2.0 * 2 + 4.8), dpi=100)
+    figure = Figure(figsize=(2.4 * columns + 0.8, 2.0 * 2 + 4.8), dpi=100)
     FigureCanvasAgg(figure)
     grid = figure.add_gridspec(3, columns, height_ratios=[1, 1, 2.4])
+    depth_axes = []
     for i, (frame, depth, label) in enumerate(zip(frames, depths, labels)):
         top = figure.add_subplot(grid[0, i])
         top.imshow(frame.permute(1, 2, 0).clamp(0, 1).cpu().numpy())
-        top.set_title(label, fontsize=8)
+        top.set_title(f"{label}: RGB", fontsize=8)
         bottom = figure.add_subplot(grid[1, i])
         bottom.imshow(colorize_depth(depth, *depth_limits))
+        bottom.set_title(f"{label}: depth", fontsize=8)
+        depth_axes.append(bottom)
         for axes in (top, bottom):
             axes.set_xticks([])
             axes.set_yticks([])
+    if depth_axes:
+        depth_colorbar(figure, depth_axes, *depth_limits)
     half = columns // 2
     xyz = points.double().cpu().numpy()
     rgb = colours.float().clamp(0, 1).cpu().numpy()
@@ -107,9 +132,14 @@ def write_preview(
     top_view.plot(centres[:, 0], centres[:, 2], "-", color="crimson", lw=1.2, label="camera path")
     top_view.plot(centres[:1, 0], centres[:1, 2], "o", color="crimson", ms=4, label="first frame")
     top_view.set_aspect("equal", adjustable="datalim")
-    top_view.set_xlabel("x (first camera, depth units)")
-    top_view.set_ylabel("z (forward)")
-    top_view.set_title("top view: trajectory over the cloud", fontsize=9)
+    top_view.set_xlabel("x, right (mm, network units)", fontsize=8)
+    top_view.set_ylabel("z, forward (mm, network units)", fontsize=8)
+    top_view.tick_params(labelsize=7)
+    top_view.set_title(
+        "top view: trajectory over the cloud\n"
+        "no alignment: the first camera's frame, up to the monocular scale",
+        fontsize=8,
+    )
     top_view.legend(fontsize=7, loc="best")
 
     oblique = figure.add_subplot(grid[2, half:])
@@ -125,8 +155,17 @@ def write_preview(
     oblique.set_aspect("equal", adjustable="datalim")
     oblique.set_xticks([])
     oblique.set_yticks([])
-    oblique.set_title(f"point cloud, oblique view ({len(points)} points)", fontsize=9)
+    oblique.set_title(
+        f"point cloud, oblique view ({len(points)} points)\n"
+        "30 deg above, 35 deg to the side of the first camera",
+        fontsize=8,
+    )
     if title:
         figure.suptitle(title, fontsize=10)
-    figure.tight_layout()
-    figure.savefig(str(path))
+    figure.set_layout_engine("constrained")
+    return figure
+
+
+def write_preview(path: str | Path, *args, **kwargs) -> None:
+    """Write :func:`preview_figure` (same arguments) as a PNG."""
+    preview_figure(*args, **kwargs).savefig(str(path))
