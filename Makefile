@@ -2,8 +2,9 @@ PYTHON ?= python
 DATASET ?= synthetic
 CKPT ?=
 SWEEP_DIR ?=
+DIR ?=
 
-.PHONY: install train eval sweep table bench-synthetic test test-full lint clean
+.PHONY: install train eval sweep table bench-synthetic view doc-images test test-full lint clean
 
 install:  ## editable install with the dev tools
 	$(PYTHON) -m pip install -e ".[dev]"
@@ -22,6 +23,13 @@ table:  ## paper-layout table of a sweep folder: make table SWEEP_DIR=runs/train
 
 bench-synthetic:  ## synthetic self-calibration benchmark (4 rows x 3 seeds, ~32 min on 2 cores) -> runs/synthetic_bench
 	PYTHON=$(PYTHON) bash experiments/synthetic_bench.sh $(ARGS)
+
+view:  ## browser viewer of a reconstruction or training run: make view DIR=recon/ [ARGS="--port 8081"]
+	$(PYTHON) -m endosfm3d.view $(DIR) $(ARGS)
+
+doc-images:  ## regenerate the README's pictures in docs/images (viewer screenshot, panels, preview)
+	ENDOSFM3D_DOC_IMAGES=docs/images $(PYTHON) -m pytest -q tests/viewer/test_browser.py \
+		tests/test_images_callback.py -k "viewer_loads or a_run_with"
 
 test:  ## default suite (CPU, < 15 min on 2 cores)
 	$(PYTHON) -m pytest -q

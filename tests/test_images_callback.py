@@ -13,6 +13,7 @@ import pytest
 import torch
 from config_helpers import CONF_DIR, compose_train
 from omegaconf import OmegaConf, open_dict
+from PIL import Image
 
 from endosfm3d.batch import Batch, SfMOutput
 from endosfm3d.callbacks.images import (
@@ -292,6 +293,9 @@ def test_a_run_with_the_image_callback_writes_pngs_at_the_configured_steps(tmp_p
             ("val_trajectory_step_000006.png", "val_trajectory.png"),
         ]:
             shutil.copyfile(images / name, Path(doc_images) / saved)
+            # a 256-colour palette keeps the README's pictures small
+            picture = Image.open(Path(doc_images) / saved).convert("RGB").quantize(256)
+            picture.save(Path(doc_images) / saved, optimize=True)
 
 
 @pytest.mark.parametrize("every", [0, -1])

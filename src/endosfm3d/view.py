@@ -18,6 +18,8 @@ Needs the viewer extra: ``pip install -e ".[viewer]"``. From Python::
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import time
 from pathlib import Path
 
@@ -33,12 +35,19 @@ DEFAULT_PORT = 8080
 INSTALL_HINT = 'the viewer needs viser: pip install -e ".[viewer]"'
 
 
-def _viser():
+def _server(host: str, port: int):
+    """A viser server, without the banner viser prints (we print one line of our own)."""
     try:
         import viser
     except ImportError as error:
         raise ImportError(INSTALL_HINT) from error
-    return viser
+    with contextlib.redirect_stdout(io.StringIO()):
+        return viser.ViserServer(host=host, port=port, verbose=False)
+
+
+def _stop_quietly(server) -> None:
+    with contextlib.redirect_stdout(io.StringIO()):
+        server.stop()
 
 
 def build_scene(server, folder: str | Path, max_points: int | None = None, play: bool = True):
@@ -90,12 +99,11 @@ def serve(
     Returns:
         the scene (``.url``, ``.server``, ``.stop()``; a reconstruction's ``.set_frame(i)``).
     """
-    viser = _viser()
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    server = _server(host, port)
     try:
         scene = build_scene(server, folder, max_points)
     except BaseException:
-        server.stop()
+        _stop_quietly(server)
         raise
     print(f"endosfm3d viewer of {folder}: {scene.url}", flush=True)
     if not block:
@@ -118,13 +126,12 @@ def export_html(
     The file holds viser's client and a recording that plays through the frames (or the
     validations) at ``fps``; any browser opens it from disk, offline.
     """
-    viser = _viser()
-    server = viser.ViserServer(host=DEFAULT_HOST, port=0, verbose=False)
+    server = _server(DEFAULT_HOST, 0)
     try:
         scene = build_scene(server, folder, max_points, play=False)
         html = scene.as_html() if fps is None else scene.as_html(fps)
     finally:
-        server.stop()
+        _stop_quietly(server)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(html)

@@ -3,7 +3,7 @@ chromedriver (nothing is downloaded). Skips where viser, selenium, Chromium or i
 is missing (``apt-get install chromium chromium-driver``; ``.ci/run`` installs them).
 
 With ``ENDOSFM3D_DOC_IMAGES=docs/images`` the live test also writes the README's
-screenshot, ``viewer.png``.
+screenshot, ``viewer.png``, and the reconstruction's ``preview.png`` (``make doc-images``).
 """
 
 from __future__ import annotations
@@ -18,6 +18,7 @@ from urllib.parse import urlparse
 import cv2
 import numpy as np
 import pytest
+from PIL import Image
 
 pytest.importorskip("viser", reason='the viewer needs viser: pip install -e ".[viewer]"')
 webdriver = pytest.importorskip(
@@ -115,6 +116,11 @@ def _remote_requests(driver, local_hosts: set[str]) -> tuple[list[str], list[str
     return fetched, [u for u in fetched if urlparse(u).hostname not in local_hosts]
 
 
+def _palette_png(path: Path) -> None:
+    """Rewrite a PNG with a 256-colour palette, to keep the README's pictures small."""
+    Image.open(path).convert("RGB").quantize(256).save(path, optimize=True)
+
+
 def _frame_slider(driver):
     label = driver.find_element(By.XPATH, "//label[normalize-space()='frame']")
     return driver.find_element(
@@ -169,14 +175,17 @@ def test_the_viewer_loads_offline_and_the_frame_slider_moves_the_highlighted_cam
         fetched, remote = _remote_requests(browser, {"127.0.0.1"})
         assert fetched and not remote, remote
 
-        screenshot = os.environ.get("ENDOSFM3D_DOC_IMAGES")
-        if screenshot:
+        doc_images = os.environ.get("ENDOSFM3D_DOC_IMAGES")
+        if doc_images:
             for button in browser.find_elements(
                 By.CSS_SELECTOR, ".mantine-Notification-closeButton"
             ):
                 button.click()
             time.sleep(1.0)
-            browser.save_screenshot(str(Path(screenshot) / "viewer.png"))
+            browser.save_screenshot(str(Path(doc_images) / "viewer.png"))
+            shutil.copyfile(folder / "preview.png", Path(doc_images) / "preview.png")
+            for name in ("viewer.png", "preview.png"):
+                _palette_png(Path(doc_images) / name)
     finally:
         viewer.stop()
     print(f"browser test: {time.monotonic() - started:.1f} s")

@@ -63,12 +63,17 @@ def depth_colorbar(figure: Figure, axes, near: float, far: float):
     """A colour bar of :func:`colorize_depth`'s scale beside ``axes``, ticked in depth.
 
     The colours are linear in inverse depth, so the bar spans [1 / far, 1 / near]; its ticks
-    are evenly spaced in inverse depth and labelled with depths rounded to 2 digits.
+    are evenly spaced in inverse depth and labelled with depths rounded to 2 digits (the
+    ends, where rounding would leave the range, to 3 digits rounded inwards).
     """
     mappable = ScalarMappable(Normalize(1.0 / far, 1.0 / near), DEPTH_COLORMAP)
     bar = figure.colorbar(mappable, ax=axes, fraction=0.05, pad=0.02)
-    rounded = {float(f"{1.0 / inv:.2g}") for inv in np.linspace(1.0 / far, 1.0 / near, 6)}
-    depths = sorted(d for d in rounded if near <= d <= far)
+    depths = {float(f"{1.0 / inv:.2g}") for inv in np.linspace(1.0 / far, 1.0 / near, 6)}
+    ends = {near: math.ceil, far: math.floor}
+    for end, inwards in ends.items():
+        digits = 10 ** (math.floor(math.log10(end)) - 2)
+        depths.add(inwards(end / digits) * digits)
+    depths = sorted({float(f"{d:.3g}") for d in depths if near <= d <= far})
     bar.set_ticks([1.0 / d for d in depths], labels=[f"{d:g}" for d in depths])
     bar.ax.tick_params(labelsize=7)
     bar.set_label(DEPTH_LABEL, fontsize=7)
