@@ -55,7 +55,7 @@ class OraclePredictor:
     def depth(self, images):
         return self.sequence.depths[self.lookup(images)]
 
-    def motion(self, first, second):
+    def motion(self, first, second, K=None):
         i, j = self.lookup(first), self.lookup(second)
         poses = self.sequence.poses
         return relative_pose(poses[j], poses[i]), self.sequence.intrinsics[i]
@@ -75,13 +75,9 @@ def colon_video(tmp_path_factory):
 
 def compose_reconstruct(overrides: list[str]):
     """conf/reconstruct.yaml with ``overrides`` (progress bars off, CPU)."""
-    from config_helpers import CONF_DIR
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
+    from endosfm3d.train import compose_config
 
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        return compose("reconstruct", overrides=["progress=false", "device=cpu", *overrides])
+    return compose_config("reconstruct", ["progress=false", "device=cpu", *overrides])
 
 
 @pytest.fixture(scope="session")

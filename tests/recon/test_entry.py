@@ -11,13 +11,14 @@ from conftest import compose_reconstruct, write_video
 
 from endosfm3d.data.synthetic.renderer import SequenceConfig, render_sequence
 from endosfm3d.recon import io
+from endosfm3d.recon.output import MARKER
 from endosfm3d.reconstruct import run
 
 EXPECTED_FILES = {
+    MARKER,
     "cloud.ply",
     "depth",
     "depth_color",
-    "frames",
     "intrinsics.json",
     "mask.png",
     "preview.png",
@@ -97,3 +98,34 @@ def test_command_line_writes_only_the_output_folder(tmp_path, colon_video, tiny_
         "cx": 40,
         "cy": 32,
     }
+
+
+def test_a_fixed_K_checkpoint_moves_with_the_given_K(tmp_path, colon_video):
+    from config_helpers import compose_train
+    from hydra.utils import instantiate
+    from omegaconf import OmegaConf
+
+    from endosfm3d.lit_module import CONFIG_KEY
+
+    _, video = colon_video
+    cfg = compose_train(["model/intrinsics=fixed"], tmp_path / "train")
+    torch.manual_seed(0)
+    model = instantiate(cfg.model, _convert_="partial")
+    config = {key: OmegaConf.to_container(cfg[key], resolve=True) for key in ("model", "data")}
+    torch.save({"state_dict": model.state_dict(), CONFIG_KEY: config}, tmp_path / "fixed.ckpt")
+    out = tmp_path / "out"
+    run(
+        compose_reconstruct(
+            [
+                f"input={video}",
+                f"ckpt_path={tmp_path / 'fixed.ckpt'}",
+                f"out={out}",
+                "end=4",
+                "K=[60,60,40,32]",
+            ]
+        )
+    )
+    intrinsics = json.loads((out / "intrinsics.json").read_text())
+    assert intrinsics["source"] == "user" and intrinsics["per_pair"] == []
+    _, poses = io.read_tum(out / "trajectory_tum.txt")
+    assert poses.shape == (4, 4, 4) and torch.isfinite(poses).all()

@@ -5,7 +5,8 @@ library entry is :func:`reconstruct` with any :class:`Predictor` (see
 :mod:`endosfm3d.recon.pipeline` for the output layout and units).
 """
 
-from endosfm3d.recon.pipeline import ReconstructOptions, check_output, reconstruct
+from endosfm3d.recon.output import check_output
+from endosfm3d.recon.pipeline import ReconstructOptions, check_options, reconstruct
 from endosfm3d.recon.predictor import NetworkPredictor, Predictor, resolve_device
 from endosfm3d.recon.source import FrameSource, detect_endoscope_mask, select_frames
 
@@ -14,6 +15,7 @@ __all__ = [
     "NetworkPredictor",
     "Predictor",
     "ReconstructOptions",
+    "check_options",
     "check_output",
     "detect_endoscope_mask",
     "reconstruct",

@@ -15,7 +15,10 @@ results in memory:
 5. the preview sheet and the JSON summaries.
 
 Everything is written into a temporary folder next to ``out_dir`` that replaces it at the
-end; on any error it is removed and nothing is left behind.
+end; on any error or SIGTERM it is removed and nothing is left behind, and only an empty
+folder or an earlier reconstruction is ever replaced (:mod:`endosfm3d.recon.output`). Every
+option is checked before any work (:func:`check_options`), and a run whose point cloud comes
+out empty is an error, not a result.
 
 Output folder:
 
@@ -23,7 +26,6 @@ Output folder:
 ``depth/NNNNNN.png``        uint16 depth, 0.01 mm per count (:data:`io.DEPTH_UNIT_MM`),
                             0 = invalid; at the network's input size; NNNNNN = frame index
 ``depth_color/NNNNNN.png``  colour-mapped depth (inverse depth, fixed scale per video)
-``frames/NNNNNN.jpg``       the RGB frame the network saw (its input size), for the viewer
 ``mask.png``                the endoscope mask used (255 = tissue), network input size
 ``intrinsics.json``         K used, per-pair predictions, robust per-sequence estimate
 ``trajectory_tum.txt``      ``timestamp tx ty tz qx qy qz qw`` camera-to-world per frame
@@ -35,6 +37,9 @@ Output folder:
                             trajectory-consistency reports, cloud statistics
 =========================== ============================================================
 
+A hidden marker file, ``.endosfm3d-reconstruction`` (:data:`endosfm3d.recon.output.MARKER`),
+says the folder is a reconstruction: ``overwrite=true`` replaces only such folders.
+
 Units: depth, trajectory and cloud share the depth network's units (mm under the
 ``disp_to_depth`` convention); monocular SfM recovers them only up to an unknown scale.
 The trajectory and the cloud are expressed in the first selected frame's camera
@@ -44,12 +49,10 @@ The trajectory and the cloud are expressed in the first selected frame's camera
 from __future__ import annotations
 
 import logging
+import math
 import os
-import shutil
 import time
-import uuid
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -74,6 +77,7 @@ from endosfm3d.recon.fusion import (
     remove_statistical_outliers,
     require_open3d,
 )
+from endosfm3d.recon.output import check_output, staged_output
 from endosfm3d.recon.predictor import Predictor, resolve_device
 from endosfm3d.recon.preview import colorize_depth, depth_range, write_preview
 from endosfm3d.recon.refine import refine
@@ -95,27 +99,38 @@ AUTO_VOXEL_FRACTION = 0.005
 
 @dataclass
 class ReconstructOptions:
-    """Settings of :func:`reconstruct` (``conf/reconstruct.yaml`` documents each).
+    """Settings of :func:`reconstruct`, and the schema of ``conf/reconstruct.yaml``: each
+    default is written here only (``python -m endosfm3d.reconstruct`` takes every field but
+    ``size`` as ``key=value``; an unknown key is an error).
 
     Attributes:
         size: (H, W) the predictor expects; frames are resized to it. None: native size.
-        stride, start, end: frame selection (:func:`endosfm3d.recon.source.select_frames`).
+        stride, start, end: frame selection, every stride-th frame in [start, end); ints are
+            frames, strings like "12.5s" seconds (:func:`endosfm3d.recon.source.select_frames`).
         batch_size: frames per inference batch.
-        K: (fx, fy, cx, cy) in pixels of the input frames; used instead of predictions.
-        mask: "auto" (detected), "none", or a mask image path.
+        K: [fx, fy, cx, cy] in pixels of the input frames, used instead of predictions
+            (finite, fx, fy > 0, principal point inside the frame); None: the model's
+            prediction, or fx = fy = 0.8 W centred when it predicts none.
+        mask: "auto" (detected endoscope disc), "none", or a mask image (white = tissue).
         mask_threshold: brightness threshold of the mask detection.
-        min_depth, max_depth: depths outside the open interval are invalid.
-        consistency_tol, consistency_views: multi-view check (0 views disables it).
+        min_depth, max_depth: depths outside the open interval are invalid (depth-network
+            units, mm).
+        consistency_tol, consistency_views: multi-view check, relative depth tolerance and
+            neighbours that must agree (0 views disables it).
         voxel_size, max_points: voxel grid of the cloud (depth units); voxel_size None is
             ``AUTO_VOXEL_FRACTION`` of the median depth (monocular depth has no fixed scale).
-        outlier_neighbours, outlier_std: statistical outlier removal (std None disables).
-        trajectory_refine: skip-one consistency check of the relative poses.
+        outlier_neighbours, outlier_std: statistical outlier removal, threshold in standard
+            deviations (None disables).
+        trajectory_refine: skip-one consistency check of the relative poses (flags and
+            averages outliers).
         rot_tol_deg, trans_tol: its agreement tolerances.
-        refine_steps, refine_lr, refine_batch_size, refine_pool: test-time refinement.
-        mesh, mesh_voxel_size: TSDF mesh (Open3D) and its voxel size (default 2 voxels).
+        refine_steps, refine_lr, refine_batch_size, refine_pool: test-time refinement of
+            pose, intrinsics and depth adapters (0 steps = off).
+        mesh, mesh_voxel_size: TSDF mesh via Open3D (``pip install 'endosfm3d[mesh]'``) and
+            its voxel size (None: twice the point-cloud voxel).
         preview_frames: frames in the preview strip.
         device: "auto", "cpu" or "cuda" (where the frames go; the predictor owns its model).
-        overwrite: replace an existing output folder.
+        overwrite: replace an existing earlier reconstruction (or empty folder) at ``out``.
         binary_ply: binary (else ascii) PLY.
         seed: refinement batch draws.
         progress: tqdm progress bars.
@@ -154,66 +169,6 @@ class ReconstructOptions:
     progress: bool = True
 
 
-def _inside(path: Path, folder: Path) -> bool:
-    path, folder = path.resolve(), folder.resolve()
-    return path == folder or folder in path.parents
-
-
-def check_output(out_dir: str | os.PathLike, overwrite: bool, protected: Sequence = ()) -> Path:
-    """Fail before any work if ``out_dir`` cannot be (re)placed.
-
-    Args:
-        out_dir: the output folder.
-        overwrite: an existing folder may be replaced.
-        protected: paths (input, checkpoint) that must not lie inside ``out_dir``.
-    """
-    out_dir = Path(out_dir)
-    for path in protected:
-        if path is not None and _inside(Path(path), out_dir):
-            raise ValueError(
-                f"out={out_dir} contains {path}, which the run reads; choose another folder"
-            )
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise FileExistsError(f"out={out_dir} exists and is not a folder")
-        if not overwrite:
-            raise FileExistsError(
-                f"out={out_dir} already exists; pass overwrite=true to replace it"
-            )
-    return out_dir
-
-
-@contextmanager
-def staged_output(out_dir: Path, overwrite: bool) -> Iterator[Path]:
-    """A fresh temporary folder next to ``out_dir`` that becomes ``out_dir`` on success.
-
-    On error the temporary folder, and any parent folders created for it, are removed.
-    """
-    out_dir = Path(out_dir).absolute()
-    missing = [p for p in [out_dir.parent, *out_dir.parent.parents] if not p.exists()]
-    stage = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
-    stage.mkdir(parents=True)
-    try:
-        yield stage
-        check_output(out_dir, overwrite)
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{uuid.uuid4().hex[:8]}"
-            out_dir.rename(old)
-            try:
-                stage.rename(out_dir)
-            except OSError:
-                old.rename(out_dir)
-                raise
-            shutil.rmtree(old)
-        else:
-            stage.rename(out_dir)
-    except BaseException:
-        shutil.rmtree(stage, ignore_errors=True)
-        if missing:
-            shutil.rmtree(missing[-1], ignore_errors=True)
-        raise
-
-
 def _K_dict(K: Tensor) -> dict[str, float]:
     return {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])}
 
@@ -247,22 +202,54 @@ def build_mask(
     return _resize_mask(mask, size)
 
 
-def _check_options(options: ReconstructOptions, predictor) -> None:
+def check_K(K: Sequence[float], native_size: tuple[int, int]) -> None:
+    """Refuse a user K that would give a wrong (mirrored, empty, singular) reconstruction.
+
+    Args:
+        K: [fx, fy, cx, cy] in pixels of the input frames.
+        native_size: (H, W) of the input frames.
+    """
+    height, width = native_size
+    if len(K) != 4:
+        raise ValueError(f"K must be [fx, fy, cx, cy] in pixels of the input video, got {list(K)}")
+    fx, fy, cx, cy = (float(v) for v in K)
+    if not all(math.isfinite(v) for v in (fx, fy, cx, cy)):
+        raise ValueError(f"K={list(K)} has a value that is not finite")
+    if fx <= 0 or fy <= 0:
+        raise ValueError(
+            f"K={list(K)}: focal lengths fx, fy must be > 0 pixels (a negative one mirrors the "
+            "reconstruction, zero makes it singular)"
+        )
+    if not (0 < cx < width and 0 < cy < height):
+        raise ValueError(
+            f"K={list(K)}: principal point (cx, cy) = ({cx}, {cy}) lies outside the "
+            f"{width}x{height} input frames"
+        )
+
+
+def check_options(
+    options: ReconstructOptions, native_size: tuple[int, int], predictor=None
+) -> None:
+    """Fail before any work on options that cannot give a correct reconstruction.
+
+    Args:
+        options: the settings.
+        native_size: (H, W) of the input frames.
+        predictor: when given, checked to support what the options ask of it.
+    """
     if options.mask not in MASK_CHOICES and not Path(options.mask).is_file():
         raise FileNotFoundError(
             f"mask={options.mask!r} is neither one of {MASK_CHOICES} nor an image file"
         )
-    if options.K is not None and len(options.K) != 4:
-        raise ValueError(
-            f"K must be [fx, fy, cx, cy] in pixels of the input video, got {list(options.K)}"
-        )
+    if options.K is not None:
+        check_K(options.K, native_size)
     if options.batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {options.batch_size}")
     if not 0 < options.min_depth < options.max_depth:
         raise ValueError(
             f"need 0 < min_depth < max_depth, got {options.min_depth}, {options.max_depth}"
         )
-    if options.refine_steps > 0 and not hasattr(predictor, "refining"):
+    if predictor is not None and options.refine_steps > 0 and not hasattr(predictor, "refining"):
         raise TypeError(
             f"refine_steps > 0 needs a predictor with refining() / refinement_loss(); "
             f"{type(predictor).__name__} has none"
@@ -294,7 +281,7 @@ def reconstruct(
     """
     options = options or ReconstructOptions()
     out_dir = check_output(out_dir, options.overwrite, [source.path, *protected])
-    _check_options(options, predictor)
+    check_options(options, source.native_size, predictor)
     indices = select_frames(len(source), options.start, options.end, options.stride, source.fps)
     if len(indices) < 2:
         raise ValueError(f"the selection has {len(indices)} frame; reconstruction needs at least 2")
@@ -330,7 +317,8 @@ def reconstruct(
                 progress=options.progress,
             )
             summary["refinement"] = report.to_dict() | {"seconds": time.perf_counter() - started}
-        inference = _infer(predictor, read, indices, mask, stage, options, device)
+        K_guess = scale_intrinsics(K_native, sx, sy).to(device)
+        inference = _infer(predictor, read, indices, mask, stage, options, device, K_guess)
         summary["inference"] = inference.timing
 
         K_pairs = scale_intrinsics(inference.K_pairs, 1 / sx, 1 / sy)
@@ -377,6 +365,13 @@ def reconstruct(
         points, colours, cloud_info = _fuse(
             read, len(indices), stage, indices, c2w, K_model, voxel_size, options
         )
+        if len(points) == 0:
+            raise ValueError(
+                f"the fused point cloud of {source.path} is empty ({cloud_info['valid_pixels']} "
+                f"pixels in ({options.min_depth}, {options.max_depth}) inside the mask, "
+                f"{cloud_info['consistent_pixels']} consistent); check min_depth / max_depth, "
+                "mask, consistency_tol and K; nothing was written"
+            )
         io.write_ply(stage / "cloud.ply", points, colours, binary=options.binary_ply)
         summary["cloud"] = cloud_info
 
@@ -433,12 +428,14 @@ def _frame_name(index: int) -> str:
 
 @torch.no_grad()
 def _infer(
-    predictor, read, indices, mask, stage: Path, options: ReconstructOptions, device
+    predictor, read, indices, mask, stage: Path, options: ReconstructOptions, device, K: Tensor
 ) -> _Inference:
-    """Depth maps to disk; relative motion, K and preview thumbnails in memory."""
+    """Depth maps to disk; relative motion, K and preview thumbnails in memory.
+
+    ``K`` (3, 3): the given or default K at the network size, for models that predict none.
+    """
     (stage / "depth").mkdir()
     (stage / "depth_color").mkdir()
-    (stage / "frames").mkdir()
     n = len(indices)
     preview = sorted(
         set(np.linspace(0, n - 1, min(options.preview_frames, n)).round().astype(int).tolist())
@@ -463,8 +460,6 @@ def _infer(
             io.write_depth_png(stage / "depth" / _frame_name(indices[p]), d)
             colour = colorize_depth(d, *limits)
             cv2.imwrite(str(stage / "depth_color" / _frame_name(indices[p])), colour[..., ::-1])
-            rgb = (images[p - start].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu()
-            cv2.imwrite(str(stage / "frames" / f"{indices[p]:06d}.jpg"), rgb.numpy()[..., ::-1])
             if p in preview:
                 frames_shown.append(images[p - start].cpu())
                 depths_shown.append(d.cpu())
@@ -472,12 +467,17 @@ def _infer(
         carried = len(sequence) - len(images)
         second = torch.arange(max(carried, 1), len(sequence))
         if len(second):
-            T, K = predictor.motion(sequence[second - 1], sequence[second])
+            T, K_pair = predictor.motion(
+                sequence[second - 1], sequence[second], K.expand(len(second), 3, 3)
+            )
             motions.append(T.double().cpu())
-            Ks.append(K.float().cpu())
+            Ks.append(K_pair.float().cpu())
         second = torch.arange(max(carried, 2), len(sequence))
         if options.trajectory_refine and len(second):
-            skips.append(predictor.motion(sequence[second - 2], sequence[second])[0].double().cpu())
+            T_skip, _ = predictor.motion(
+                sequence[second - 2], sequence[second], K.expand(len(second), 3, 3)
+            )
+            skips.append(T_skip.double().cpu())
         tail = sequence[-2:]
         bar.update(len(positions))
     bar.close()

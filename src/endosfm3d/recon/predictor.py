@@ -32,8 +32,14 @@ class Predictor(Protocol):
     def depth(self, images: Tensor) -> Tensor:
         """Images (B, 3, H, W) in [0, 1] -> z-depth (B, 1, H, W); 0 or less = invalid."""
 
-    def motion(self, first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
-        """Frame pairs (B, 3, H, W) -> ``T_second_from_first`` (B, 4, 4) and K (B, 3, 3)."""
+    def motion(
+        self, first: Tensor, second: Tensor, K: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Frame pairs (B, 3, H, W) -> ``T_second_from_first`` (B, 4, 4) and K (B, 3, 3).
+
+        ``K`` (B, 3, 3) is the given or default K at this resolution, for a model that does
+        not predict K (it may need it to turn its motion into metric units).
+        """
 
 
 def resolve_device(device: str | torch.device = "auto") -> torch.device:
@@ -73,9 +79,11 @@ class NetworkPredictor:
         with self._autocast():
             return self.model.predict_depth(images)[1][0].float()
 
-    def motion(self, first: Tensor, second: Tensor) -> tuple[Tensor, Tensor]:
+    def motion(
+        self, first: Tensor, second: Tensor, K: Tensor | None = None
+    ) -> tuple[Tensor, Tensor]:
         with self._autocast():
-            T, K = self.model.predict_motion(first, second, offset=1)
+            T, K = self.model.predict_motion(first, second, offset=1, K=K)
         return T.float(), K.float()
 
     def trainable_parameters(self) -> list[nn.Parameter]:
