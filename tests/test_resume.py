@@ -114,6 +114,12 @@ def test_resume_without_a_checkpoint_says_how_to_resume(tmp_path):
         resolve_ckpt_path("last", tmp_path)
 
 
+def _env() -> dict[str, str]:
+    """The environment of a training subprocess: the tests folder importable (the callback)."""
+    path = os.pathsep.join(p for p in (str(TESTS), os.environ.get("PYTHONPATH")) if p)
+    return dict(os.environ, PYTHONPATH=path, OMP_NUM_THREADS="1")
+
+
 def _train_until_sigterm(tmp_path: Path, step: int) -> tuple[int, str, Path]:
     """Start a tiny 2-epoch training (2 steps per epoch), SIGTERM it after ``step`` steps."""
     run, ready = tmp_path / "run", tmp_path / "ready"
@@ -133,9 +139,13 @@ def _train_until_sigterm(tmp_path: Path, step: int) -> tuple[int, str, Path]:
         f"hydra.run.dir={run}",
         f"data.cache_dir={tmp_path / 'cache'}",
     ]
-    env = dict(os.environ, PYTHONPATH=str(TESTS), OMP_NUM_THREADS="1")
     process = subprocess.Popen(
-        command, cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        command,
+        cwd=tmp_path,
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
     )
     try:
         deadline = time.monotonic() + 300
@@ -176,7 +186,7 @@ def test_the_command_printed_at_sigterm_resumes_the_run(tmp_path):
     done = subprocess.run(
         [sys.executable, *args[1:]],
         cwd=tmp_path,
-        env=dict(os.environ, PYTHONPATH=str(TESTS), OMP_NUM_THREADS="1"),
+        env=_env(),
         capture_output=True,
         text=True,
         timeout=300,

@@ -2,7 +2,8 @@
 
 Runs the full protocol of a dataset's test split and writes ``metrics.json``:
 
-* depth: disparity resized to the GT resolution, depth = 1 / disp, GT range mask, per-image
+* depth: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``, ``a2``, ``a3`` of the
+  disparity resized to the GT resolution, depth = 1 / disp, GT range mask, per-image
   alignment (median by default), errors per image then averaged (REFERENCE.md section 3);
 * pose, for every test trajectory the data module offers: ``snippet_ate`` and
   ``snippet_ate_std`` (the 5-frame snippet ATE, mean and population std over snippets),
@@ -25,7 +26,6 @@ disparities with ``ext_depth_kind=disp``; every value finite and > 0) and
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -36,7 +36,6 @@ from hydra.core.config_store import ConfigStore
 from hydra.utils import instantiate
 from omegaconf import DictConfig, OmegaConf
 from torch.utils.data import DataLoader
-from tqdm import tqdm
 
 from endosfm3d import batch as keys
 from endosfm3d.checkpoint import check_targets, load_model
@@ -52,11 +51,13 @@ from endosfm3d.metrics import (
     intrinsics_parameters,
     pred_disp_to_gt_depth,
 )
-from endosfm3d.train import CONFIG_DIR
+from endosfm3d.progress import progress_bar
+from endosfm3d.train import CONFIG_DIR, write_metrics
 
 log = logging.getLogger(__name__)
 
-# metrics.json's pose metrics and the PoseMetrics values they are
+# metrics.json's pose metrics (the names validation and the table use) and the keys of the
+# PoseMetrics values they are
 POSE_COLUMNS = {
     "snippet_ate": "ate_mean",
     "snippet_ate_std": "ate_std",
@@ -152,7 +153,7 @@ def evaluate_depth(
             "one map per line of the test split"
         )
     loader = DataLoader(range(n), batch_size=batch_size)
-    for indices in tqdm(loader, desc="depth", leave=False):
+    for indices in progress_bar(loader, desc="depth", unit="batch", leave=False):
         indices = indices.tolist()
         gts = [dataset.load_depth(i) for i in indices]
         if any(g is None for g in gts):
@@ -191,7 +192,7 @@ def predict_trajectory(
     """
     rels, Ks = [], []
     loader = DataLoader(trajectory.dataset, batch_size=batch_size)
-    for sample in tqdm(loader, desc=f"pose {trajectory.name}", leave=False):
+    for sample in progress_bar(loader, desc=f"pose {trajectory.name}", unit="batch", leave=False):
         frames = sample[keys.FRAMES].to(device)
         T_next_from_this, K = model.predict_motion(
             frames[:, 0], frames[:, 1], offset=1, K=sample[keys.K][:, 0].to(device)
@@ -321,8 +322,7 @@ def evaluate(cfg: DictConfig) -> dict:
 
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
-    with open(output_dir / "metrics.json", "w") as f:
-        json.dump(results, f, indent=2)
+    write_metrics(output_dir / "metrics.json", results)
     print(format_table(results))
     print(f"metrics written to {output_dir / 'metrics.json'}")
     return results

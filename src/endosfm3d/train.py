@@ -11,6 +11,7 @@ import importlib
 import json
 import logging
 import math
+import os
 import shlex
 import signal
 from collections.abc import Callable, Sequence
@@ -76,6 +77,14 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
     return str(ckpt_path)
 
 
+def write_metrics(path: Path, results: dict) -> None:
+    """``results`` as JSON at ``path``, put in place by one rename: a run killed while writing
+    leaves the previous file or none, never a truncated one."""
+    temporary = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    temporary.write_text(json.dumps(results, indent=2))
+    os.replace(temporary, path)
+
+
 def _scalar_metrics(metrics: list[dict]) -> dict[str, float]:
     merged: dict[str, float] = {}
     for m in metrics:
@@ -126,8 +135,7 @@ def train(cfg: DictConfig) -> dict:
 
     results["config"] = {"overrides": overrides}
     if trainer.is_global_zero:
-        with open(output_dir / "metrics.json", "w") as f:
-            json.dump(results, f, indent=2)
+        write_metrics(output_dir / "metrics.json", results)
         _print_summary(results, output_dir)
     if any(isinstance(lg, L.pytorch.loggers.WandbLogger) for lg in loggers):
         import wandb

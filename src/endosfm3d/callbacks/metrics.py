@@ -90,6 +90,9 @@ class _StageMetricCallback(L.Callback):
 class DepthMetricsCallback(_StageMetricCallback):
     """AbsRel, SqRel, RMSE, RMSElog, a1-a3 of the full-resolution depth, per-image aligned.
 
+    Logged as ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``, ``a2``, ``a3``
+    (:data:`~endosfm3d.metrics.DEPTH_COLUMNS`), with ``scale_median`` and ``skipped``.
+
     Args:
         alignment: "median" (community protocol), "mean_inverse", "lstsq_scale_shift", "none".
         min_depth, max_depth: valid GT range and clamp of the aligned prediction.
@@ -129,7 +132,8 @@ class DepthMetricsCallback(_StageMetricCallback):
 class IntrinsicsMetricsCallback(_StageMetricCallback):
     """Per-frame percentage error of the predicted fx, fy, cx, cy against the dataset's K.
 
-    Only runs when the model predicts intrinsics; logged as ``{stage}/{fx,fy,cx,cy}_err``.
+    Only runs when the model predicts intrinsics; logged as ``fx_err``, ``fy_err``,
+    ``cx_err``, ``cy_err`` (%).
     """
 
     def reset(self, device):
