@@ -19,6 +19,7 @@ EXPECTED_FILES = {
     "cloud.ply",
     "depth",
     "depth_color",
+    "frames",
     "intrinsics.json",
     "mask.png",
     "preview.png",

@@ -26,6 +26,7 @@ Output folder:
 ``depth/NNNNNN.png``        uint16 depth, 0.01 mm per count (:data:`io.DEPTH_UNIT_MM`),
                             0 = invalid; at the network's input size; NNNNNN = frame index
 ``depth_color/NNNNNN.png``  colour-mapped depth (inverse depth, fixed scale per video)
+``frames/NNNNNN.jpg``       the RGB frame the network saw (its input size), for the viewer
 ``mask.png``                the endoscope mask used (255 = tissue), network input size
 ``intrinsics.json``         K used, per-pair predictions, robust per-sequence estimate
 ``trajectory_tum.txt``      ``timestamp tx ty tz qx qy qz qw`` camera-to-world per frame
@@ -436,6 +437,7 @@ def _infer(
     """
     (stage / "depth").mkdir()
     (stage / "depth_color").mkdir()
+    (stage / "frames").mkdir()
     n = len(indices)
     preview = sorted(
         set(np.linspace(0, n - 1, min(options.preview_frames, n)).round().astype(int).tolist())
@@ -460,6 +462,8 @@ def _infer(
             io.write_depth_png(stage / "depth" / _frame_name(indices[p]), d)
             colour = colorize_depth(d, *limits)
             cv2.imwrite(str(stage / "depth_color" / _frame_name(indices[p])), colour[..., ::-1])
+            rgb = (images[p - start].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu()
+            cv2.imwrite(str(stage / "frames" / f"{indices[p]:06d}.jpg"), rgb.numpy()[..., ::-1])
             if p in preview:
                 frames_shown.append(images[p - start].cpu())
                 depths_shown.append(d.cpu())
