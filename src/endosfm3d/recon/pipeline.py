@@ -62,13 +62,13 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
-from tqdm import tqdm
 
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import invert_pose, scale_intrinsics
 from endosfm3d.metrics.pose import accumulate_trajectory
 from endosfm3d.models.pose.intrinsics_estimate import aggregate_intrinsics
+from endosfm3d.progress import progress_bar
 from endosfm3d.recon import io
 from endosfm3d.recon.fusion import (
     TSDFMesh,
@@ -134,7 +134,7 @@ class ReconstructOptions:
         overwrite: replace an existing earlier reconstruction (or empty folder) at ``out``.
         binary_ply: binary (else ascii) PLY.
         seed: refinement batch draws.
-        progress: tqdm progress bars.
+        progress: progress bars (tqdm on a terminal, plain lines in a log).
     """
 
     size: tuple[int, int] | None = None
@@ -447,7 +447,7 @@ def _infer(
     limits = median_depth = None
     tail = None
     started = time.perf_counter()
-    bar = tqdm(total=n, desc="depth + motion", unit="frame", disable=not options.progress)
+    bar = progress_bar(total=n, desc="depth + motion", unit="frame", disable=not options.progress)
     for start in range(0, n, options.batch_size):
         positions = list(range(start, min(start + options.batch_size, n)))
         images = torch.stack([read(p) for p in positions]).to(device)
@@ -524,7 +524,7 @@ def _fuse(
 
     K = K.float()
     kept = total = 0
-    for p in tqdm(range(n), desc="fusion", disable=not options.progress):
+    for p in progress_bar(range(n), desc="fusion", unit="frame", disable=not options.progress):
         neighbours = (
             [q for q in (p - 1, p + 1) if 0 <= q < n] if options.consistency_views > 0 else []
         )

@@ -17,10 +17,10 @@ from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
-from tqdm import tqdm
 
 from endosfm3d import batch as keys
 from endosfm3d.geometry import intrinsics_pyramid
+from endosfm3d.progress import progress_bar
 
 log = logging.getLogger(__name__)
 
@@ -105,7 +105,9 @@ def refine(
             log.warning("the predictor exposes no trainable parameters; skipping refinement")
             return report
         optimizer = torch.optim.Adam(parameters, lr=lr)
-        for _ in tqdm(range(steps), desc="refine", disable=not progress, leave=False):
+        for _ in progress_bar(
+            range(steps), desc="refine", unit="step", disable=not progress, leave=False
+        ):
             chosen = torch.randint(
                 len(targets), (min(batch_size, len(targets)),), generator=generator
             )
