@@ -10,6 +10,7 @@ import pytest
 import torch
 from config_helpers import TINY_OVERRIDES, compose_train
 from hydra.utils import instantiate
+from lightning.pytorch.utilities.exceptions import MisconfigurationException
 
 from endosfm3d.batch import Batch
 from endosfm3d.geometry import warp_image
@@ -142,5 +143,9 @@ def test_trainer_gradient_accumulation_is_refused_under_manual_optimisation(tmp_
         tmp_path, ["+trainer.accumulate_grad_batches=2", "trainer.max_steps=1"]
     )
     trainer = instantiate(cfg.trainer, logger=False, enable_checkpointing=False, callbacks=[])
-    with pytest.raises(Exception, match="accumulate_grad_batches"):
+    with pytest.raises(
+        MisconfigurationException,
+        match=r"gradient accumulation is not supported for manual optimization.*"
+        r"accumulate_grad_batches=2",
+    ):
         trainer.fit(model, datamodule)

@@ -1,6 +1,7 @@
 """End-to-end training on tiny synthetic data through the real configs."""
 
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -11,6 +12,11 @@ from hydra.utils import instantiate
 from endosfm3d.checkpoint import load_model
 from endosfm3d.train import train
 
+# the residual unit of DA2's coarsest fusion stage, which has no skip input to refine
+UNUSED = re.compile(r"depth\.model\.neck\.fusion_stage\.layers\.0\.residual_layer1\.")
+# the attention's key biases: they shift all of a query's logits alike, which the softmax
+# cancels, so their gradient is zero up to rounding, and Adam turns rounding into a full step
+SOFTMAX_INVARIANT = re.compile(r"pose\.attention\..*\.key\.bias$")
 EXPERIMENTS = sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml"))
 
 
@@ -20,13 +26,16 @@ def _tiny_depth(experiment: str) -> list[str]:
 
 
 @pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e != "quickstart"])
-def test_one_training_step_per_experiment(experiment, tmp_path):
+def test_training_steps_move_the_trainable_weights_only(experiment, tmp_path):
+    # Two steps: on the first, factors multiplied by a zero-initialised one (LoRA's A under
+    # B = 0, the attention behind its zero-initialised output projection) get no gradient.
     cfg = compose_train(
         [
             f"+experiment={experiment}",
             *_tiny_depth(experiment),
             "data=synthetic",
-            "trainer.max_steps=1",
+            "trainer.max_epochs=1",
+            "trainer.limit_train_batches=2",
             "trainer.limit_val_batches=1",
             "validate_before_training=false",
         ],
@@ -34,21 +43,23 @@ def test_one_training_step_per_experiment(experiment, tmp_path):
     )
     torch.manual_seed(0)
     model = instantiate(cfg.model, _convert_="partial")
-    before = {n: p.detach().clone() for n, p in model.named_parameters() if p.requires_grad}
-    frozen = [n for n, p in model.named_parameters() if not p.requires_grad]
+    before = {n: p.detach().clone() for n, p in model.named_parameters()}
+    trainable = {n for n, p in model.named_parameters() if p.requires_grad}
+    # trainable yet in no loss, so they must stay: the intrinsics head unless its K warps
+    idle = {n for n in trainable if UNUSED.match(n)} | {
+        f"pose.intrinsics_head.{n}"
+        for n, _ in model.pose.intrinsics_head.named_parameters()
+        if cfg.model.intrinsics != "predicted"
+    }
+    unchecked = {n for n in trainable if SOFTMAX_INVARIANT.match(n)}
     datamodule = instantiate(cfg.data)
     trainer = instantiate(cfg.trainer, logger=False, enable_checkpointing=False, callbacks=[])
     trainer.fit(model, datamodule)
-    changed = [
-        n for n, p in model.named_parameters() if p.requires_grad and not torch.equal(p, before[n])
-    ]
-    assert changed, "no trainable parameter moved in one step"
-    assert all(model.get_parameter(n).grad is None for n in frozen)
-    if cfg.model.intrinsics == "fixed":
-        assert all(
-            p.grad is None or p.grad.abs().sum() == 0
-            for p in model.pose.intrinsics_head.parameters()
-        )
+    moved = {n for n, p in model.named_parameters() if not torch.equal(p, before[n])}
+    assert moved & trainable, "no trainable parameter moved"
+    assert sorted(trainable - idle - unchecked - moved) == [], "trainable parameters that stayed"
+    assert sorted(moved - trainable) == [], "frozen parameters that moved"
+    assert sorted(moved & idle) == [], "parameters in no loss that moved"
 
 
 def test_fast_dev_run_writes_metrics_and_checkpoint(tmp_path):
