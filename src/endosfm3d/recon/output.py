@@ -234,6 +234,8 @@ def remove_leftovers(parent: Path) -> list[Path]:
             log.warning("removing %s, left behind by a reconstruction that was killed", entry)
             shutil.rmtree(entry)
             removed.append(entry)
+        except OSError as error:
+            log.warning("cannot remove %s (%s); remove it yourself", entry, error)
         finally:
             lock.release()
     return removed
@@ -258,7 +260,10 @@ def _move_into_place(stage: Path, out_dir: Path) -> None:
         except OSError:
             old.rename(out_dir)
             raise
-        shutil.rmtree(old)
+        try:
+            shutil.rmtree(old)
+        except OSError as error:
+            log.warning("the new reconstruction is in place; cannot remove %s (%s)", old, error)
     finally:
         lock.release()
 
@@ -275,7 +280,11 @@ def staged_output(out_dir: Path, overwrite: bool) -> Iterator[Path]:
     remove_leftovers(out_dir.parent)
     stage = out_dir.parent / f".{out_dir.name}.partial-{uuid.uuid4().hex[:8]}"
     stage.mkdir(parents=True)
-    lock = _Lock.create_marker(stage)
+    try:
+        lock = _Lock.create_marker(stage)
+    except BaseException:
+        shutil.rmtree(stage, ignore_errors=True)
+        raise
     try:
         with exit_on_sigterm():
             try:
