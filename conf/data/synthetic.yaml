@@ -21,3 +21,5 @@ seed: 0
 batch_size: 8
 num_workers: 0
 cache_dir: null
+# shared: one camera films every sequence; per_sequence: each training video its own camera
+cameras: shared

@@ -31,6 +31,8 @@ inv_K      (S, 3, 3)              their inverses
 depth_gt   (1, H, W)              optional: GT depth of the target frame (0 = invalid)
 pose_gt    (F, 4, 4)              optional: GT camera-to-world pose of every frame
 index      ()                     position of the sample in its split
+camera     ()                     optional: which learnable camera (``model.camera``)
+                                  filmed the sample; -1 or absent = an unseen camera
 ========== ====================== =====================================================
 """
 
@@ -47,6 +49,7 @@ INV_K = "inv_K"
 DEPTH_GT = "depth_gt"
 POSE_GT = "pose_gt"
 INDEX = "index"
+CAMERA = "camera"
 
 REQUIRED_KEYS = (FRAMES, FRAMES_AUG, K, INV_K, INDEX)
 
@@ -62,6 +65,7 @@ class Batch:
     index: Tensor
     depth_gt: Tensor | None = None
     pose_gt: Tensor | None = None
+    camera: Tensor | None = None
 
     @classmethod
     def from_dict(cls, sample: dict) -> Batch:
@@ -76,6 +80,7 @@ class Batch:
             index=sample[INDEX],
             depth_gt=sample.get(DEPTH_GT),
             pose_gt=sample.get(POSE_GT),
+            camera=sample.get(CAMERA),
         )
 
 

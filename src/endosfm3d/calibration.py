@@ -260,3 +260,256 @@ def focal_identifiability(
         rotation_deg=rotation_deg,
         message=message,
     )
+
+
+@dataclass
+class VideoCalibration:
+    """The camera of one video, fitted at test time with the networks frozen.
+
+    Attributes:
+        K: (3, 3) the fitted intrinsics of a frame without zoom (pixels of the frames given).
+        focal_per_frame: (N,) fitted focal length fx of every frame (the zoom head's
+            relative zoom integrated along the video, times the fitted focal), pixels.
+        initial_focal: fx at the start of the fit, pixels.
+        loss_first, loss_last: photometric loss before and after the fit.
+        steps: Adam steps taken.
+        profile: (f / W, photometric loss) of the profile search, motion re-fitted at each.
+        identifiability: the report for the fitted geometry (see :func:`focal_identifiability`).
+    """
+
+    K: Tensor
+    focal_per_frame: Tensor
+    initial_focal: float
+    loss_first: float
+    loss_last: float
+    steps: int
+    identifiability: IdentifiabilityReport
+    profile: list[tuple[float, float]]
+
+    def to_dict(self) -> dict:
+        fx, fy, cx, cy = (float(self.K[r, c]) for r, c in ((0, 0), (1, 1), (0, 2), (1, 2)))
+        return {
+            "K": {"fx": fx, "fy": fy, "cx": cx, "cy": cy},
+            "focal_per_frame": [float(f) for f in self.focal_per_frame],
+            "initial_focal": self.initial_focal,
+            "loss_first": self.loss_first,
+            "loss_last": self.loss_last,
+            "steps": self.steps,
+            "profile": [list(p) for p in self.profile],
+            "identifiability": self.identifiability.to_dict(),
+        }
+
+
+def _image_unit_scale(K: Tensor, reference: Tensor) -> tuple[Tensor, Tensor]:
+    """Factors (P, 3) that turn image-unit motion at focal ``reference`` (P,) into radians
+    and depth units at K (P, 3, 3): pitch and t_y by reference / fy, yaw and t_x by
+    reference / fx (see ``PoseIntrinsicsNet.metric_motion``)."""
+    to_x, to_y = reference / K[:, 0, 0], reference / K[:, 1, 1]
+    one = torch.ones_like(to_x)
+    return torch.stack([to_y, to_x, one], -1), torch.stack([to_x, to_y, one], -1)
+
+
+@torch.no_grad()
+def _frozen_predictions(
+    model, frames: Tensor, pairs: list[tuple[int, int]], K: Tensor, batch_size: int
+):
+    """Depth of every frame, and the motion (at K) and relative zoom of every pair."""
+    depths = torch.cat(
+        [
+            model.predict_depth(frames[i : i + batch_size])[1][0]
+            for i in range(0, len(frames), batch_size)
+        ]
+    )
+    axis_angles, translations, zooms = [], [], []
+    width = frames.shape[-1]
+    for start in range(0, len(pairs), batch_size):
+        chunk = pairs[start : start + batch_size]
+        first = model.net_input(frames[[a for a, _ in chunk]])
+        second = model.net_input(frames[[b for _, b in chunk]])
+        out = model.pose(first, second)
+        axis_angle, translation = model.pose.metric_motion(
+            out.axis_angle, out.translation, K.expand(len(chunk), 3, 3), width
+        )
+        axis_angles.append(axis_angle)
+        translations.append(translation)
+        zooms.append(out.log_zoom if out.log_zoom is not None else torch.zeros(len(chunk)))
+    return depths, torch.cat(axis_angles), torch.cat(translations), torch.cat(zooms)
+
+
+def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) -> Tensor:
+    """Per-frame log zoom (N,) integrated from the consecutive pairs' relative zoom, mean 0.
+
+    Args:
+        pairs: (a, b) frame pairs; those with ``b == a + 1`` are integrated.
+        log_zoom: (P,) ``log(f_b / f_a)`` of every pair.
+    """
+    steps = torch.zeros(num_frames, dtype=log_zoom.dtype)
+    for (a, b), z in zip(pairs, log_zoom):
+        if b == a + 1:
+            steps[b] = z
+    profile = torch.cumsum(steps, 0)
+    return profile - profile.mean()
+
+
+def calibrate_video(
+    model,
+    frames: Tensor,
+    initial_focal: float,
+    gaps: Sequence[int] | None = None,
+    motion_steps: int = 60,
+    search: Sequence[float] = tuple(2.0 ** (k / 8) for k in range(-8, 9)),
+    search_steps: int = 15,
+    steps: int = 100,
+    lr: float = 1e-2,
+    motion_lr: float = 2e-3,
+    max_pairs: int = 48,
+    batch_size: int = 8,
+    threshold_px: float = DEFAULT_THRESHOLD_PX,
+    max_tolerance: float = DEFAULT_MAX_TOLERANCE,
+) -> VideoCalibration:
+    """Fit the focal length of one video with the model's networks frozen.
+
+    The depth of every frame, the motion of the frame pairs (at the initial K) and the
+    relative zoom come from the networks once. The motion is then held in image units (so a
+    change of f keeps the first-order flow, see ``PoseIntrinsicsNet``) and re-fitted per pair,
+    so that the focal length is judged with each pair's best motion rather than the pose
+    net's (whose errors would otherwise pass into f):
+
+    1. ``motion_steps`` Adam steps on every pair's motion at the initial focal;
+    2. a profile search: for each focal in ``initial_focal * search`` the motion is re-fitted
+       for ``search_steps`` steps and the photometric loss recorded; the best is kept;
+    3. ``steps`` joint Adam steps on the log focal and the motion.
+
+    Square pixels and the image centre as principal point are assumed.
+
+    Args:
+        model: a trained :class:`~endosfm3d.lit_module.SfMLitModule` (eval mode).
+        frames: (N, 3, H, W) the video's frames at the model's input size, in [0, 1].
+        initial_focal: f / W to start from (a field-of-view prior, or the model's camera).
+        gaps: frame gaps of the pairs (default: those of the model's ``frame_ids``).
+        motion_steps, search, search_steps, steps: the three stages above.
+        lr, motion_lr: Adam learning rates of the log focal and of the image-unit motion.
+        max_pairs: at most this many pairs, spread evenly over the video, enter the fit.
+        batch_size: frames per network call.
+        threshold_px, max_tolerance: see :func:`focal_identifiability`.
+    """
+    from endosfm3d.geometry import make_intrinsics, pose_from_axis_angle, warp_image
+    from endosfm3d.lit_module import zoom_intrinsics
+    from endosfm3d.losses import masked_mean
+
+    n, _, height, width = frames.shape
+    gaps = sorted({abs(o) for o in model.frame_ids if o != 0}) if gaps is None else list(gaps)
+    consecutive = [(a, a + 1) for a in range(n - 1)]
+    fitted = [(a, a + g) for g in gaps for a in range(n - g)]
+    if not fitted:
+        raise ValueError(f"the video has {n} frames: too few for frame pairs at gaps {gaps}")
+    if len(fitted) > max_pairs:
+        picks = torch.linspace(0, len(fitted) - 1, max_pairs).round().long().unique().tolist()
+        fitted = [fitted[k] for k in picks]
+    device = frames.device
+    centre = (torch.tensor(width / 2.0, device=device), torch.tensor(height / 2.0, device=device))
+
+    def K_of(log_focal: Tensor) -> Tensor:
+        f = log_focal.exp() * width
+        return make_intrinsics(f, f, *centre)
+
+    K_start = K_of(torch.tensor(math.log(initial_focal), device=device))
+    # the relative zoom of consecutive pairs gives the per-frame zoom profile
+    depths, axis_angle, translation, log_zoom = _frozen_predictions(
+        model, frames, consecutive + fitted, K_start, batch_size
+    )
+    zoom = frame_zoom(n, consecutive, log_zoom[: len(consecutive)].cpu()).to(device)
+    axis_angle, translation = axis_angle[len(consecutive) :], translation[len(consecutive) :]
+    first = torch.tensor([a for a, _ in fitted], device=device)
+    second = torch.tensor([b for _, b in fitted], device=device)
+    # every pair warps its later frame into the earlier one (the earlier is the target)
+    target_zoom, source_zoom = zoom[first], zoom[second]
+    reference = K_start[0, 0].expand(len(fitted))
+    rotation_scale, translation_scale = _image_unit_scale(
+        K_start.expand(len(fitted), 3, 3), reference
+    )
+    rot = (axis_angle / rotation_scale).detach().clone().requires_grad_(True)
+    trans = (translation / translation_scale).detach().clone().requires_grad_(True)
+    valid_depth = (depths[first] > 0).to(frames.dtype)
+
+    def geometry(log_focal: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        K_t = zoom_intrinsics(K_of(log_focal).expand(len(fitted), 3, 3), target_zoom)
+        K_s = zoom_intrinsics(K_of(log_focal).expand(len(fitted), 3, 3), source_zoom)
+        r_scale, t_scale = _image_unit_scale(K_t, reference)
+        return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
+
+    def loss_at(log_focal: Tensor) -> Tensor:
+        T, K_t, K_s = geometry(log_focal)
+        warped, inside = warp_image(frames[second], depths[first], T, K_t, K_s)
+        error = model.objective.photometric_error(warped, frames[first])
+        return masked_mean(error, inside * valid_depth)
+
+    def fit_motion(log_focal: Tensor, count: int) -> float:
+        optimizer = torch.optim.Adam([rot, trans], lr=motion_lr)
+        for _ in range(count):
+            loss = loss_at(log_focal)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            optimizer.step()
+        with torch.no_grad():
+            return float(loss_at(log_focal))
+
+    start = torch.tensor(math.log(initial_focal), device=device)
+    with torch.no_grad():
+        loss_first = float(loss_at(start))
+    fit_motion(start, motion_steps)
+    fitted_motion = (rot.detach().clone(), trans.detach().clone())
+    profile = []
+    for factor in search:
+        with torch.no_grad():
+            rot.copy_(fitted_motion[0])
+            trans.copy_(fitted_motion[1])
+        candidate = torch.tensor(math.log(initial_focal * factor), device=device)
+        profile.append(
+            (
+                fit_motion(candidate, search_steps),
+                float(candidate),
+                rot.detach().clone(),
+                trans.detach().clone(),
+            )
+        )
+    _, best, best_rot, best_trans = min(profile, key=lambda entry: entry[0])
+    with torch.no_grad():
+        rot.copy_(best_rot)
+        trans.copy_(best_trans)
+    log_focal = torch.tensor(best, device=device, requires_grad=True)
+    optimizer = torch.optim.Adam(
+        [{"params": [log_focal], "lr": lr}, {"params": [rot, trans], "lr": motion_lr}]
+    )
+    for _ in range(steps):
+        loss = loss_at(log_focal)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+    with torch.no_grad():
+        loss_last = float(loss_at(log_focal))
+        T, K_t, K_s = geometry(log_focal)
+        K = K_of(log_focal)
+    widest = [i for i, (a, b) in enumerate(fitted) if b - a == max(gaps)]
+    # a dozen pairs spread over the video measure it as well as all of them, much faster
+    chosen = [
+        widest[round(k)] for k in torch.linspace(0, len(widest) - 1, min(12, len(widest))).tolist()
+    ]
+    report = focal_identifiability(
+        [depths[first[i], 0] for i in chosen],
+        [T[i] for i in chosen],
+        [K_t[i] for i in chosen],
+        [K_s[i] for i in chosen],
+        threshold_px=threshold_px,
+        max_tolerance=max_tolerance,
+    )
+    return VideoCalibration(
+        K=K.cpu(),
+        focal_per_frame=(K[0, 0] * zoom.exp()).cpu(),
+        initial_focal=initial_focal * width,
+        loss_first=loss_first,
+        loss_last=loss_last,
+        steps=motion_steps + len(search) * search_steps + steps,
+        identifiability=report,
+        profile=[(math.exp(c) / 1.0, value) for value, c, _, _ in profile],
+    )

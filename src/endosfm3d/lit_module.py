@@ -181,7 +181,12 @@ class SfMLitModule(L.LightningModule):
         return disparities, depths
 
     def predict_motion(
-        self, target: Tensor, source: Tensor, offset: int, K: Tensor | None = None
+        self,
+        target: Tensor,
+        source: Tensor,
+        offset: int,
+        K: Tensor | None = None,
+        camera: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """``T_source_from_target`` (B, 4, 4) and the target's K (B, 3, 3) for one pair.
 
@@ -191,18 +196,25 @@ class SfMLitModule(L.LightningModule):
         Args:
             K: (B, 3, 3) the dataset's K of the target (needed with fixed intrinsics when the
                 pose net predicts motion in image units).
+            camera: (B,) camera ids for a learnable camera (None: an unseen camera).
         """
-        (pair,) = self.predict_motions(target, [source], [offset], K)
+        (pair,) = self.predict_motions(target, [source], [offset], K, camera)
         return pair.T_source_from_target, pair.K_target
 
     def intrinsics_of(
-        self, K_head: Tensor, K_given: Tensor | None, height: int, width: int
+        self,
+        K_head: Tensor,
+        K_given: Tensor | None,
+        height: int,
+        width: int,
+        camera: Tensor | None = None,
     ) -> Tensor:
-        """The K (B, 3, 3) that warps a target frame: the dataset's, the head's or the camera's."""
+        """The K (B, 3, 3) that warps a target frame: the dataset's, the head's or the camera's
+        (``camera``: (B,) camera ids, see :mod:`endosfm3d.batch`)."""
         if self.intrinsics == "predicted":
             return K_head
         if self.intrinsics == "global":
-            return self.camera(height, width).expand_as(K_head)
+            return self.camera(height, width, camera).expand_as(K_head)
         if K_given is None:
             raise ValueError(
                 "this model warps with the dataset's K (model.intrinsics=fixed) and its pose net "
@@ -216,6 +228,7 @@ class SfMLitModule(L.LightningModule):
         sources: Sequence[Tensor],
         offsets: Sequence[int],
         K: Tensor | None = None,
+        camera: Tensor | None = None,
     ) -> list[PairMotion]:
         """The motion and intrinsics of every (target, source) pair in one batched pose-net
         call (see :meth:`predict_motion`).
@@ -232,7 +245,8 @@ class SfMLitModule(L.LightningModule):
         n = len(sources)
         height, width = target.shape[-2:]
         K_given = None if K is None else K.repeat(n, 1, 1)
-        K_target = self.intrinsics_of(out.K, K_given, height, width)
+        cameras = None if camera is None else camera.repeat(n)
+        K_target = self.intrinsics_of(out.K, K_given, height, width, cameras)
         axis_angle, translation = self.pose.metric_motion(
             out.axis_angle, out.translation, K_target, width
         )
@@ -260,6 +274,7 @@ class SfMLitModule(L.LightningModule):
             [batch.frames_aug[:, i] for i in range(1, len(self.frame_ids))],
             offsets,
             batch.K[:, 0],
+            batch.camera,
         )
         for i, (offset, pair) in enumerate(zip(offsets, pairs), start=1):
             out.poses[offset] = pair.T_source_from_target

@@ -1,8 +1,15 @@
+import math
+
 import pytest
 import torch
 
 from endosfm3d.geometry import make_intrinsics
-from endosfm3d.metrics import INTRINSICS_COLUMNS, IntrinsicsMetrics, intrinsics_error
+from endosfm3d.metrics import (
+    INTRINSICS_COLUMNS,
+    IntrinsicsMetrics,
+    focal_tracking,
+    intrinsics_error,
+)
 
 
 def K(fx, fy, cx, cy):
@@ -109,3 +116,39 @@ def test_intrinsics_metrics_input_errors():
         metric.compute()
     with pytest.raises(RuntimeError, match="before any update"):
         IntrinsicsMetrics().compute()
+
+
+def _focal_cameras(fx, fy):
+    fx, fy = torch.tensor(fx, dtype=torch.float64), torch.tensor(fy, dtype=torch.float64)
+    return make_intrinsics(fx, fy, torch.full_like(fx, 40.0), torch.full_like(fx, 32.0))
+
+
+def test_focal_tracking_matches_hand_computation():
+    K_true = _focal_cameras([60.0, 70.0, 80.0], [50.0, 60.0, 70.0])
+    K_pred = _focal_cameras([66.0, 70.0, 76.0], [50.0, 60.0, 70.0])
+    # pred - mean = (-4.67, -0.67, 5.33), true - mean = (-10, 0, 10)
+    dp, dt = (-14 / 3, -2 / 3, 16 / 3), (-10.0, 0.0, 10.0)
+    r = sum(a * b for a, b in zip(dp, dt)) / math.sqrt(
+        sum(a * a for a in dp) * sum(b * b for b in dt)
+    )
+    result = focal_tracking(K_pred, K_true)
+    assert result["fx_corr"] == pytest.approx(r)
+    assert result["fx_err"] == pytest.approx((10.0 + 0.0 + 5.0) / 3)
+    assert result["fy_corr"] == pytest.approx(1.0)
+    assert result["fy_err"] == pytest.approx(0.0)
+
+
+def test_focal_tracking_is_scale_blind_in_correlation_not_in_error():
+    K_true = _focal_cameras([60.0, 70.0, 80.0], [50.0, 60.0, 70.0])
+    K_pred = _focal_cameras([66.0, 77.0, 88.0], [50.0, 60.0, 70.0])
+    result = focal_tracking(K_pred, K_true)
+    assert result["fx_corr"] == pytest.approx(1.0)
+    assert result["fx_err"] == pytest.approx(10.0)
+
+
+def test_focal_tracking_constant_prediction_has_no_correlation():
+    K_true = _focal_cameras([60.0, 70.0], [50.0, 60.0])
+    result = focal_tracking(_focal_cameras([65.0, 65.0], [55.0, 55.0]), K_true)
+    assert math.isnan(result["fx_corr"]) and math.isnan(result["fy_corr"])
+    with pytest.raises(ValueError, match="N >= 2"):
+        focal_tracking(K_true[:1], K_true[:1])

@@ -10,8 +10,10 @@ from endosfm3d.metrics.depth import (
     pred_disp_to_gt_depth,
 )
 from endosfm3d.metrics.intrinsics import (
+    FOCAL_COLUMNS,
     INTRINSICS_COLUMNS,
     IntrinsicsMetrics,
+    focal_tracking,
     intrinsics_error,
     intrinsics_parameters,
 )
@@ -31,6 +33,7 @@ from endosfm3d.metrics.pose import (
 __all__ = [
     "ALIGNMENT_MODES",
     "DEPTH_COLUMNS",
+    "FOCAL_COLUMNS",
     "INTRINSICS_COLUMNS",
     "DepthMetrics",
     "IntrinsicsMetrics",
@@ -40,6 +43,7 @@ __all__ = [
     "ape_sim3_rmse",
     "chain_snippets",
     "depth_errors",
+    "focal_tracking",
     "intrinsics_error",
     "intrinsics_parameters",
     "pred_disp_to_gt_depth",

@@ -1,6 +1,9 @@
-"""Intrinsics evaluation: percentage errors of fx, fy, cx, cy, per frame pair and per sequence."""
+"""Intrinsics evaluation: percentage errors of fx, fy, cx, cy, per frame pair and per sequence,
+and how well per-frame focal lengths follow a zoom."""
 
 from __future__ import annotations
+
+import math
 
 import torch
 from torch import Tensor
@@ -44,6 +47,39 @@ def intrinsics_error(
     gt = intrinsics_parameters(K_gt, "K_gt").to(pred)
     errors = _percentage_errors(pred, gt, rescale_focal)
     return {name: errors[..., i] for i, name in enumerate(INTRINSICS_COLUMNS)}
+
+
+FOCAL_COLUMNS = INTRINSICS_COLUMNS[:2]
+
+
+def focal_tracking(K_pred: Tensor, K_true: Tensor) -> dict[str, float]:
+    """How well per-frame predicted focal lengths follow the true ones (a zooming video).
+
+    Args:
+        K_pred: (N, 3, 3) predicted intrinsics, one per frame.
+        K_true: (N, 3, 3) true intrinsics of the same frames, same resolution.
+
+    Returns:
+        ``{f}_corr``: Pearson correlation over the N frames (NaN when either series is
+        constant) and ``{f}_err``: the mean over frames of ``100 |pred - true| / true``, for f
+        in fx, fy.
+    """
+    if K_pred.ndim != 3 or K_pred.shape != K_true.shape or len(K_pred) < 2:
+        raise ValueError(
+            f"K_pred {tuple(K_pred.shape)} and K_true {tuple(K_true.shape)} must both be "
+            "(N, 3, 3), N >= 2"
+        )
+    errors = intrinsics_error(K_pred.double(), K_true.double())
+    preds, trues = intrinsics_parameters(K_pred.double()), intrinsics_parameters(K_true.double())
+    out = {}
+    for i, name in enumerate(FOCAL_COLUMNS):
+        pred, true = preds[:, i] - preds[:, i].mean(), trues[:, i] - trues[:, i].mean()
+        denominator = float(pred.norm() * true.norm())
+        out[f"{name}_corr"] = (
+            math.nan if denominator == 0 else float((pred * true).sum()) / denominator
+        )
+        out[f"{name}_err"] = float(errors[name].mean())
+    return out
 
 
 class IntrinsicsMetrics(Metric):

@@ -88,19 +88,27 @@ class PinholeCamera(nn.Module):
 
         Args:
             height, width: image size.
-            camera_ids: (B,) camera of each sample, or None for (1, 3, 3) of camera 0.
+            camera_ids: (B,) camera of each sample; -1 is an unseen camera, which gets the
+                mean of the learned cameras' parameters (log focal, log aspect, principal
+                point) as its prior. None: (1, 3, 3) for an unseen camera.
         """
-        ids = torch.zeros(1, dtype=torch.long, device=self.log_focal.device)
+        ids = torch.full((1,), -1, dtype=torch.long, device=self.log_focal.device)
         if camera_ids is not None:
-            ids = camera_ids.long()
-            if ids.numel() and (int(ids.min()) < 0 or int(ids.max()) >= self.num_cameras):
+            ids = camera_ids.long().to(self.log_focal.device)
+            if ids.numel() and (int(ids.min()) < -1 or int(ids.max()) >= self.num_cameras):
                 raise ValueError(
                     f"camera ids {sorted(set(ids.tolist()))} outside the {self.num_cameras} "
-                    "cameras of model.camera.num_cameras"
+                    "cameras of model.camera.num_cameras (-1 = an unseen camera)"
                 )
-        focal = self.log_focal[ids].exp() * width
-        half_aspect = 0.5 * self.log_aspect[ids]
-        offset = self.principal_offset[ids]
+        table = torch.cat(
+            [self.log_focal[:, None], self.log_aspect[:, None], self.principal_offset], 1
+        )
+        table = torch.cat([table, table.mean(0, keepdim=True)])
+        # index -1 picks the appended mean row
+        log_focal, log_aspect, offset_x, offset_y = table[ids].unbind(-1)
+        offset = torch.stack([offset_x, offset_y], -1)
+        focal = log_focal.exp() * width
+        half_aspect = 0.5 * log_aspect
         return make_intrinsics(
             focal * half_aspect.exp(),
             focal * (-half_aspect).exp(),

@@ -8,6 +8,7 @@ from pathlib import Path
 import torch
 from torch import Tensor
 
+from endosfm3d import batch as keys
 from endosfm3d.data.base import FrameSequenceDataset, SfMDataModule, Trajectory, read_image
 from endosfm3d.data.synthetic.renderer import SequenceConfig
 from endosfm3d.data.synthetic.storage import (
@@ -23,6 +24,7 @@ from endosfm3d.data.synthetic.storage import (
 from endosfm3d.geometry import relative_pose
 
 SPLITS = ("train", "val", "test")
+CAMERA_MODES = ("shared", "per_sequence")
 # seeds of one split are base * 3 + split id, shifted past every sequence index
 _SEQUENCES_PER_SPLIT = 2**20
 
@@ -47,6 +49,8 @@ class SyntheticDataset(FrameSequenceDataset):
         sequence_dirs: folders written by :func:`~endosfm3d.data.synthetic.write_sequence`.
         height, width, frame_ids, num_scales, augment, **kwargs: see
             :class:`~endosfm3d.data.base.FrameSequenceDataset`.
+        cameras: the camera id of each sequence (the ``camera`` key of its samples, see
+            :mod:`endosfm3d.batch`), or None for no key.
     """
 
     def __init__(
@@ -57,10 +61,14 @@ class SyntheticDataset(FrameSequenceDataset):
         frame_ids: Sequence[int] = (0, -1, 1),
         num_scales: int = 4,
         augment: bool = False,
+        cameras: Sequence[int] | None = None,
         **kwargs,
     ):
         super().__init__(height, width, frame_ids, num_scales, augment, **kwargs)
         self.roots = [Path(d) for d in sequence_dirs]
+        if cameras is not None and len(cameras) != len(self.roots):
+            raise ValueError(f"{len(cameras)} camera ids for {len(self.roots)} sequences")
+        self.cameras = None if cameras is None else [int(c) for c in cameras]
         self.poses: list[Tensor] = []
         self.intrinsics: list[Tensor] = []
         self.samples: list[tuple[int, int]] = []
@@ -79,6 +87,12 @@ class SyntheticDataset(FrameSequenceDataset):
 
     def __len__(self) -> int:
         return len(self.samples)
+
+    def __getitem__(self, index: int) -> dict:
+        sample = super().__getitem__(index)
+        if self.cameras is not None:
+            sample[keys.CAMERA] = torch.tensor(self.cameras[self.samples[index][0]])
+        return sample
 
     def _frame(self, index: int, offset: int) -> tuple[int, int]:
         sequence, frame = self.samples[index]
@@ -127,6 +141,10 @@ class SyntheticDataModule(SfMDataModule):
         augment: colour jitter and flips on the training split.
         batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
         cache_dir: where rendered sequences are kept (default ~/.cache/endosfm3d/synthetic).
+        cameras: "shared": every sequence is filmed by one camera (samples carry no camera
+            id); "per_sequence": training sequence i is camera i (a learnable camera then
+            calibrates each training video on its own, ``model.camera.num_cameras`` =
+            ``num_train_sequences``) and validation / test sequences are unseen cameras (-1).
     """
 
     def __init__(
@@ -151,6 +169,7 @@ class SyntheticDataModule(SfMDataModule):
         num_workers: int = 0,
         eval_batch_size: int | None = None,
         cache_dir: str | None = None,
+        cameras: str = "shared",
     ):
         super().__init__(batch_size, num_workers, eval_batch_size)
         self.scenes = (scenes,) if isinstance(scenes, str) else tuple(scenes)
@@ -176,6 +195,9 @@ class SyntheticDataModule(SfMDataModule):
         self.num_scales = num_scales
         self.augment = augment
         self.cache_dir = cache_dir
+        if cameras not in CAMERA_MODES:
+            raise ValueError(f"data.cameras must be one of {CAMERA_MODES}, got {cameras!r}")
+        self.cameras = cameras
         # fail on bad arguments at construction rather than at the first dataloader
         self.sequence_configs("train")
 
@@ -211,7 +233,15 @@ class SyntheticDataModule(SfMDataModule):
             frame_ids=self.frame_ids,
             num_scales=self.num_scales,
             augment=self.augment and split == "train",
+            cameras=self.camera_ids(split),
         )
+
+    def camera_ids(self, split: str) -> list[int] | None:
+        """The camera id of every sequence of ``split`` (None with shared cameras)."""
+        if self.cameras == "shared":
+            return None
+        count = self.num_sequences[split]
+        return list(range(count)) if split == "train" else [-1] * count
 
     def trajectories(self) -> list[Trajectory]:
         """Every test sequence as a pose-protocol trajectory of consecutive frame pairs.
