@@ -356,13 +356,13 @@ def calibrate_video(
     frames: Tensor,
     initial_focal: float,
     gaps: Sequence[int] | None = None,
-    motion_steps: int = 60,
-    search: Sequence[float] = tuple(2.0 ** (k / 8) for k in range(-8, 9)),
-    search_steps: int = 15,
-    steps: int = 100,
+    motion_steps: int = 40,
+    search: Sequence[float] = tuple(2.0 ** (k / 4) for k in range(-4, 5)),
+    search_steps: int = 10,
+    steps: int = 60,
     lr: float = 1e-2,
     motion_lr: float = 2e-3,
-    max_pairs: int = 48,
+    max_pairs: int = 32,
     batch_size: int = 8,
     threshold_px: float = DEFAULT_THRESHOLD_PX,
     max_tolerance: float = DEFAULT_MAX_TOLERANCE,
@@ -375,10 +375,12 @@ def calibrate_video(
     so that the focal length is judged with each pair's best motion rather than the pose
     net's (whose errors would otherwise pass into f):
 
-    1. ``motion_steps`` Adam steps on every pair's motion at the initial focal;
-    2. a profile search: for each focal in ``initial_focal * search`` the motion is re-fitted
-       for ``search_steps`` steps and the photometric loss recorded; the best is kept;
-    3. ``steps`` joint Adam steps on the log focal and the motion.
+    1. ``motion_steps`` Adam steps on every pair's motion at the initial focal, at half
+       resolution;
+    2. a profile search at half resolution: for each focal in ``initial_focal * search``
+       the motion is re-fitted for ``search_steps`` steps and the photometric loss recorded;
+       the best focal is kept;
+    3. ``steps`` joint Adam steps on the log focal and the motion at full resolution.
 
     Square pixels and the image centre as principal point are assumed.
 
@@ -393,9 +395,11 @@ def calibrate_video(
         batch_size: frames per network call.
         threshold_px, max_tolerance: see :func:`focal_identifiability`.
     """
+    import torch.nn.functional as F
+
     from endosfm3d.geometry import make_intrinsics, pose_from_axis_angle, warp_image
     from endosfm3d.lit_module import zoom_intrinsics
-    from endosfm3d.losses import masked_mean
+    from endosfm3d.losses import masked_mean, photometric_error
 
     n, _, height, width = frames.shape
     gaps = sorted({abs(o) for o in model.frame_ids if o != 0}) if gaps is None else list(gaps)
@@ -407,11 +411,16 @@ def calibrate_video(
         picks = torch.linspace(0, len(fitted) - 1, max_pairs).round().long().unique().tolist()
         fitted = [fitted[k] for k in picks]
     device = frames.device
-    centre = (torch.tensor(width / 2.0, device=device), torch.tensor(height / 2.0, device=device))
+    ssim_alpha = model.objective.ssim_alpha
 
-    def K_of(log_focal: Tensor) -> Tensor:
-        f = log_focal.exp() * width
-        return make_intrinsics(f, f, *centre)
+    def K_of(log_focal: Tensor, scale: float = 1.0) -> Tensor:
+        f = log_focal.exp() * width * scale
+        return make_intrinsics(
+            f,
+            f,
+            torch.tensor(width * scale / 2, device=device),
+            torch.tensor(height * scale / 2, device=device),
+        )
 
     K_start = K_of(torch.tensor(math.log(initial_focal), device=device))
     # the relative zoom of consecutive pairs gives the per-frame zoom profile
@@ -424,40 +433,54 @@ def calibrate_video(
     second = torch.tensor([b for _, b in fitted], device=device)
     # every pair warps its later frame into the earlier one (the earlier is the target)
     target_zoom, source_zoom = zoom[first], zoom[second]
-    reference = K_start[0, 0].expand(len(fitted))
-    rotation_scale, translation_scale = _image_unit_scale(
-        K_start.expand(len(fitted), 3, 3), reference
+    # image-unit motion relative to the starting focal (a ratio: the same at every resolution)
+    start_scale = _image_unit_scale(
+        K_start.expand(len(fitted), 3, 3), K_start[0, 0].expand(len(fitted))
     )
-    rot = (axis_angle / rotation_scale).detach().clone().requires_grad_(True)
-    trans = (translation / translation_scale).detach().clone().requires_grad_(True)
-    valid_depth = (depths[first] > 0).to(frames.dtype)
+    rot = (axis_angle / start_scale[0]).detach().clone().requires_grad_(True)
+    trans = (translation / start_scale[1]).detach().clone().requires_grad_(True)
+    levels = {
+        1.0: (frames[first], frames[second], depths[first]),
+        0.5: tuple(
+            F.interpolate(x, scale_factor=0.5, mode=mode)
+            for x, mode in (
+                (frames[first], "area"),
+                (frames[second], "area"),
+                (depths[first], "nearest"),
+            )
+        ),
+    }
 
-    def geometry(log_focal: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        K_t = zoom_intrinsics(K_of(log_focal).expand(len(fitted), 3, 3), target_zoom)
-        K_s = zoom_intrinsics(K_of(log_focal).expand(len(fitted), 3, 3), source_zoom)
-        r_scale, t_scale = _image_unit_scale(K_t, reference)
+    def geometry(log_focal: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
+        K = K_of(log_focal, scale).expand(len(fitted), 3, 3)
+        K_t, K_s = zoom_intrinsics(K, target_zoom), zoom_intrinsics(K, source_zoom)
+        r_scale, t_scale = _image_unit_scale(K_t, K_start[0, 0].expand(len(fitted)) * scale)
         return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
 
-    def loss_at(log_focal: Tensor) -> Tensor:
-        T, K_t, K_s = geometry(log_focal)
-        warped, inside = warp_image(frames[second], depths[first], T, K_t, K_s)
-        error = model.objective.photometric_error(warped, frames[first])
-        return masked_mean(error, inside * valid_depth)
+    def loss_at(log_focal: Tensor, scale: float = 1.0) -> Tensor:
+        target, source, depth = levels[scale]
+        T, K_t, K_s = geometry(log_focal, scale)
+        warped, inside = warp_image(source, depth, T, K_t, K_s)
+        error = photometric_error(warped, target, ssim_alpha)
+        return masked_mean(error, inside * (depth > 0))
 
-    def fit_motion(log_focal: Tensor, count: int) -> float:
-        optimizer = torch.optim.Adam([rot, trans], lr=motion_lr)
+    def descend(parameters: list, log_focal: Tensor, count: int, scale: float) -> float:
+        optimizer = torch.optim.Adam(parameters)
         for _ in range(count):
-            loss = loss_at(log_focal)
+            loss = loss_at(log_focal, scale)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
         with torch.no_grad():
-            return float(loss_at(log_focal))
+            return float(loss_at(log_focal, scale))
+
+    def motion_only() -> list:
+        return [{"params": [rot, trans], "lr": motion_lr}]
 
     start = torch.tensor(math.log(initial_focal), device=device)
     with torch.no_grad():
         loss_first = float(loss_at(start))
-    fit_motion(start, motion_steps)
+    descend(motion_only(), start, motion_steps, 0.5)
     fitted_motion = (rot.detach().clone(), trans.detach().clone())
     profile = []
     for factor in search:
@@ -465,30 +488,16 @@ def calibrate_video(
             rot.copy_(fitted_motion[0])
             trans.copy_(fitted_motion[1])
         candidate = torch.tensor(math.log(initial_focal * factor), device=device)
-        profile.append(
-            (
-                fit_motion(candidate, search_steps),
-                float(candidate),
-                rot.detach().clone(),
-                trans.detach().clone(),
-            )
-        )
+        value = descend(motion_only(), candidate, search_steps, 0.5)
+        profile.append((value, float(candidate), rot.detach().clone(), trans.detach().clone()))
     _, best, best_rot, best_trans = min(profile, key=lambda entry: entry[0])
     with torch.no_grad():
         rot.copy_(best_rot)
         trans.copy_(best_trans)
     log_focal = torch.tensor(best, device=device, requires_grad=True)
-    optimizer = torch.optim.Adam(
-        [{"params": [log_focal], "lr": lr}, {"params": [rot, trans], "lr": motion_lr}]
-    )
-    for _ in range(steps):
-        loss = loss_at(log_focal)
-        optimizer.zero_grad(set_to_none=True)
-        loss.backward()
-        optimizer.step()
+    loss_last = descend([{"params": [log_focal], "lr": lr}, *motion_only()], log_focal, steps, 1.0)
     with torch.no_grad():
-        loss_last = float(loss_at(log_focal))
-        T, K_t, K_s = geometry(log_focal)
+        T, K_t, K_s = geometry(log_focal, 1.0)
         K = K_of(log_focal)
     widest = [i for i, (a, b) in enumerate(fitted) if b - a == max(gaps)]
     # a dozen pairs spread over the video measure it as well as all of them, much faster
@@ -511,5 +520,5 @@ def calibrate_video(
         loss_last=loss_last,
         steps=motion_steps + len(search) * search_steps + steps,
         identifiability=report,
-        profile=[(math.exp(c) / 1.0, value) for value, c, _, _ in profile],
+        profile=[(math.exp(c), value) for value, c, _, _ in profile],
     )

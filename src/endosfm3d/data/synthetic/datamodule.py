@@ -236,6 +236,28 @@ class SyntheticDataModule(SfMDataModule):
             cameras=self.camera_ids(split),
         )
 
+    def camera_videos(self, split: str = "train") -> dict[int, list[Tensor]]:
+        """The frames (N, 3, H, W) of every video of ``split`` by the camera that filmed it
+        (camera 0 for all with shared cameras), for self-calibration rounds."""
+        videos: dict[int, list[Tensor]] = {}
+        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
+        for camera, config in zip(ids, self.sequence_configs(split)):
+            root = ensure_sequence(config, self.cache_dir)
+            frames = torch.stack(
+                [read_image(root / "images" / frame_name(i)) for i in range(config.num_frames)]
+            )
+            videos.setdefault(camera, []).append(frames)
+        return videos
+
+    def camera_intrinsics(self, split: str = "train") -> dict[int, Tensor]:
+        """The true K (3, 3) of the first frame of each camera's first video of ``split``."""
+        truths: dict[int, Tensor] = {}
+        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
+        for camera, config in zip(ids, self.sequence_configs(split)):
+            root = ensure_sequence(config, self.cache_dir)
+            truths.setdefault(camera, read_intrinsics(root / INTRINSICS_FILE)[0])
+        return truths
+
     def camera_ids(self, split: str) -> list[int] | None:
         """The camera id of every sequence of ``split`` (None with shared cameras)."""
         if self.cameras == "shared":
