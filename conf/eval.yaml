@@ -25,3 +25,9 @@ eval:
   snippet_length: 5
   rescale_focal: false
   batch_size: 4
+  # test-time calibration of a learnable camera (model.intrinsics=global) on every test
+  # trajectory, networks frozen: where f / W starts ("learned": the mean of the training
+  # cameras, the model's prior for an unseen camera; "prior": the training's initial focal;
+  # or a number)
+  calibration:
+    initial_focal: learned

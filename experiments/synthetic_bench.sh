@@ -1,19 +1,72 @@
 #!/usr/bin/env bash
-# The synthetic self-calibration benchmark: fixed vs predicted K x ResNet vs MHA-ResNet pose
-# (ResNet-18 depth, no flow nets) x 3 seeds on data=synthetic_bench, scored on its held-out
-# test sequences; about 32 min on 2 CPU cores (two runs side by side, one thread each).
-# Finished runs are skipped on a rerun.
+# The synthetic self-calibration benchmark: every intrinsics row (fixed K, the paper's per-pair
+# head, one camera per video by gradient descent, the shipped self-calibration) as a Hydra
+# multirun over seeds (and initial focal lengths), each run scored on the held-out test
+# sequences by `python -m endosfm3d.eval`, COLMAP on the same sequences, then the tables.
 #   bash experiments/synthetic_bench.sh [KEY=VALUE ...]   (Hydra overrides for every run)
-# Environment: OUT (default runs/synthetic_bench), SEEDS (0,1,2), ROWS (all), THREADS (2, in
-# all), JOBS (2 runs at a time), PYTHON (python).
+# Environment: OUT (runs/synthetic_bench, or runs/synthetic_bench_quick with QUICK=1), SEEDS
+# (0,1,2), INITS (initial f / W of the learnable rows: 0.533,1.025 = 0.65x and 1.25x the true
+# 0.82), QUICK (1: the 64x80 quick variant), JOBS (2 trainings side by side, one thread each),
+# PYTHON (python).
+# A re-launch trains only what is missing (skip_finished=true) and resumes unfinished runs
+# (ckpt_path=auto); runs already evaluated are not evaluated again.
 set -euo pipefail
-OUT=${OUT:-runs/synthetic_bench}
+QUICK=${QUICK:-0}
+EXPERIMENT=synthetic_bench
+[ "$QUICK" = 1 ] && EXPERIMENT=synthetic_bench_quick
+OUT=${OUT:-runs/$EXPERIMENT}
 SEEDS=${SEEDS:-0,1,2}
-ROWS=${ROWS:-fixedK_resnet,fixedK_mha,predK_resnet,predK_mha}
-THREADS=${THREADS:-2}
+INITS=${INITS:-0.533,1.025}
 JOBS=${JOBS:-2}
 PYTHON=${PYTHON:-python}
 # spinning OpenMP threads slow every step badly on shared cores
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
-"$PYTHON" -m endosfm3d.synthetic_bench --out "$OUT" --seeds "$SEEDS" --rows "$ROWS" \
-  --threads "$THREADS" --jobs "$JOBS" "$@"
+
+# one training per row, seed and initial focal; the rows run in JOBS parallel lanes (row i in
+# lane i mod JOBS), each a Hydra multirun over the seeds with one torch thread (at these image
+# sizes one process cannot keep two cores busy)
+rows=()
+IFS=, read -r -a inits <<< "$INITS"
+for init in "${inits[@]}"; do
+  rows+=("model/intrinsics=uncalibrated model.camera.initial_focal=$init")
+done
+for init in "${inits[@]}"; do
+  rows+=("model/intrinsics=global model.camera.initial_focal=$init")
+done
+rows+=("model/intrinsics=fixed" "model/intrinsics=predicted")
+train_rows() {  # train_rows ROW...: the rows one after the other
+  local row
+  for row in "$@"; do
+    # shellcheck disable=SC2086
+    OMP_NUM_THREADS=1 "$PYTHON" -m endosfm3d.train -m +experiment=$EXPERIMENT $row \
+      seed="$SEEDS" skip_finished=true ckpt_path=auto "hydra.sweep.dir='$OUT'" \
+      "~callbacks.images" "${overrides[@]}"
+  done
+}
+overrides=("$@")
+mkdir -p "$OUT"
+"$PYTHON" experiments/synthetic_bench.py render "$OUT" --experiment "$EXPERIMENT"
+lanes=()
+for ((lane = 0; lane < JOBS; lane++)); do
+  mine=()
+  for ((i = lane; i < ${#rows[@]}; i += JOBS)); do mine+=("${rows[$i]}"); done
+  train_rows "${mine[@]}" > "$OUT/lane$lane.log" 2>&1 &
+  lanes+=($!)
+done
+status=0
+for pid in "${lanes[@]}"; do wait "$pid" || status=1; done
+if [ "$status" != 0 ]; then
+  echo "a training lane failed: see $OUT/lane*.log" >&2
+  exit 1
+fi
+
+# the test protocol for every run: test-time calibration of a learnable camera starts from
+# the training's own (wrong) initial focal
+while IFS= read -r run; do
+  [ -f "$run/eval/metrics.json" ] && continue
+  "$PYTHON" -m endosfm3d.eval "ckpt_path='$run/checkpoints/last.ckpt'" \
+    eval.calibration.initial_focal=prior "hydra.run.dir='$run/eval'"
+done < <(find "$OUT" -name metrics.json -not -path "*/eval/*" -not -path "*/colmap/*" -exec dirname {} \; | sort)
+
+"$PYTHON" experiments/synthetic_bench.py colmap "$OUT" --experiment "$EXPERIMENT" --inits "$INITS"
+"$PYTHON" experiments/synthetic_bench.py table "$OUT" --experiment "$EXPERIMENT"

@@ -7,10 +7,9 @@ import math
 
 import pytest
 import torch
+from calibration_oracles import GroundTruthDepth, ObservedMotion
 from config_helpers import compose_train
 from hydra.utils import instantiate
-from kornia.geometry.conversions import rotation_matrix_to_axis_angle
-from torch import nn
 
 from endosfm3d.batch import Batch
 from endosfm3d.calibration import calibrate_video, focal_identifiability, frame_zoom
@@ -19,7 +18,6 @@ from endosfm3d.geometry import relative_pose, warp_image
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection, masked_mean, photometric_error
 from endosfm3d.models.camera import PinholeCamera, focal_from_fov
-from endosfm3d.models.pose import PoseIntrinsicsOutput
 
 MIN_DEPTH, MAX_DEPTH = 0.1, 150.0
 
@@ -206,63 +204,13 @@ def test_frame_zoom_integrates_consecutive_pairs_about_a_zero_mean():
     torch.testing.assert_close(profile, torch.tensor([0.0, 0.1, 0.2, 0.0]) - 0.075)
 
 
-class _GroundTruthDepth(nn.Module):
-    """Disparity whose ``disp_to_depth`` is the frame's GT depth (misses: the far limit)."""
-
-    def __init__(self, sequence):
-        super().__init__()
-        self.sequence = sequence
-
-    def forward(self, images):
-        index = (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
-        depth = self.sequence.depths[index]
-        depth = torch.where(
-            depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
-        )
-        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
-
-
-class _ObservedMotion(nn.Module):
-    """The true motion of a pair in image units at ``reference_focal``: what a pose net
-    trained on the video's flow predicts, whatever focal length the caller assumes."""
-
-    def __init__(self, sequence, reference_focal: float):
-        super().__init__()
-        self.sequence, self.reference_focal = sequence, reference_focal
-        self.motion_in_image_units = True
-
-    def _frame(self, images):
-        return (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
-
-    def metric_motion(self, axis_angle, translation, K, width):
-        reference = self.reference_focal * width
-        to_x, to_y = reference / K[:, 0, 0], reference / K[:, 1, 1]
-        one = torch.ones_like(to_x)
-        return axis_angle * torch.stack([to_y, to_x, one], -1), translation * torch.stack(
-            [to_x, to_y, one], -1
-        )
-
-    def forward(self, a, b):
-        i, j = self._frame(a), self._frame(b)
-        T = relative_pose(self.sequence.poses[j], self.sequence.poses[i])
-        K = self.sequence.intrinsics[i]
-        reference = self.reference_focal * a.shape[-1]
-        fx, fy = K[:, 0, 0], K[:, 1, 1]
-        one = torch.ones_like(fx)
-        axis_angle = rotation_matrix_to_axis_angle(T[:, :3, :3]) / torch.stack(
-            [reference / fy, reference / fx, one], -1
-        )
-        translation = T[:, :3, 3] / torch.stack([reference / fx, reference / fy, one], -1)
-        return PoseIntrinsicsOutput(axis_angle, translation, K)
-
-
 @pytest.mark.parametrize("factor", [0.7, 1.3])
 def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_motion(factor):
     sequence = _render("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
     model = SfMLitModule(
-        _GroundTruthDepth(sequence),
-        _ObservedMotion(sequence, true * factor),
+        GroundTruthDepth(sequence),
+        ObservedMotion(sequence, true * factor),
         objective=Objective({"photometric": PhotometricReprojection()}),
     ).eval()
     fit = calibrate_video(model, sequence.images, true * factor, gaps=[1, 3], max_pairs=16)

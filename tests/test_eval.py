@@ -50,7 +50,8 @@ def checkpoint(tmp_path_factory):
 # the one spelling of every metric (README, validation, eval, table)
 DEPTH_METRICS = {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
 POSE_METRICS = {"snippet_ate", "snippet_ate_std", "ape_sim3_rmse", "rotation_error"}
-INTRINSICS_METRICS = {"fx_err", "fy_err", "cx_err", "cy_err"}
+# a per-pair head on a fixed-K trajectory: its errors and where its estimate started
+INTRINSICS_METRICS = {"fx_err", "fy_err", "cx_err", "cy_err", "fx_err_init", "fy_err_init"}
 
 
 def _eval_cfg(overrides, out):

@@ -1,23 +1,32 @@
-# The synthetic self-calibration benchmark's data: a fixed set of rendered sequences (data seed
-# 0 for every training seed); sequence i shows scenes[i % 2] with intrinsics[i % 4], so every
-# split holds colon and abdomen sequences with a fixed K and with a zooming K, and the test
-# split is rendered from seeds no training sequence uses.
+# The synthetic self-calibration benchmark's data (python -m endosfm3d.train
+# +experiment=synthetic_bench). Sequence i shows scene scenes[i % 3] under camera motion
+# motions[i % 3] with intrinsics[i % 6]: a colon (mostly forward motion, 1-3 degrees of rotation
+# per frame), an abdominal surface (lateral motion over a nearly planar surface) and a
+# high-rotation colon control (3-5 degrees of pitch and yaw per frame), each with a fixed K
+# and with a zooming K. Every split holds every combination (24 training sequences: 4 each), the
+# test split is rendered from seeds no training sequence uses, and each training video is its
+# own camera (data.cameras=per_sequence): its focal length must be found from that video.
 defaults:
   - synthetic
   - _self_
 
-scenes: [colon, abdomen]
-intrinsics: [fixed, fixed, zoom, zoom]
-num_train_sequences: 8
-num_val_sequences: 4
-num_test_sequences: 4
+scenes: [colon, abdomen, colon]
+motions: [default, default, rotating]
+intrinsics: [fixed, fixed, fixed, zoom, zoom, zoom]
+num_train_sequences: 24
+num_val_sequences: 6
+num_test_sequences: 12
 frames_per_sequence: 40
-height: 64
-width: 80
+height: 128
+width: 160
 # both break brightness constancy (vignetting is fixed in the image, not on the tissue), which
 # the photometric loss needs to see the focal length
 specular: false
 vignetting: false
+# anti-aliased frames: one ray per pixel aliases the texture's fine detail
+supersampling: 3
+frame_ids: [0, -3, -1, 1, 3]
+cameras: per_sequence
 seed: 0
 augment: false
 batch_size: 4

@@ -1,6 +1,10 @@
 # @package _global_
-# Shared settings of the synthetic self-calibration benchmark rows (synthetic_bench_*.yaml):
-# ResNet-18 depth, no flow nets, Monodepth2 loss, 6 epochs of 76 steps (~4.5 min on CPU)
+# The synthetic self-calibration benchmark (bash experiments/synthetic_bench.sh): ResNet-18
+# depth and pose, no flow nets, Monodepth2 loss, 8 epochs of 204 steps at 128x160. Its rows are
+# the intrinsics axis: model/intrinsics=fixed (the reference), predicted (the paper's per-pair
+# head), global (one camera per video by gradient descent), uncalibrated (the shipped
+# self-calibration), each from model.camera.initial_focal (0.533 = 0.65 x and 1.025 = 1.25 x the
+# true 0.82).
 defaults:
   - override /data: synthetic_bench
   - override /model/depth: resnet18
@@ -12,11 +16,13 @@ defaults:
 task_name: synthetic_bench
 trainer:
   accelerator: cpu
-  max_epochs: 6
-  check_val_every_n_epoch: 3
+  max_epochs: 8
+  check_val_every_n_epoch: 4
 model:
   optimizer:
     lr: 2.0e-4
+  scheduler:
+    step_size: 6
 callbacks:
   # scored on the held-out test sequences from the last checkpoint, whatever the val interval
   last_checkpoint:

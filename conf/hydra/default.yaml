@@ -9,5 +9,5 @@ job:
   chdir: false
   config:
     override_dirname:
-      exclude_keys: [seed, ckpt_path, trainer.fast_dev_run, data.root, data.cache_dir,
+      exclude_keys: [seed, ckpt_path, skip_finished, trainer.fast_dev_run, data.root, data.cache_dir,
                      paths.root_dir, paths.log_dir, paths.data_dir]

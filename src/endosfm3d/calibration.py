@@ -30,12 +30,13 @@ import torch
 from torch import Tensor
 
 from endosfm3d.geometry import pixel_grid
+from endosfm3d.models.pose import image_unit_factors
 
 # A focal error whose re-fitted reprojection error stays below this many pixels counts as
 # undetectable: a fraction of the sub-pixel precision of dense photometric matching.
 DEFAULT_THRESHOLD_PX = 0.05
 # focal tolerances above this (%) are reported as "not determined by this video"
-DEFAULT_MAX_TOLERANCE = 10.0
+DEFAULT_MAX_TOLERANCE = 25.0
 
 
 @dataclass
@@ -68,7 +69,29 @@ class IdentifiabilityReport:
     message: str
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """JSON-ready: an infinite tolerance (nothing determined at all) becomes None."""
+        values = asdict(self)
+        for key in ("focal_tolerance", "rotation_deg"):
+            if not math.isfinite(values[key]):
+                values[key] = None
+        return values
+
+    @classmethod
+    def undetermined(cls, message: str) -> IdentifiabilityReport:
+        """A report for geometry that cannot be measured at all (e.g. no valid depth)."""
+        return cls(
+            relative_change=0.05,
+            residual_px=0.0,
+            residual_px_per_pair=[],
+            focal_tolerance=math.inf,
+            threshold_px=DEFAULT_THRESHOLD_PX,
+            max_tolerance=DEFAULT_MAX_TOLERANCE,
+            determined=False,
+            num_pairs=0,
+            num_points=0,
+            rotation_deg=math.nan,
+            message=message,
+        )
 
 
 def _rotation(axis_angle: Tensor) -> Tensor:
@@ -300,15 +323,6 @@ class VideoCalibration:
         }
 
 
-def _image_unit_scale(K: Tensor, reference: Tensor) -> tuple[Tensor, Tensor]:
-    """Factors (P, 3) that turn image-unit motion at focal ``reference`` (P,) into radians
-    and depth units at K (P, 3, 3): pitch and t_y by reference / fy, yaw and t_x by
-    reference / fx (see ``PoseIntrinsicsNet.metric_motion``)."""
-    to_x, to_y = reference / K[:, 0, 0], reference / K[:, 1, 1]
-    one = torch.ones_like(to_x)
-    return torch.stack([to_y, to_x, one], -1), torch.stack([to_x, to_y, one], -1)
-
-
 @torch.no_grad()
 def _frozen_predictions(
     model, frames: Tensor, pairs: list[tuple[int, int]], K: Tensor, batch_size: int
@@ -327,9 +341,11 @@ def _frozen_predictions(
         first = model.net_input(frames[[a for a, _ in chunk]])
         second = model.net_input(frames[[b for _, b in chunk]])
         out = model.pose(first, second)
-        axis_angle, translation = model.pose.metric_motion(
-            out.axis_angle, out.translation, K.expand(len(chunk), 3, 3), width
-        )
+        axis_angle, translation = out.axis_angle, out.translation
+        if getattr(model.pose, "motion_in_image_units", False):
+            axis_angle, translation = model.pose.metric_motion(
+                axis_angle, translation, K.expand(len(chunk), 3, 3), width
+            )
         axis_angles.append(axis_angle)
         translations.append(translation)
         zooms.append(out.log_zoom if out.log_zoom is not None else torch.zeros(len(chunk)))
@@ -434,7 +450,7 @@ def calibrate_video(
     # every pair warps its later frame into the earlier one (the earlier is the target)
     target_zoom, source_zoom = zoom[first], zoom[second]
     # image-unit motion relative to the starting focal (a ratio: the same at every resolution)
-    start_scale = _image_unit_scale(
+    start_scale = image_unit_factors(
         K_start.expand(len(fitted), 3, 3), K_start[0, 0].expand(len(fitted))
     )
     rot = (axis_angle / start_scale[0]).detach().clone().requires_grad_(True)
@@ -454,15 +470,31 @@ def calibrate_video(
     def geometry(log_focal: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
         K = K_of(log_focal, scale).expand(len(fitted), 3, 3)
         K_t, K_s = zoom_intrinsics(K, target_zoom), zoom_intrinsics(K, source_zoom)
-        r_scale, t_scale = _image_unit_scale(K_t, K_start[0, 0].expand(len(fitted)) * scale)
+        r_scale, t_scale = image_unit_factors(K_t, K_start[0, 0].expand(len(fitted)) * scale)
         return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
+
+    masks: dict[float, Tensor] = {}
 
     def loss_at(log_focal: Tensor, scale: float = 1.0) -> Tensor:
         target, source, depth = levels[scale]
         T, K_t, K_s = geometry(log_focal, scale)
-        warped, inside = warp_image(source, depth, T, K_t, K_s)
+        warped, _ = warp_image(source, depth, T, K_t, K_s)
         error = photometric_error(warped, target, ssim_alpha)
-        return masked_mean(error, inside * (depth > 0))
+        return masked_mean(error, masks[scale])
+
+    # One mask per level for the whole fit: the pixels that stay inside the source at every
+    # focal of the search. A mask that followed the focal would let the fit leave out the
+    # hardest (peripheral) pixels by moving f, which biases it (towards short focals, whose
+    # larger quadratic flow pushes more of the periphery out of view).
+    with torch.no_grad():
+        for scale, (_, source, depth) in levels.items():
+            common = (depth > 0).to(frames.dtype)
+            for factor in (min(search), 1.0, max(search)):
+                T, K_t, K_s = geometry(
+                    torch.tensor(math.log(initial_focal * factor), device=device), scale
+                )
+                common = common * warp_image(source, depth, T, K_t, K_s)[1]
+            masks[scale] = common
 
     def descend(parameters: list, log_focal: Tensor, count: int, scale: float) -> float:
         optimizer = torch.optim.Adam(parameters)

@@ -40,14 +40,16 @@ from torch.utils.data import DataLoader
 from endosfm3d import batch as keys
 from endosfm3d.checkpoint import check_targets, load_model
 from endosfm3d.data.base import Trajectory, resize_image
-from endosfm3d.geometry import invert_pose
+from endosfm3d.geometry import invert_pose, make_intrinsics
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
+    FOCAL_COLUMNS,
     INTRINSICS_COLUMNS,
     DepthMetrics,
-    IntrinsicsMetrics,
     PoseMetrics,
+    focal_tracking,
+    intrinsics_error,
     intrinsics_parameters,
     pred_disp_to_gt_depth,
 )
@@ -64,7 +66,6 @@ POSE_COLUMNS = {
     "ape_sim3_rmse": "ape_sim3_rmse",
     "rotation_error": "rotation_error",
 }
-INTRINSICS_ERRORS = tuple(f"{k}_err" for k in INTRINSICS_COLUMNS)
 EXT_DEPTH_KINDS = ("depth", "disp")
 # frames per block when scanning an external prediction file
 _SCAN_FRAMES = 16
@@ -202,6 +203,102 @@ def predict_trajectory(
     return torch.cat(rels), torch.cat(Ks)
 
 
+def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tensor, torch.Tensor]:
+    """The frames (N, 3, H, W) of a trajectory at the dataset's size and their true K (N, 3, 3).
+
+    The trajectory's dataset holds its consecutive pairs (frame k, k + 1), k < N - 1.
+    """
+    dataset = trajectory.dataset
+    count = len(dataset)
+    frames = [dataset.load_color(i, 0) for i in range(count)] + [dataset.load_color(count - 1, 1)]
+    frames = torch.stack([resize_image(f, dataset.height, dataset.width) for f in frames])
+    K = torch.stack([dataset[i][keys.K][0] for i in range(count)])
+    # the last frame is no pair's first: its K is the native one, scaled like the others
+    native_h, native_w = dataset.load_color(count - 1, 1).shape[-2:]
+    last = dataset.native_intrinsics(count - 1).float().clone()
+    last[0] *= dataset.width / native_w
+    last[1] *= dataset.height / native_h
+    return frames.to(device), torch.cat([K, last[None]])
+
+
+def _initial_focal(model: SfMLitModule, ev: DictConfig) -> float:
+    """f / W where test-time calibration starts: the model's learned cameras (their mean, the
+    prior of an unseen camera), the training prior, or a given number."""
+    choice = ev.calibration.initial_focal
+    if choice == "learned":
+        return float(model.camera.log_focal.mean().exp())
+    if choice == "prior":
+        return float(model.camera.initial_focal)
+    try:
+        return float(choice)
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"eval.calibration.initial_focal={choice!r}: expected 'learned', 'prior' or f / W"
+        ) from None
+
+
+def evaluate_intrinsics(
+    model: SfMLitModule, trajectory: Trajectory, K_pred: torch.Tensor, ev: DictConfig, device="cpu"
+) -> tuple[dict[str, float], dict]:
+    """The intrinsics metrics of one test trajectory, for a model that estimates K.
+
+    A per-pair head (``intrinsics=predicted``) is scored on its predictions for the
+    trajectory's pairs; a learnable camera (``intrinsics=global``) is calibrated on the
+    trajectory itself with the networks frozen (:func:`endosfm3d.calibration.calibrate_video`,
+    from ``eval.calibration.initial_focal``), as a new video would be.
+
+    Returns:
+        metrics: on a trajectory with one true K, ``fx_err`` .. ``cy_err`` (% error of the
+        estimate: the head's median, or the calibrated K) and ``fx_err_init``, ``fy_err_init``
+        (% error of where the estimate started: the head's initial prediction, or the
+        calibration's start); on a zooming trajectory, ``fx_corr``, ``fy_corr`` (Pearson r
+        of the per-frame focal with the truth) and ``fx_err``, ``fy_err`` (mean per-frame %
+        error). A calibrated camera adds ``focal_tolerance`` (%, see
+        :func:`endosfm3d.calibration.focal_identifiability`).
+        details: the estimate, the truth and the calibration's report.
+    """
+    from endosfm3d.calibration import calibrate_video
+
+    frames, K_true = trajectory_frames(trajectory, device)
+    height, width = frames.shape[-2:]
+    info: dict = {"units": "K in pixels of the network input; errors in %"}
+    if model.intrinsics == "global":
+        start = _initial_focal(model, ev)
+        fit = calibrate_video(model, frames, start)
+        info["calibration"] = fit.to_dict()
+        K_frames = fit.K.expand(len(frames), 3, 3).clone()
+        K_frames[:, 0, 0] = fit.focal_per_frame
+        K_frames[:, 1, 1] = fit.focal_per_frame * (fit.K[1, 1] / fit.K[0, 0])
+        K_estimate = fit.K
+        K_start = make_intrinsics(
+            *(torch.tensor(v) for v in (start * width, start * width, width / 2, height / 2))
+        )
+        metrics = {"focal_tolerance": fit.identifiability.focal_tolerance}
+    else:
+        K_frames = torch.cat([K_pred, K_pred[-1:]])
+        K_estimate = make_intrinsics(
+            *torch.quantile(intrinsics_parameters(K_pred.double()), 0.5, dim=0).float()
+        )
+        focal = model.pose.initial_focal
+        K_start = make_intrinsics(
+            *(torch.tensor(v) for v in (focal * width, focal * height, width / 2, height / 2))
+        )
+        metrics = {}
+    if trajectory.K is not None:
+        K_gt = trajectory.K.to(K_estimate)
+        errors = intrinsics_error(K_estimate, K_gt, ev.rescale_focal)
+        metrics |= {f"{k}_err": float(errors[k]) for k in INTRINSICS_COLUMNS}
+        start_errors = intrinsics_error(K_start.to(K_gt), K_gt)
+        metrics |= {f"{k}_err_init": float(start_errors[k]) for k in FOCAL_COLUMNS}
+        info["estimate"] = dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(K_estimate).tolist()))
+        info["gt"] = dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(K_gt).tolist()))
+    else:
+        metrics |= focal_tracking(K_frames.to(K_true), K_true)
+        info["focal_per_frame"] = intrinsics_parameters(K_frames)[:, 0].tolist()
+        info["gt_focal_per_frame"] = intrinsics_parameters(K_true)[:, 0].tolist()
+    return {k: float(v) for k, v in metrics.items()}, info
+
+
 def load_external_poses(ext_poses, trajectories: list[Trajectory]) -> dict[str, torch.Tensor]:
     """The ``ext_poses.NAME=FILE`` relative poses by trajectory, checked before any scoring.
 
@@ -298,26 +395,10 @@ def evaluate(cfg: DictConfig) -> dict:
             name: float(values[key]) for name, key in POSE_COLUMNS.items()
         }
         details["pose"][trajectory.name] = {"num_pairs": int(values["num_pairs"])}
-        if K_pred is not None and model.intrinsics == "predicted" and trajectory.K is not None:
-            k_metric = IntrinsicsMetrics(rescale_focal=ev.rescale_focal)
-            k_metric.update(
-                K_pred, trajectory.K.expand_as(K_pred), torch.zeros(len(K_pred), dtype=torch.long)
-            )
-            row = k_metric.compute_per_sequence()[0]
-            results["intrinsics"][trajectory.name] = {
-                f"{k}_err": float(row[k]) for k in INTRINSICS_COLUMNS
-            }
-            gt = dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(trajectory.K).tolist()))
-            details["intrinsics"][trajectory.name] = {
-                "units": "estimate, gt and spread in pixels; *_err_per_frame in %",
-                "estimate": {k: float(row[f"{k}_estimate"]) for k in INTRINSICS_COLUMNS},
-                "gt": gt,
-                "spread_std": {k: float(row[f"{k}_std"]) for k in INTRINSICS_COLUMNS},
-                "err_per_frame": {
-                    f"{k}_err": float(row[f"{k}_per_frame"]) for k in INTRINSICS_COLUMNS
-                },
-                "num_frames": int(row["num_frames"]),
-            }
+        if model is not None and model.intrinsics != "fixed" and trajectory.name not in ext_poses:
+            metrics, info = evaluate_intrinsics(model, trajectory, K_pred, ev, device)
+            results["intrinsics"][trajectory.name] = metrics
+            details["intrinsics"][trajectory.name] = info
     results["details"] = details
 
     output_dir = Path(cfg.paths.output_dir)
@@ -348,16 +429,20 @@ def format_table(results: dict) -> str:
             lines.append(f"| {name} | " + " | ".join(f"{p[c]:.4f}" for c in POSE_COLUMNS) + " |")
         lines.append("(rotation_error in radians)")
     if results.get("intrinsics"):
+        columns = list(dict.fromkeys(k for row in results["intrinsics"].values() for k in row))
         lines += [
             "",
-            "| trajectory | " + " | ".join(INTRINSICS_ERRORS) + " |",
-            "|---|" + "---|" * len(INTRINSICS_ERRORS),
+            "| trajectory | " + " | ".join(columns) + " |",
+            "|---|" + "---|" * len(columns),
         ]
         for name, k in results["intrinsics"].items():
-            lines.append(
-                f"| {name} | " + " | ".join(f"{k[c]:.2f}" for c in INTRINSICS_ERRORS) + " |"
-            )
-        lines.append("(% error of the per-trajectory median estimate)")
+            cells = [f"{k[c]:.3f}" if c in k else "-" for c in columns]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append(
+            "(*_err: % error of the trajectory's estimate, or mean per-frame % error on a zoom; "
+            "*_err_init: where it started; *_corr: per-frame r with the true focal; "
+            "focal_tolerance: %, see endosfm3d.calibration)"
+        )
     return "\n".join(lines)
 
 

@@ -84,6 +84,9 @@ class SfMLitModule(L.LightningModule):
             net's per-pair head (the paper), "global" the learnable ``camera``.
         camera: the learnable camera (:class:`endosfm3d.models.camera.PinholeCamera`) of
             ``intrinsics="global"``, in its own optimiser group at its own learning rate.
+        calibration: optional self-calibration rounds of the camera
+            (:class:`endosfm3d.callbacks.calibration.CameraCalibration`), a callback the
+            module brings to the trainer itself (``configure_callbacks``).
         adapter: applied to the depth net once (``adapter.apply(depth)``); None trains all.
         flow: optional AF-SfMLearner appearance-flow model (position + transform nets).
         objective: the training objective (:class:`endosfm3d.losses.Objective`); None: the
@@ -110,6 +113,7 @@ class SfMLitModule(L.LightningModule):
         pose: nn.Module,
         intrinsics: str = "fixed",
         camera: nn.Module | None = None,
+        calibration: L.Callback | None = None,
         adapter=None,
         flow: nn.Module | None = None,
         objective: Objective | None = None,
@@ -139,6 +143,11 @@ class SfMLitModule(L.LightningModule):
         self.depth = depth
         self.pose = pose
         self.camera = camera
+        if calibration is not None and camera is None:
+            raise ValueError(
+                "model.calibration re-fits a learnable camera: it needs model.intrinsics=global"
+            )
+        self.calibration = calibration
         self.flow = flow
         self.intrinsics = intrinsics
         self.objective = objective or Objective({"photometric": PhotometricReprojection()})
@@ -247,9 +256,11 @@ class SfMLitModule(L.LightningModule):
         K_given = None if K is None else K.repeat(n, 1, 1)
         cameras = None if camera is None else camera.repeat(n)
         K_target = self.intrinsics_of(out.K, K_given, height, width, cameras)
-        axis_angle, translation = self.pose.metric_motion(
-            out.axis_angle, out.translation, K_target, width
-        )
+        axis_angle, translation = out.axis_angle, out.translation
+        if getattr(self.pose, "motion_in_image_units", False):
+            axis_angle, translation = self.pose.metric_motion(
+                axis_angle, translation, K_target, width
+            )
         pairs = []
         for i, offset in enumerate(offsets):
             rows = slice(i * target.shape[0], (i + 1) * target.shape[0])
@@ -371,6 +382,9 @@ class SfMLitModule(L.LightningModule):
         """Steps taken by the main optimiser (``global_step`` counts every optimiser's)."""
         optimizers = self.trainer.optimizers if self._trainer is not None else []
         return self.global_step // max(1, len(optimizers))
+
+    def configure_callbacks(self) -> list[L.Callback]:
+        return [] if self.calibration is None else [self.calibration]
 
     def on_train_epoch_end(self) -> None:
         schedulers = self.lr_schedulers()

@@ -111,13 +111,18 @@ def run(cfg: DictConfig) -> dict:
         )
     size = (int(data_cfg["height"]), int(data_cfg["width"]))
     predictor = NetworkPredictor(model, resolve_device(cfg.device))
-    return reconstruct(
+    summary = reconstruct(
         source,
         predictor,
         cfg.out,
         dataclasses.replace(options, size=size),
         protected=[cfg.ckpt_path],
     )
+    if options.viewer:
+        from endosfm3d.view import serve
+
+        serve(cfg.out, port=options.viewer_port)
+    return summary
 
 
 @hydra.main(version_base="1.3", config_path=CONFIG_DIR, config_name="reconstruct")

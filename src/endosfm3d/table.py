@@ -42,6 +42,7 @@ from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS
 IGNORED_OVERRIDES = (
     "seed",
     "ckpt_path",
+    "skip_finished",
     "data.root",
     "data.cache_dir",
     "paths.*",
@@ -50,12 +51,21 @@ IGNORED_OVERRIDES = (
 )
 HIGHER_IS_BETTER = ("a1", "a2", "a3", "fx_corr", "fy_corr")
 POSE_METRICS = ("snippet_ate", "snippet_ate_std", "ape_sim3_rmse", "rotation_error")
-INTRINSICS_ERRORS = tuple(f"{k}_err" for k in INTRINSICS_COLUMNS)
+# eval's intrinsics metrics per trajectory (endosfm3d.eval.evaluate_intrinsics), shown as
+# their mean over the trajectories that have them
+INTRINSICS_METRICS = (
+    *(f"{k}_err" for k in INTRINSICS_COLUMNS),
+    "fx_err_init",
+    "fy_err_init",
+    "fx_corr",
+    "fy_corr",
+    "focal_tolerance",
+)
 PRESETS = {
     "depth": DEPTH_COLUMNS,
     # validation logs them flat, eval per trajectory
     "pose": tuple(p for m in POSE_METRICS for p in (m, f"*/{m}")),
-    "intrinsics": INTRINSICS_ERRORS,
+    "intrinsics": INTRINSICS_METRICS,
 }
 DEFAULT_COLUMNS = "depth,pose,intrinsics"
 DISPLAY = {
@@ -74,6 +84,9 @@ DISPLAY = {
     "fy_err": ("fy %", r"$f_y$ \%"),
     "cx_err": ("cx %", r"$c_x$ \%"),
     "cy_err": ("cy %", r"$c_y$ \%"),
+    "fx_err_init": ("fx % at start", r"$f_x$ \% at start"),
+    "fy_err_init": ("fy % at start", r"$f_y$ \% at start"),
+    "focal_tolerance": ("f tolerance %", r"$f$ tolerance \%"),
     "fx_corr": ("fx r", r"$f_x$ $r$"),
     "fy_corr": ("fy r", r"$f_y$ $r$"),
 }
@@ -241,7 +254,7 @@ def flatten_eval_metrics(results: dict) -> dict[str, float]:
     intrinsics = results.get("intrinsics", {})
     for trajectory, values in intrinsics.items():
         flat |= {f"{trajectory}/{key}": v for key, v in numbers(values).items()}
-    for key in INTRINSICS_ERRORS:
+    for key in INTRINSICS_METRICS:
         per_trajectory = [v[key] for v in intrinsics.values() if key in v]
         if per_trajectory:
             flat[key] = statistics.fmean(per_trajectory)

@@ -57,7 +57,9 @@ def instantiate_group(cfg: DictConfig | None) -> list:
 def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
     """The checkpoint to resume from, checked to be one (before any training or validation).
 
-    ``last`` means this run folder's last checkpoint; anything else is a path.
+    ``last`` means this run folder's last checkpoint; ``auto`` the same if it exists, else
+    none (a fresh start: how a re-launched sweep resumes its unfinished runs); anything else
+    is a path.
 
     Raises:
         FileNotFoundError: no such checkpoint (the message says how to resume).
@@ -65,6 +67,11 @@ def resolve_ckpt_path(ckpt_path: str | None, output_dir: Path) -> str | None:
     """
     if ckpt_path is None:
         return None
+    if ckpt_path == "auto":
+        candidate = output_dir / "checkpoints" / "last.ckpt"
+        ckpt_path = "last" if candidate.is_file() else None
+        if ckpt_path is None:
+            return None
     if ckpt_path == "last":
         candidate = output_dir / "checkpoints" / "last.ckpt"
         if not candidate.exists():
@@ -105,6 +112,14 @@ def train(cfg: DictConfig) -> dict:
     L.seed_everything(cfg.seed, workers=True)
     output_dir = Path(cfg.paths.output_dir)
     output_dir.mkdir(parents=True, exist_ok=True)
+    finished = output_dir / "metrics.json"
+    if cfg.get("skip_finished") and finished.is_file():
+        log.info(
+            "skip_finished=true: %s holds a finished run (%s); not training again",
+            output_dir,
+            finished,
+        )
+        return json.loads(finished.read_text())
     ckpt_path = resolve_ckpt_path(cfg.get("ckpt_path"), output_dir)
 
     datamodule = instantiate(cfg.data)

@@ -36,31 +36,38 @@ class CameraCalibration(L.Callback):
     """Re-fit every learnable camera at the end of chosen training epochs.
 
     Args:
-        first_epoch: the first round runs after this many epochs (the networks need some
-            training before their depth and motion say anything about f).
+        start: the first round runs after this fraction of the training's epochs
+            (``trainer.max_epochs``), at least one: the networks need some training before
+            their depth and motion say anything about f.
         every_n_epochs: later rounds every this many epochs.
         search: focal factors of each round's profile search around the current focal.
         max_pairs, motion_steps, search_steps, steps: see
             :func:`~endosfm3d.calibration.calibrate_video`.
+        max_change: a round changes a camera's focal by at most this factor (either way),
+            so that one poor fit early in training cannot throw the camera far off.
         dirpath: where ``calibration.json`` goes (None: the trainer's log folder).
+
+    A video whose fit reports the focal length as not determined (see
+    :func:`endosfm3d.calibration.focal_identifiability`) leaves its camera unchanged.
     """
 
     def __init__(
         self,
-        first_epoch: int = 2,
-        every_n_epochs: int = 2,
-        search: tuple[float, ...] = (0.7, 0.8, 0.9, 0.95, 1.0, 1.05, 1.1, 1.25, 1.4),
-        max_pairs: int = 24,
-        motion_steps: int = 30,
-        search_steps: int = 8,
-        steps: int = 40,
+        start: float = 0.4,
+        every_n_epochs: int = 1,
+        search: tuple[float, ...] = (0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.4),
+        max_pairs: int = 16,
+        motion_steps: int = 20,
+        search_steps: int = 6,
+        steps: int = 30,
+        max_change: float = 1.25,
         dirpath: str | None = None,
     ):
-        if first_epoch < 1 or every_n_epochs < 1:
+        if not 0 <= start < 1 or every_n_epochs < 1:
             raise ValueError(
-                f"need first_epoch, every_n_epochs >= 1, got {first_epoch}, {every_n_epochs}"
+                f"need 0 <= start < 1 and every_n_epochs >= 1, got {start}, {every_n_epochs}"
             )
-        self.first_epoch, self.every_n_epochs = first_epoch, every_n_epochs
+        self.start, self.every_n_epochs = start, every_n_epochs
         self.options = dict(
             search=tuple(search),
             max_pairs=max_pairs,
@@ -68,19 +75,18 @@ class CameraCalibration(L.Callback):
             search_steps=search_steps,
             steps=steps,
         )
+        self.max_change = max_change
         self.dirpath = dirpath
 
-    def due(self, epochs_done: int) -> bool:
-        """Whether a round runs after ``epochs_done`` epochs."""
-        return (
-            epochs_done >= self.first_epoch
-            and (epochs_done - self.first_epoch) % self.every_n_epochs == 0
-        )
+    def due(self, epochs_done: int, max_epochs: int) -> bool:
+        """Whether a round runs after ``epochs_done`` of ``max_epochs`` epochs."""
+        first = max(1, math.ceil(self.start * max_epochs))
+        return epochs_done >= first and (epochs_done - first) % self.every_n_epochs == 0
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         camera = getattr(pl_module, "camera", None)
         epochs_done = trainer.current_epoch + 1
-        if camera is None or not self.due(epochs_done):
+        if camera is None or not self.due(epochs_done, max(1, trainer.max_epochs or 1)):
             return
         datamodule = trainer.datamodule
         if not hasattr(datamodule, "camera_videos"):
@@ -101,14 +107,19 @@ class CameraCalibration(L.Callback):
                 calibrate_video(pl_module, clip.to(pl_module.device), current, **self.options)
                 for clip in clips
             ]
-            log_focals = torch.tensor([math.log(float(fit.K[0, 0]) / width) for fit in fits])
-            with torch.no_grad():
-                camera.log_focal[camera_id] = log_focals.median()
+            determined = [fit for fit in fits if fit.identifiability.determined]
+            if determined:
+                log_focals = torch.tensor([math.log(float(f.K[0, 0]) / width) for f in determined])
+                step = float(log_focals.median()) - math.log(current)
+                limit = math.log(self.max_change)
+                with torch.no_grad():
+                    camera.log_focal[camera_id] = math.log(current) + max(-limit, min(limit, step))
             entry = {
                 "before": current,
                 "after": float(camera.log_focal[camera_id].exp()),
                 "fits": [float(f.K[0, 0]) / width for f in fits],
                 "tolerance_percent": [f.identifiability.focal_tolerance for f in fits],
+                "determined": [f.identifiability.determined for f in fits],
             }
             if camera_id in truths:
                 true = float(truths[camera_id][0, 0]) / width

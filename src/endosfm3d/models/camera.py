@@ -45,7 +45,9 @@ class PinholeCamera(nn.Module):
             or one endoscope.
         learn_aspect: learn ``fx / fy`` (else square pixels).
         learn_principal_point: learn the principal point (else the image centre).
-        lr: learning rate of the camera's own optimiser group (None: the main optimiser's).
+        lr: learning rate of the camera's own optimiser group; None: the camera is not
+            learned by gradient descent (only by self-calibration rounds, see
+            :class:`endosfm3d.callbacks.calibration.CameraCalibration`).
         freeze_steps: the camera stays fixed for this many optimiser steps, while the depth
             and pose nets leave their random start (the caller skips its update; see
             :meth:`frozen_at`).
@@ -69,10 +71,14 @@ class PinholeCamera(nn.Module):
         self.initial_focal = float(initial_focal)
         self.lr = lr
         self.freeze_steps = int(freeze_steps)
-        self.log_focal = nn.Parameter(torch.full((num_cameras,), math.log(initial_focal)))
-        self.log_aspect = nn.Parameter(torch.zeros(num_cameras), requires_grad=learn_aspect)
+        self.log_focal = nn.Parameter(
+            torch.full((num_cameras,), math.log(initial_focal)), requires_grad=lr is not None
+        )
+        self.log_aspect = nn.Parameter(
+            torch.zeros(num_cameras), requires_grad=learn_aspect and lr is not None
+        )
         self.principal_offset = nn.Parameter(
-            torch.zeros(num_cameras, 2), requires_grad=learn_principal_point
+            torch.zeros(num_cameras, 2), requires_grad=learn_principal_point and lr is not None
         )
 
     @property

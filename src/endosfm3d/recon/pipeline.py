@@ -63,6 +63,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
+from endosfm3d.calibration import IdentifiabilityReport, focal_identifiability
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import invert_pose, scale_intrinsics
@@ -127,6 +128,18 @@ class ReconstructOptions:
         rot_tol_deg, trans_tol: its agreement tolerances.
         refine_steps, refine_lr, refine_batch_size, refine_pool: test-time refinement of
             pose, intrinsics and depth adapters (0 steps = off).
+        calibrate: for a model with a learnable camera (``model.intrinsics=global``) and no
+            ``K`` given, fit this video's camera before inference, networks frozen
+            (:func:`endosfm3d.calibration.calibrate_video`): a new endoscope, or a zoom, gets
+            its own focal length.
+        calibration_initial_focal: where that fit starts: "learned" (the model's cameras,
+            their mean), "prior" (the training's initial focal) or f / W.
+        calibration_frames: the fit uses at most this many consecutive selected frames (the
+            middle of the selection).
+        identifiability_gap: frame gap of the pairs the identifiability report is computed on
+            (see :func:`endosfm3d.calibration.focal_identifiability`).
+        viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
+        viewer_port: its port.
         mesh, mesh_voxel_size: TSDF mesh via Open3D (``pip install 'endosfm3d[mesh]'``) and
             its voxel size (None: twice the point-cloud voxel).
         preview_frames: frames in the preview strip.
@@ -160,6 +173,12 @@ class ReconstructOptions:
     refine_lr: float = 1e-4
     refine_batch_size: int = 4
     refine_pool: int = 64
+    calibrate: bool = True
+    calibration_initial_focal: str = "learned"
+    calibration_frames: int = 60
+    identifiability_gap: int = 3
+    viewer: bool = False
+    viewer_port: int = 8080
     mesh: bool = False
     mesh_voxel_size: float | None = None
     preview_frames: int = 6
@@ -318,6 +337,18 @@ def reconstruct(
                 progress=options.progress,
             )
             summary["refinement"] = report.to_dict() | {"seconds": time.perf_counter() - started}
+        calibration = None
+        if options.K is None and options.calibrate and getattr(predictor, "learns_camera", False):
+            started = time.perf_counter()
+            count = min(len(indices), options.calibration_frames)
+            first = (len(indices) - count) // 2
+            frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
+            calibration = predictor.calibrate(frames, options.calibration_initial_focal)
+            K_native, K_origin = scale_intrinsics(calibration.K, 1 / sx, 1 / sy), "calibrated"
+            summary["calibration"] = {
+                "frames": [indices[first], indices[first + count - 1]],
+                "seconds": time.perf_counter() - started,
+            }
         K_guess = scale_intrinsics(K_native, sx, sy).to(device)
         inference = _infer(predictor, read, indices, mask, stage, options, device, K_guess)
         summary["inference"] = inference.timing
@@ -349,6 +380,22 @@ def reconstruct(
             )
         K_model = scale_intrinsics(K_native, sx, sy)
         intrinsics |= {"source": K_origin, "K": _K_dict(K_native), "K_model": _K_dict(K_model)}
+        if calibration is not None:
+            scale = native_w / width
+            intrinsics["calibration"] = calibration.to_dict() | {
+                "units": "pixels of the network input (model_size)",
+                "focal_per_frame_input_px": [float(f) * scale for f in calibration.focal_per_frame],
+            }
+        report = calibration.identifiability if calibration is not None else None
+        if report is None:
+            report = _identifiability(stage, indices, inference, K_model, options)
+        intrinsics["identifiability"] = report.to_dict() | {"computed_on": "network input size"}
+        summary["identifiability"] = {
+            "determined": report.determined,
+            "focal_tolerance_percent": report.focal_tolerance,
+            "message": report.message,
+        }
+        (log.info if report.determined else log.warning)("%s: %s", source.path, report.message)
         io.write_json(stage / "intrinsics.json", intrinsics)
 
         rel = invert_pose(inference.T_next_from_this.double())
@@ -408,6 +455,30 @@ def reconstruct(
         io.write_json(stage / "reconstruction.json", summary)
     log.info("reconstruction written to %s", out_dir)
     return summary
+
+
+def _identifiability(stage: Path, indices, inference, K_model: Tensor, options: ReconstructOptions):
+    """The focal identifiability of the reconstructed geometry: depth maps read back, motion
+    chained over ``options.identifiability_gap`` frames, on up to 12 pairs spread over the
+    video."""
+    gap = max(1, min(options.identifiability_gap, len(indices) - 1))
+    firsts = range(len(indices) - gap)
+    chosen = sorted(
+        {firsts[round(k)] for k in np.linspace(0, len(firsts) - 1, min(12, len(firsts)))}
+    )
+    motions = inference.T_next_from_this.double()
+    depths, transforms = [], []
+    for position in chosen:
+        T = torch.eye(4, dtype=torch.float64)
+        for k in range(position, position + gap):
+            T = motions[k] @ T
+        depths.append(io.read_depth_png(stage / "depth" / _frame_name(indices[position])))
+        transforms.append(T)
+    K = K_model.double()
+    try:
+        return focal_identifiability(depths, transforms, [K] * len(depths))
+    except ValueError as error:
+        return IdentifiabilityReport.undetermined(f"focal length NOT determined: {error}")
 
 
 @dataclass

@@ -8,6 +8,7 @@ refinement additionally needs :meth:`NetworkPredictor.refining` and
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Protocol
@@ -69,6 +70,7 @@ class NetworkPredictor:
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.predicts_intrinsics = model.intrinsics == "predicted"
+        self.learns_camera = model.intrinsics == "global"
         self.frame_ids = tuple(model.frame_ids)
         self.autocast = self.device.type == "cuda" and torch.cuda.is_bf16_supported()
 
@@ -85,6 +87,39 @@ class NetworkPredictor:
         with self._autocast():
             T, K = self.model.predict_motion(first, second, offset=1, K=K)
         return T.float(), K.float()
+
+    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned"):
+        """Fit this video's camera with the networks frozen
+        (:func:`endosfm3d.calibration.calibrate_video`) and use it from then on (every camera
+        of the model is set to the fit, in memory only).
+
+        Args:
+            frames: (N, 3, H, W) consecutive frames at the network's input size.
+            initial_focal: "learned" (the mean of the model's cameras), "prior" (the
+                training's initial focal) or f / W.
+
+        Returns:
+            the :class:`~endosfm3d.calibration.VideoCalibration`.
+        """
+        from endosfm3d.calibration import calibrate_video
+
+        camera = self.model.camera
+        if initial_focal == "learned":
+            start = float(camera.log_focal.detach().mean().exp())
+        elif initial_focal == "prior":
+            start = float(camera.initial_focal)
+        else:
+            try:
+                start = float(initial_focal)
+            except ValueError:
+                raise ValueError(
+                    f"calibration_initial_focal={initial_focal!r}: expected 'learned', 'prior' "
+                    "or f / W"
+                ) from None
+        fit = calibrate_video(self.model, frames.to(self.device), start)
+        with torch.no_grad():
+            camera.log_focal.fill_(math.log(float(fit.K[0, 0]) / frames.shape[-1]))
+        return fit
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """What test-time refinement optimises: the pose(-intrinsics) net, and the depth

@@ -35,6 +35,20 @@ class PoseIntrinsicsOutput:
     log_zoom: Tensor | None = None
 
 
+def image_unit_factors(K: Tensor, reference: Tensor) -> tuple[Tensor, Tensor]:
+    """Factors (B, 3) that turn image-unit rotation and translation into radians and depth
+    units at K (B, 3, 3): pitch (about x, moving the image along y) and ``t_y`` by
+    ``reference / fy``, yaw and ``t_x`` by ``reference / fx``, roll and ``t_z`` by 1.
+
+    Args:
+        K: (B, 3, 3) intrinsics the motion is used with.
+        reference: (B,) the focal length in pixels at which image units equal the plain ones.
+    """
+    to_x, to_y = reference / K[:, 0, 0], reference / K[:, 1, 1]
+    one = torch.ones_like(to_x)
+    return torch.stack([to_y, to_x, one], -1), torch.stack([to_x, to_y, one], -1)
+
+
 def _inverse_softplus(y: float) -> float:
     return y + math.log(-math.expm1(-y))
 
@@ -110,6 +124,7 @@ class PoseIntrinsicsNet(nn.Module):
                 f"attention_after must be distinct layers in 1..4, got {attention_after}"
             )
         self.motion_scale = motion_scale
+        self.initial_focal = initial_focal
         self.motion_in_image_units = motion_in_image_units
         self.reference_focal = reference_focal
         self.predict_zoom = predict_zoom
@@ -187,13 +202,10 @@ class PoseIntrinsicsNet(nn.Module):
         """
         if not self.motion_in_image_units:
             return axis_angle, translation
-        reference = self.reference_focal * width
-        to_x, to_y = reference / K[:, 0, 0], reference / K[:, 1, 1]
-        one = torch.ones_like(to_x)
-        # pitch (about x) moves the image along y, yaw (about y) along x
-        axis_angle = axis_angle * torch.stack([to_y, to_x, one], -1)
-        translation = translation * torch.stack([to_x, to_y, one], -1)
-        return axis_angle, translation
+        rotation, lateral = image_unit_factors(
+            K, torch.full_like(K[:, 0, 0], self.reference_focal * width)
+        )
+        return axis_angle * rotation, translation * lateral
 
     def forward(self, frame_a: Tensor, frame_b: Tensor) -> PoseIntrinsicsOutput:
         """Frames (B, 3, H, W) in [0, 1] -> :class:`PoseIntrinsicsOutput` (K for H x W)."""

@@ -1,5 +1,0 @@
-# @package _global_
-defaults:
-  - synthetic_bench
-  - override /model/pose: resnet
-  - override /model/intrinsics: predicted

@@ -1,0 +1,355 @@
+"""The synthetic self-calibration benchmark's scoring half (``experiments/synthetic_bench.sh``
+trains and evaluates the runs first).
+
+``python experiments/synthetic_bench.py render OUT`` renders the benchmark's sequences into the
+cache once, before the trainings that read them run side by side.
+
+``python experiments/synthetic_bench.py colmap OUT`` runs COLMAP's self-calibration
+(:mod:`endosfm3d.baselines.colmap`) on the benchmark's test sequences from each initial focal,
+one shared camera on fixed-K sequences and one camera per image on zooming ones, and writes
+``OUT/colmap/initial_focal=F/eval/metrics.json`` in the layout of ``endosfm3d.eval`` (skipped
+with a message where pycolmap is not installed).
+
+``python experiments/synthetic_bench.py table OUT`` reads every run's ``eval/metrics.json``,
+groups the test trajectories by scene (``colon``, ``abdomen``, ``colon-rotating``; the names of
+``SyntheticDataModule.trajectories``), and writes
+
+* ``OUT/table_depth.{md,json}``: depth AbsRel, RMSE, delta < 1.25 and the snippet ATE (mean over
+  the test trajectories) per row, mean +- std over seeds;
+* ``OUT/table_intrinsics.{md,json}``: per row and scene, on fixed-K test sequences the focal
+  error where the estimate started and where it ended (%), the fraction of the initial error
+  removed, the principal point error (% of W and H), and on zooming test sequences the
+  per-frame correlation r with the true focal and the mean per-frame focal error;
+* ``OUT/identifiability.{md,json}``: what a 5 % focal error costs on each scene's test
+  sequences with the exact geometry (:func:`endosfm3d.calibration.focal_identifiability`),
+  beside the errors the rows reached;
+* ``OUT/focal.png``: (a) the training cameras' focal error per self-calibration round, (b) the
+  per-frame focal over a zooming test sequence.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import torch
+
+from endosfm3d.calibration import focal_identifiability
+from endosfm3d.geometry import relative_pose
+from endosfm3d.metrics import focal_tracking
+from endosfm3d.table import parse_overrides
+from endosfm3d.train import compose_config
+
+SCENES = ("colon", "abdomen", "colon-rotating")
+DEPTH_COLUMNS = ("abs_rel", "rmse", "a1", "snippet_ate")
+# the training overrides that name a row
+ROW_KEYS = ("model/intrinsics", "model.camera.initial_focal")
+
+
+def benchmark_data(experiment: str):
+    """The benchmark's data module (its test split is what every row is scored on)."""
+    from hydra.utils import instantiate
+
+    cfg = compose_config("train", [f"+experiment={experiment}"])
+    return instantiate(cfg.data), cfg
+
+
+def scene_of(trajectory: str) -> tuple[str, str]:
+    """``test3_colon-rotating_fixed`` -> (``colon-rotating``, ``fixed``)."""
+    _, scene, intrinsics = trajectory.split("_")
+    return scene, intrinsics
+
+
+# --------------------------------------------------------------------------------- COLMAP
+def run_colmap(out: Path, experiment: str, inits: list[float]) -> None:
+    from endosfm3d.baselines.colmap import import_pycolmap, score_focals, self_calibrate
+    from endosfm3d.data.synthetic.storage import frame_name
+
+    try:
+        import_pycolmap()
+    except ImportError as error:
+        print(f"COLMAP row skipped: {error}")
+        return
+    datamodule, _ = benchmark_data(experiment)
+    for init in inits:
+        target = out / "colmap" / f"initial_focal={init}" / "eval" / "metrics.json"
+        if target.is_file():
+            print(f"COLMAP from f/W = {init}: done before, skipped")
+            continue
+        results: dict = {"method": "colmap", "initial_focal": init, "intrinsics": {}, "details": {}}
+        for trajectory in datamodule.trajectories():
+            root = trajectory.dataset.roots[0]
+            K_true = trajectory.dataset.intrinsics[0]
+            width = trajectory.dataset.width
+            frames = [root / "images" / frame_name(i) for i in range(len(K_true))]
+            zoom = trajectory.K is None
+            fit = self_calibrate(frames, init * width, camera="per_image" if zoom else "single")
+            scores = score_focals(fit.focals, K_true)
+            row: dict = {"registered_fraction": scores["registered_fraction"]}
+            if zoom:
+                row |= {"fx_corr": scores["fx_corr"], "fx_err": scores["fx_err_mean"]}
+            else:
+                # one shared camera: every registered frame has the same focal
+                focal = fit.focal if fit.focal is not None else math.nan
+                true = float(K_true[0, 0, 0])
+                row |= {
+                    "fx_err": 100 * abs(focal / true - 1),
+                    "fx_err_init": 100 * abs(init * width / true - 1),
+                }
+            results["intrinsics"][trajectory.name] = row
+            results["details"][trajectory.name] = {
+                "focals": fit.focals,
+                "num_registered": scores["num_registered"],
+            }
+            print(f"COLMAP f/W {init} {trajectory.name}: {row}", flush=True)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(json.dumps(results, indent=2, default=lambda v: None) + "\n")
+
+
+# ---------------------------------------------------------------------------------- tables
+def row_label(eval_path: Path) -> tuple[str, int | None]:
+    """("intrinsics, initial f/W", seed) of a run from its training metrics.json."""
+    results = json.loads(eval_path.read_text())
+    if results.get("method") == "colmap":
+        return f"COLMAP, {results['initial_focal']}", None
+    train = json.loads((eval_path.parent.parent / "metrics.json").read_text())
+    overrides = parse_overrides(train.get("config", {}).get("overrides", []))
+    label = ", ".join(overrides[k] for k in ROW_KEYS if k in overrides)
+    seed = overrides.get("seed")
+    return label, int(seed) if seed is not None else 0
+
+
+def _mean_std(values: list[float]) -> str:
+    values = [v for v in values if v is not None and not math.isnan(v)]
+    if not values:
+        return "-"
+    mean = statistics.fmean(values)
+    return f"{mean:.2f}" if len(values) == 1 else f"{mean:.2f} ± {statistics.stdev(values):.2f}"
+
+
+def summarise_run(results: dict) -> dict:
+    """Flat per-run metrics: depth, mean snippet ATE and per (scene, kind) intrinsics means."""
+    flat: dict = {}
+    for key in ("abs_rel", "rmse", "a1"):
+        if key in results.get("depth", {}):
+            flat[key] = results["depth"][key]
+    ates = [p["snippet_ate"] for p in results.get("pose", {}).values()]
+    if ates:
+        flat["snippet_ate"] = statistics.fmean(ates)
+    grouped: dict = defaultdict(list)
+    for name, values in results.get("intrinsics", {}).items():
+        grouped[scene_of(name)].append(values)
+    for (scene, kind), rows in grouped.items():
+        for key in sorted({k for r in rows for k in r}):
+            numbers = [r[key] for r in rows if r.get(key) is not None]
+            if numbers:
+                flat[f"{scene}/{kind}/{key}"] = statistics.fmean(numbers)
+    return flat
+
+
+def write_tables(out: Path, experiment: str) -> None:
+    runs: dict[str, list[dict]] = defaultdict(list)
+    for path in sorted(out.glob("**/eval/metrics.json")):
+        label, _ = row_label(path)
+        runs[label].append(summarise_run(json.loads(path.read_text())))
+    if not runs:
+        sys.exit(
+            f"error: no eval/metrics.json under {out}; run experiments/synthetic_bench.sh first"
+        )
+    order = sorted(runs, key=lambda label: (label.split(",")[0] != "fixed", label))
+
+    lines = [
+        "| K, initial f/W | runs | AbsRel ↓ | RMSE ↓ | δ<1.25 ↑ | ATE (snippet) ↓ |",
+        "|---|---|---|---|---|---|",
+    ]
+    for label in order:
+        if label.startswith("COLMAP"):
+            continue
+        cells = [_mean_std([r.get(c, math.nan) for r in runs[label]]) for c in DEPTH_COLUMNS]
+        lines.append(f"| {label} | {len(runs[label])} | " + " | ".join(cells) + " |")
+    (out / "table_depth.md").write_text("\n".join(lines) + "\n")
+
+    header = (
+        "| K, initial f/W | scene | runs | f % at start | f % ↓ | init error removed | cx % ↓ | "
+        "cy % ↓ | zoom r ↑ | zoom f % ↓ |"
+    )
+    lines = [header, "|---|---|---|---|---|---|---|---|---|---|"]
+    summary: dict = {}
+    for label in order:
+        if label.startswith("fixed"):
+            continue
+        for scene in SCENES:
+            rows = runs[label]
+
+            def column(key: str, kind: str = "fixed", rows=rows, scene=scene) -> list[float]:
+                name = f"{scene}/{kind}/{key}"
+                return [r[name] for r in rows if name in r]
+
+            start, final = column("fx_err_init"), column("fx_err")
+            removed = [1 - f / s for s, f in zip(start, final) if s > 0]
+            cells = [
+                _mean_std(start),
+                _mean_std(final),
+                _mean_std([100 * r for r in removed]) + (" %" if removed else ""),
+                _mean_std(column("cx_err")),
+                _mean_std(column("cy_err")),
+                _mean_std(column("fx_corr", "zoom")),
+                _mean_std(column("fx_err", "zoom")),
+            ]
+            lines.append(f"| {label} | {scene} | {len(rows)} | " + " | ".join(cells) + " |")
+            summary[f"{label} | {scene}"] = {
+                "fx_err_init": start,
+                "fx_err": final,
+                "zoom_fx_corr": column("fx_corr", "zoom"),
+                "zoom_fx_err": column("fx_err", "zoom"),
+            }
+    (out / "table_intrinsics.md").write_text("\n".join(lines) + "\n")
+    (out / "table_intrinsics.json").write_text(json.dumps(summary, indent=2) + "\n")
+    (out / "table_depth.json").write_text(json.dumps(runs, indent=2) + "\n")
+    write_identifiability(out, experiment, summary)
+    focal_plot(out, order)
+    for name in ("table_depth.md", "table_intrinsics.md", "identifiability.md"):
+        print((out / name).read_text())
+    print(f"wrote {out}/table_depth.md, table_intrinsics.md, identifiability.md, focal.png")
+
+
+def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
+    """The exact-geometry identifiability of every scene's fixed-K test sequences (at the
+    data's resolution and frame gaps), beside the focal errors each row reached there."""
+    cache = out / "identifiability.json"
+    if cache.is_file():
+        by_scene = json.loads(cache.read_text())
+    else:
+        datamodule, cfg = benchmark_data(experiment)
+        gap = max(abs(o) for o in cfg.data.frame_ids)
+        by_scene = defaultdict(list)
+        for trajectory in datamodule.trajectories():
+            scene, kind = scene_of(trajectory.name)
+            if kind != "fixed":
+                continue
+            dataset = trajectory.dataset
+            poses, K = dataset.poses[0].double(), dataset.intrinsics[0]
+            depths = [dataset.load_depth(i)[0] for i in range(len(dataset))]
+            targets = range(0, len(poses) - gap, 3)
+            report = focal_identifiability(
+                [depths[t] for t in targets],
+                [relative_pose(poses[t + gap], poses[t]) for t in targets],
+                [K[t] for t in targets],
+            )
+            by_scene[scene].append(report.to_dict())
+        cache.write_text(json.dumps(by_scene, indent=2) + "\n")
+    lines = [
+        "| scene | residual of a 5 % focal error (px) | focal tolerance (%) | rotation per pair (deg) | "
+        + " | ".join(f"f % ({label})" for label in sorted({k.split(" | ")[0] for k in summary}))
+        + " |",
+    ]
+    labels = sorted({k.split(" | ")[0] for k in summary})
+    lines.append("|---|---|---|---|" + "---|" * len(labels))
+    for scene in SCENES:
+        reports = by_scene.get(scene, [])
+        if not reports:
+            continue
+        errors = [
+            _mean_std(summary.get(f"{label} | {scene}", {}).get("fx_err", [])) for label in labels
+        ]
+        lines.append(
+            f"| {scene} | {statistics.fmean(r['residual_px'] for r in reports):.4f} | "
+            f"{statistics.fmean(r['focal_tolerance'] for r in reports):.1f} | "
+            f"{statistics.fmean(r['rotation_deg'] for r in reports):.2f} | "
+            + " | ".join(errors)
+            + " |"
+        )
+    (out / "identifiability.md").write_text("\n".join(lines) + "\n")
+
+
+def focal_plot(out: Path, order: list[str]) -> Path:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    figure = Figure(figsize=(12.0, 4.5), layout="constrained")
+    FigureCanvasAgg(figure)
+    rounds_ax, zoom_ax = figure.subplots(1, 2)
+    for index, path in enumerate(sorted(out.glob("**/calibration.json"))):
+        rounds = json.loads(path.read_text())
+        label = (
+            row_label(path.parents[2] / "eval" / "metrics.json")[0]
+            if (path.parents[2] / "eval").is_dir()
+            else path.parents[2].name
+        )
+        epochs = [r["epoch"] for r in rounds]
+        errors = [
+            statistics.fmean(abs(c["error_percent"]) for c in r["cameras"].values()) for r in rounds
+        ]
+        rounds_ax.plot(
+            epochs, errors, marker="o", color=f"C{index % 10}", label=label if index < 10 else None
+        )
+    rounds_ax.set_xlabel("epoch (end of)")
+    rounds_ax.set_ylabel("mean |focal error| of the training cameras (%)")
+    rounds_ax.set_title("(a) self-calibration rounds, training videos")
+    rounds_ax.grid(alpha=0.3)
+    if rounds_ax.has_data():
+        rounds_ax.legend(fontsize=7)
+    shown = False
+    for index, label in enumerate(order):
+        for path in sorted(out.glob("**/eval/metrics.json")):
+            if row_label(path)[0] != label:
+                continue
+            details = json.loads(path.read_text()).get("details", {}).get("intrinsics", {})
+            zooms = [
+                (n, d) for n, d in details.items() if "gt_focal_per_frame" in d and "rotating" in n
+            ]
+            if not zooms:
+                break
+            name, series = zooms[0]
+            if not shown:
+                zoom_ax.plot(series["gt_focal_per_frame"], color="k", lw=2, label="truth")
+                zoom_ax.set_title(f"(b) focal per frame, zooming test sequence {name}")
+                shown = True
+            r = focal_tracking_r(series)
+            zoom_ax.plot(
+                series["focal_per_frame"], color=f"C{index % 10}", label=f"{label}: r = {r:.2f}"
+            )
+            break
+    zoom_ax.set_xlabel("frame")
+    zoom_ax.set_ylabel("fx (px)")
+    zoom_ax.grid(alpha=0.3)
+    if zoom_ax.has_data():
+        zoom_ax.legend(fontsize=7)
+    path = out / "focal.png"
+    figure.savefig(path, dpi=120)
+    return path
+
+
+def focal_tracking_r(series: dict) -> float:
+    """Pearson r of a saved per-frame focal series with its truth."""
+    from endosfm3d.geometry import make_intrinsics
+
+    def K(values):
+        f = torch.tensor(values, dtype=torch.float64)
+        return make_intrinsics(f, f, torch.zeros_like(f), torch.zeros_like(f))
+
+    return focal_tracking(K(series["focal_per_frame"]), K(series["gt_focal_per_frame"]))["fx_corr"]
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("command", choices=("render", "colmap", "table"))
+    parser.add_argument("out", type=Path)
+    parser.add_argument("--experiment", default="synthetic_bench")
+    parser.add_argument("--inits", default="0.533,1.025", help="COLMAP's initial f / W")
+    args = parser.parse_args(argv)
+    if args.command == "render":
+        benchmark_data(args.experiment)[0].prepare_data()
+    elif args.command == "colmap":
+        run_colmap(args.out, args.experiment, [float(v) for v in args.inits.split(",") if v])
+    else:
+        write_tables(args.out, args.experiment)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,59 @@
+"""Stand-in networks with exact synthetic geometry, for self-calibration tests."""
+
+from __future__ import annotations
+
+import torch
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+from torch import nn
+
+from endosfm3d.geometry import relative_pose
+from endosfm3d.models.pose import PoseIntrinsicsOutput, image_unit_factors
+
+MIN_DEPTH, MAX_DEPTH = 0.1, 150.0
+
+
+class GroundTruthDepth(nn.Module):
+    """Disparity whose ``disp_to_depth`` is the frame's GT depth (misses: the far limit)."""
+
+    def __init__(self, sequence):
+        super().__init__()
+        self.sequence = sequence
+
+    def forward(self, images):
+        index = (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
+        depth = self.sequence.depths[index]
+        depth = torch.where(
+            depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
+        )
+        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+
+
+class ObservedMotion(nn.Module):
+    """The true motion of a pair in image units at ``reference_focal``: what a pose net
+    trained on the video's flow predicts, whatever focal length the caller assumes."""
+
+    def __init__(self, sequence, reference_focal: float):
+        super().__init__()
+        self.sequence, self.reference_focal = sequence, reference_focal
+        self.motion_in_image_units = True
+
+    def _frame(self, images):
+        return (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
+
+    def metric_motion(self, axis_angle, translation, K, width):
+        reference = torch.full_like(K[:, 0, 0], self.reference_focal * width)
+        rotation, lateral = image_unit_factors(K, reference)
+        return axis_angle * rotation, translation * lateral
+
+    def forward(self, a, b):
+        i, j = self._frame(a), self._frame(b)
+        T = relative_pose(self.sequence.poses[j], self.sequence.poses[i])
+        K = self.sequence.intrinsics[i]
+        reference = self.reference_focal * a.shape[-1]
+        fx, fy = K[:, 0, 0], K[:, 1, 1]
+        one = torch.ones_like(fx)
+        axis_angle = rotation_matrix_to_axis_angle(T[:, :3, :3]) / torch.stack(
+            [reference / fy, reference / fx, one], -1
+        )
+        translation = T[:, :3, 3] / torch.stack([reference / fx, reference / fy, one], -1)
+        return PoseIntrinsicsOutput(axis_angle, translation, K)

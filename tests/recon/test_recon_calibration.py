@@ -1,0 +1,99 @@
+"""Test-time calibration of a new camera in ``reconstruct``, and the identifiability report.
+
+The networks are stand-ins with exact geometry (the GT depth of each frame; the true motion
+in image units, what a pose net trained on the video's flow predicts), behind a
+:class:`SfMLitModule` with a learnable camera, so what is tested is the reconstruction's
+calibration path itself: a model whose camera learned a focal length 30 % off this video's
+(a new endoscope) must find this video's focal length, report how well the video determines
+it, and say so when it does not (a video of pure forward motion).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+
+import pytest
+import torch
+from calibration_oracles import GroundTruthDepth, ObservedMotion
+from conftest import write_video
+
+from endosfm3d.data.synthetic import SequenceConfig, render_sequence
+from endosfm3d.lit_module import SfMLitModule
+from endosfm3d.losses import Objective, PhotometricReprojection
+from endosfm3d.models.camera import PinholeCamera
+from endosfm3d.recon import FrameSource, NetworkPredictor, ReconstructOptions, reconstruct
+
+
+def _video(tmp_path_factory, motion: str):
+    sequence = render_sequence(
+        SequenceConfig(
+            scene="colon",
+            motion=motion,
+            num_frames=16,
+            height=64,
+            width=80,
+            specular=False,
+            vignetting=False,
+            seed=12,
+        )
+    )
+    # what the stand-in nets see is the decoded video, not the render
+    path = write_video(tmp_path_factory.mktemp(motion) / f"{motion}.mp4", sequence.images)
+    source = FrameSource(path)
+    sequence.images = torch.stack([source[i] for i in range(len(source))])
+    return sequence, path
+
+
+def _model(sequence, camera_focal: float) -> SfMLitModule:
+    """Stand-in nets with a learnable camera that learned ``camera_focal`` (f / W)."""
+    return SfMLitModule(
+        GroundTruthDepth(sequence),
+        ObservedMotion(sequence, reference_focal=camera_focal),
+        intrinsics="global",
+        camera=PinholeCamera(initial_focal=camera_focal),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+        frame_ids=(0, -3, -1, 1, 3),
+    )
+
+
+def _options(**kwargs) -> ReconstructOptions:
+    return ReconstructOptions(
+        progress=False, device="cpu", mask="none", consistency_views=0, **kwargs
+    )
+
+
+def test_reconstruct_calibrates_a_camera_30_percent_off_and_reports_its_uncertainty(
+    tmp_path_factory, tmp_path, caplog
+):
+    sequence, path = _video(tmp_path_factory, "rotating")
+    true = float(sequence.intrinsics[0, 0, 0])
+    learned = 0.7 * true / 80
+    predictor = NetworkPredictor(_model(sequence, learned))
+    with caplog.at_level(logging.INFO, logger="endosfm3d.recon.pipeline"):
+        summary = reconstruct(FrameSource(path), predictor, tmp_path / "out", _options())
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    assert intrinsics["source"] == "calibrated"
+    assert intrinsics["calibration"]["initial_focal"] == pytest.approx(learned * 80)
+    # a looser bound than the benchmark's 2 %: 16 decoded 64x80 frames
+    assert intrinsics["K"]["fx"] == pytest.approx(true, rel=0.03)
+    report = intrinsics["identifiability"]
+    assert report["determined"] and report["focal_tolerance"] < 25
+    assert summary["identifiability"]["focal_tolerance_percent"] == pytest.approx(
+        report["focal_tolerance"]
+    )
+    assert "focal length determined to about" in caplog.text
+
+
+def test_reconstruct_says_when_the_video_does_not_determine_the_focal_length(
+    tmp_path_factory, tmp_path, caplog
+):
+    sequence, path = _video(tmp_path_factory, "forward")
+    predictor = NetworkPredictor(_model(sequence, float(sequence.intrinsics[0, 0, 0]) / 80))
+    with caplog.at_level(logging.WARNING, logger="endosfm3d.recon.pipeline"):
+        summary = reconstruct(FrameSource(path), predictor, tmp_path / "out", _options())
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    assert not intrinsics["identifiability"]["determined"]
+    assert not summary["identifiability"]["determined"]
+    assert "NOT determined" in summary["identifiability"]["message"]
+    assert "NOT determined" in caplog.text and "prior" in caplog.text
