@@ -114,13 +114,31 @@ class CameraCalibration(L.Callback):
                 limit = math.log(self.max_change)
                 with torch.no_grad():
                     camera.log_focal[camera_id] = math.log(current) + max(-limit, min(limit, step))
+            tolerances = [f.identifiability.focal_tolerance for f in fits]
             entry = {
                 "before": current,
                 "after": float(camera.log_focal[camera_id].exp()),
                 "fits": [float(f.K[0, 0]) / width for f in fits],
-                "tolerance_percent": [f.identifiability.focal_tolerance for f in fits],
+                # None: the video does not constrain f at all (no rotation)
+                "tolerance_percent": [t if math.isfinite(t) else None for t in tolerances],
                 "determined": [f.identifiability.determined for f in fits],
             }
+            if determined:
+                log.info(
+                    "camera %s: f / W %.4f -> %.4f (its video determines f to about +-%.1f %%)",
+                    camera_id,
+                    current,
+                    entry["after"],
+                    min(tolerances),
+                )
+            else:
+                log.warning(
+                    "camera %s: the focal length is NOT determined by its video (tolerance %s "
+                    "%%): kept at f / W %.4f, the prior, not a measurement",
+                    camera_id,
+                    f"{min(tolerances):.0f}" if math.isfinite(min(tolerances)) else "infinite",
+                    current,
+                )
             if camera_id in truths:
                 true = float(truths[camera_id][0, 0]) / width
                 entry["true"] = true
