@@ -122,3 +122,16 @@ def test_a_frame_of_another_size_is_named_by_file_and_position(tmp_path):
         match=rf"frame 1 \({odd}\) is \({HEIGHT // 2}, {WIDTH}\), the first is \({HEIGHT}, {WIDTH}\)",
     ):
         dataset[0]
+
+
+def test_the_folder_is_camera_0s_video_for_calibration_rounds(tmp_path):
+    _write_video(tmp_path / "clip.avi", count=12)
+    datamodule = FolderDataModule(str(tmp_path / "clip.avi"), height=24, width=32)
+    (clip,) = datamodule.camera_videos()[0]
+    assert clip.shape == (12, 3, 24, 32)
+    # consecutive frames in order (the video's grey levels rise by 20 a frame)
+    levels = [_level(frame) for frame in clip]
+    assert levels == pytest.approx([20 * i for i in range(12)], abs=3)
+    # a long video gives its middle
+    (middle,) = datamodule.camera_videos(max_frames=4)[0]
+    assert [_level(f) for f in middle] == pytest.approx([80, 100, 120, 140], abs=3)

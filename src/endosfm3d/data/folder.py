@@ -27,7 +27,13 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from endosfm3d.data.base import DatasetLayoutError, FrameSequenceDataset, SfMDataModule, read_image
+from endosfm3d.data.base import (
+    DatasetLayoutError,
+    FrameSequenceDataset,
+    SfMDataModule,
+    read_image,
+    resize_image,
+)
 from endosfm3d.geometry.camera import make_intrinsics
 
 log = logging.getLogger(__name__)
@@ -262,6 +268,17 @@ class FolderDataModule(SfMDataModule):
         self.intrinsics = None if intrinsics is None else tuple(intrinsics)
         self.intrinsics_normalized = intrinsics_normalized
         self.cache_size = cache_size
+
+    def camera_videos(self, max_frames: int = 60) -> dict[int, list[Tensor]]:
+        """The video as camera 0's only clip, for self-calibration rounds: at most
+        ``max_frames`` consecutive frames from its middle, at the sample size."""
+        reader = FrameReader(self.path, self.cache_size)
+        count = min(len(reader), max_frames)
+        first = (len(reader) - count) // 2
+        frames = [
+            resize_image(reader[i], self.height, self.width) for i in range(first, first + count)
+        ]
+        return {0: [torch.stack(frames)]}
 
     def make_dataset(self, split: str) -> FolderDataset:
         return FolderDataset(
