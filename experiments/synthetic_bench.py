@@ -244,7 +244,8 @@ def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
             by_scene[scene].append(report.to_dict())
         cache.write_text(json.dumps(by_scene, indent=2) + "\n")
     lines = [
-        "| scene | residual of a 5 % focal error (px) | focal tolerance (%) | rotation per pair (deg) | "
+        "| scene | residual of a 5 % focal error (px) | focal tolerance (%) "
+        "| rotation per pair (deg) | "
         + " | ".join(f"f % ({label})" for label in sorted({k.split(" | ")[0] for k in summary}))
         + " |",
     ]

@@ -1,4 +1,6 @@
-"""Reconstruction entry point: ``python -m endosfm3d.reconstruct input=PATH ckpt_path=CKPT out=DIR``.
+"""Reconstruction entry point.
+
+``python -m endosfm3d.reconstruct input=PATH ckpt_path=CKPT out=DIR``.
 
 Builds the network predictor from a training checkpoint (frames are resized to the
 checkpoint's ``data.height`` x ``data.width``) and runs :func:`endosfm3d.recon.reconstruct`;

@@ -221,7 +221,10 @@ def higher_is_better(column: str) -> bool:
 
 
 def parse_overrides(overrides: list[str]) -> dict[str, str]:
-    """``["model/pose=resnet", "~callbacks.x"]`` -> ``{"model/pose": "resnet", "~callbacks.x": ""}``."""
+    """Command-line overrides as a dict.
+
+    ``["model/pose=resnet", "~callbacks.x"]`` -> ``{"model/pose": "resnet", "~callbacks.x": ""}``.
+    """
     parsed = {}
     for override in overrides:
         key, _, value = override.partition("=")

@@ -119,7 +119,10 @@ def test_a_frame_of_another_size_is_named_by_file_and_position(tmp_path):
     dataset = FolderDataset(tmp_path, height=24, width=32)
     with pytest.raises(
         DatasetLayoutError,
-        match=rf"frame 1 \({odd}\) is \({HEIGHT // 2}, {WIDTH}\), the first is \({HEIGHT}, {WIDTH}\)",
+        match=(
+            rf"frame 1 \({odd}\) is \({HEIGHT // 2}, {WIDTH}\), "
+            rf"the first is \({HEIGHT}, {WIDTH}\)"
+        ),
     ):
         dataset[0]
 

@@ -69,7 +69,8 @@ def test_a_new_term_is_one_config_key_and_a_null_entry_drops_a_term(tmp_path):
     cfg = compose_train(
         [
             "loss=monodepth2",
-            "+loss.terms.extra_smoothness={_target_: endosfm3d.losses.DisparitySmoothness, weight: 2.0}",
+            "+loss.terms.extra_smoothness="
+            "{_target_: endosfm3d.losses.DisparitySmoothness, weight: 2.0}",
             "loss.terms.transform_constraint=null",
         ],
         tmp_path,

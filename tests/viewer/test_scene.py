@@ -114,7 +114,10 @@ def test_the_side_panel_states_intrinsics_with_spread_units_and_source(
     table = scene.intrinsics_info.content
     spread = estimate["spread"]
     for p in ("fx", "fy", "cx", "cy"):
-        row = f"| {p} | {estimate[p]:.2f} | ± {spread[p + '_mad_std']:.2f} | {spread[p + '_iqr']:.2f} |"
+        row = (
+            f"| {p} | {estimate[p]:.2f} | ± {spread[p + '_mad_std']:.2f} "
+            f"| {spread[p + '_iqr']:.2f} |"
+        )
         assert row in table
     assert "80 x 64 input frames" in table and "**predicted**" in table
     assert spread["fx_mad_std"] > 0.5, "the zoom spreads the per-pair focal lengths"

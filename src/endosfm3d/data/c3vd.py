@@ -26,9 +26,10 @@ Two camera modes (``camera=``):
   so the centre keeps its resolution and the focal length matches the paper's table),
   principal point at the exact image centre and the native size (1350 x 1080); both are
   options. At that focal length the output spans about +-41 degrees horizontally, so the
-  outer fisheye periphery is cut; a smaller ``undistort_focal`` keeps more of it. Colour is sampled bilinearly, depth by
-  nearest neighbour. Depth is z along the optical axis, which the pinhole and the fisheye
-  camera share, so depth values are unchanged by the remap. The remap maps are computed once.
+  outer fisheye periphery is cut; a smaller ``undistort_focal`` keeps more of it. Colour is
+  sampled bilinearly, depth by nearest neighbour. Depth is z along the optical axis, which the
+  pinhole and the fisheye camera share, so depth values are unchanged by the remap. The remap
+  maps are computed once.
 * ``pinhole_approx``: raw frames with the paper's pinhole approximation fx = fy = 769.24,
   (cx, cy) = the distortion centre above; it holds near the centre only.
 
@@ -88,7 +89,8 @@ def read_c3vd_depth(path: str | os.PathLike) -> np.ndarray:
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise DatasetLayoutError(
             f"C3VD depth {path} should be a single-channel 16-bit TIFF, got dtype {raw.dtype} with "
-            f"shape {raw.shape}; the mm conversion value / 65535 * 100 needs the original 16-bit file"
+            f"shape {raw.shape}; the mm conversion value / 65535 * 100 needs the original 16-bit "
+            "file"
         )
     depth = raw.astype(np.float32) * np.float32(DEPTH_SCALE_MM)
     depth[(raw == 0) | (raw == 65535)] = 0.0
@@ -113,7 +115,8 @@ def read_c3vd_poses(path: str | os.PathLike) -> np.ndarray:
             pose = np.asarray(values).reshape(4, 4).T
             if not np.allclose(pose[3], [0, 0, 0, 1], atol=1e-6):
                 raise ValueError(
-                    f"{path}:{number}: last row {pose[3]} of the column-major matrix is not (0, 0, 0, 1)"
+                    f"{path}:{number}: last row {pose[3]} of the column-major matrix is not "
+                    "(0, 0, 0, 1)"
                 )
             poses.append(pose)
     return np.stack(poses)
@@ -234,7 +237,8 @@ class C3VDDataset(FrameSequenceDataset):
                 colour[int(match.group(1))] = folder / name
         if not colour:
             raise DatasetLayoutError(
-                f"no colour frames in C3VD sequence {folder}: expected {{i}}_color.png or {{i:04d}}_color.png"
+                f"no colour frames in C3VD sequence {folder}: expected {{i}}_color.png or "
+                "{i:04d}_color.png"
             )
         frames = sorted(colour)
         poses = None
@@ -271,7 +275,8 @@ class C3VDDataset(FrameSequenceDataset):
             samples += [(s, p) for p in range(first - low, stop - high)]
         if not samples:
             raise DatasetLayoutError(
-                f"C3VD sequences {[s.folder.name for s in self.sequences]} give no sample with frame ids "
+                f"C3VD sequences {[s.folder.name for s in self.sequences]} give no sample with "
+                "frame ids "
                 f"{list(self.frame_ids)} in the frame range {tuple(frame_range)}"
             )
         return samples
@@ -410,7 +415,7 @@ class C3VDDataModule(SfMDataModule):
         )
 
     def trajectories(self) -> list[Trajectory]:
-        """Every test sequence as frame pairs (k, k + 1) with ``inv(c2w_k) @ c2w_k+1`` from pose.txt."""
+        """Every test sequence as frame pairs (k, k + 1), ``inv(c2w_k) @ c2w_k+1`` from pose.txt."""
         trajectories = []
         for name in self.sequences["test"]:
             dataset = C3VDDataset(

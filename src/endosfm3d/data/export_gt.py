@@ -94,8 +94,8 @@ def export_scared_depths(
             depth = first if i == 0 else read_scared_depth(path, rows)
             if depth.shape != first.shape:
                 raise ValueError(
-                    f"{line.line.where}: point map {path} gives a {depth.shape} depth map, the first "
-                    f"of the split gives {first.shape}"
+                    f"{line.line.where}: point map {path} gives a {depth.shape} depth map, the "
+                    f"first of the split gives {first.shape}"
                 )
             member.write(depth.tobytes())
     return out

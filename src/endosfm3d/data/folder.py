@@ -185,7 +185,8 @@ class FrameReader:
         image = self._decode(position)
         if tuple(image.shape[-2:]) != self.native_size:
             raise DatasetLayoutError(
-                f"{self.describe(position)} is {tuple(image.shape[-2:])}, the first is {self.native_size}"
+                f"{self.describe(position)} is {tuple(image.shape[-2:])}, the first is "
+                f"{self.native_size}"
             )
         return image
 

@@ -58,7 +58,8 @@ def read_hamlyn_intrinsics(path: str | os.PathLike) -> Tensor:
         fx, fy, cx, cy = matrix[0, 0], matrix[1, 1], matrix[0, 2], matrix[1, 2]
     else:
         raise DatasetLayoutError(
-            f"Hamlyn intrinsics {path} has {len(values)} numbers; expected 9 (3x3), 12 (3x4) or 4 (fx fy cx cy)"
+            f"Hamlyn intrinsics {path} has {len(values)} numbers; expected 9 (3x3), 12 (3x4) or "
+            "4 (fx fy cx cy)"
         )
     return make_intrinsics(*torch.tensor([fx, fy, cx + 0.5, cy + 0.5], dtype=torch.float32))
 
@@ -70,7 +71,8 @@ def read_depth_png(path: str | os.PathLike) -> np.ndarray:
         raise DatasetLayoutError(f"cannot read depth {path} (missing or corrupt)")
     if raw.dtype != np.uint16 or raw.ndim != 2:
         raise DatasetLayoutError(
-            f"depth {path} should be a single-channel 16-bit PNG in mm, got dtype {raw.dtype} shape {raw.shape}"
+            f"depth {path} should be a single-channel 16-bit PNG in mm, got dtype {raw.dtype} "
+            f"shape {raw.shape}"
         )
     return raw.astype(np.float32)
 
@@ -84,7 +86,7 @@ class _Sequence:
 
 
 def find_hamlyn_sequences(root: Path, image_dir: str = "image01") -> dict[str, Path]:
-    """Sequence name -> folder for every folder one or two levels below ``root`` with ``image_dir``."""
+    """Sequence name -> folder, for every folder with ``image_dir`` one or two levels down."""
     if not root.is_dir():
         raise DatasetLayoutError(f"Hamlyn root {root} is not a folder")
     found = {}
@@ -93,8 +95,8 @@ def find_hamlyn_sequences(root: Path, image_dir: str = "image01") -> dict[str, P
             found.setdefault(images.parent.name, images.parent)
     if not found:
         raise DatasetLayoutError(
-            f"no Hamlyn sequence under {root}: expected ROOT/rectifiedXX/{image_dir}/ (or one level deeper); "
-            f"{root} holds {folder_contents(root)}"
+            f"no Hamlyn sequence under {root}: expected ROOT/rectifiedXX/{image_dir}/ (or one "
+            f"level deeper); {root} holds {folder_contents(root)}"
         )
     return dict(sorted(found.items(), key=lambda item: natural_key(item[0])))
 
@@ -188,7 +190,8 @@ class HamlynDataset(FrameSequenceDataset):
             K = read_hamlyn_intrinsics(folder / intrinsics_file)
         else:
             raise DatasetLayoutError(
-                f"Hamlyn sequence {folder} has no {intrinsics_file}; pass intrinsics=(fx, fy, cx, cy)"
+                f"Hamlyn sequence {folder} has no {intrinsics_file}; pass "
+                "intrinsics=(fx, fy, cx, cy)"
             )
         return _Sequence(name, images, depths, K)
 
@@ -210,8 +213,8 @@ class HamlynDataset(FrameSequenceDataset):
             log.warning("Hamlyn: skipped %d frames without a depth file", without_depth)
         if not samples:
             raise DatasetLayoutError(
-                f"Hamlyn sequences {[s.name for s in self.sequences]} give no sample with frame ids "
-                f"{list(self.frame_ids)}" + (" and a depth file" if self.with_depth else "")
+                f"Hamlyn sequences {[s.name for s in self.sequences]} give no sample with frame "
+                f"ids {list(self.frame_ids)}" + (" and a depth file" if self.with_depth else "")
             )
         return samples
 
@@ -280,7 +283,8 @@ class HamlynDataModule(SfMDataModule):
         super().__init__(**kwargs)
         if test_sequences is not None and set(val_sequences) & set(test_sequences):
             raise ValueError(
-                f"validation sequences {sorted(set(val_sequences) & set(test_sequences))} are in the test split"
+                f"validation sequences {sorted(set(val_sequences) & set(test_sequences))} are in "
+                "the test split"
             )
         self.root = root
         self.sequences = {

@@ -90,7 +90,10 @@ LAYOUTS: dict[str, dict[str, str]] = {
 
 _CAMERA = {"l": 2, "r": 3}
 _SIDE = {"l": "left", "r": "right"}
-_EXPORT_HINT = "export it with `python -m endosfm3d.data.export_gt scared_depth --root ROOT --split SPLIT --out FILE`"
+_EXPORT_HINT = (
+    "export it with `python -m endosfm3d.data.export_gt scared_depth --root ROOT --split SPLIT "
+    "--out FILE`"
+)
 
 
 class ScaredLayout:
@@ -357,9 +360,9 @@ class ScaredDataset(FrameSequenceDataset):
                         f"pass layout={name} image_ext={ext}"
                     )
         raise DatasetLayoutError(
-            f"{first.line.where}: expected {expected} in {self.layout.describe()}, and no other known "
-            f"layout ({sorted(LAYOUTS)}) matches either; {self.root} contains {folder_contents(self.root)}"
-            f"{_renaming_hint(first.folder)}"
+            f"{first.line.where}: expected {expected} in {self.layout.describe()}, and no other "
+            f"known layout ({sorted(LAYOUTS)}) matches either; {self.root} contains "
+            f"{folder_contents(self.root)}{_renaming_hint(first.folder)}"
         )
 
     def _check_files(self, use_tiffs: bool) -> None:
@@ -386,8 +389,8 @@ class ScaredDataset(FrameSequenceDataset):
         more = f"; {count - 1} more files of this split are missing" if count > 1 else ""
         hint = f"; {_EXPORT_HINT} or drop GT depth" if kind == "depth" else ""
         raise DatasetLayoutError(
-            f"{line.line.where}: missing {kind} file {path} ({relation}, {self.layout.describe(kind)})"
-            f"{more}{hint}{_renaming_hint(line.folder)}"
+            f"{line.line.where}: missing {kind} file {path} ({relation}, "
+            f"{self.layout.describe(kind)}){more}{hint}{_renaming_hint(line.folder)}"
         )
 
     def load_color(self, index: int, offset: int) -> Tensor:
@@ -395,8 +398,8 @@ class ScaredDataset(FrameSequenceDataset):
         image = read_image(path)
         if tuple(image.shape[-2:]) != self.native_size:
             raise DatasetLayoutError(
-                f"frame {path} is {tuple(image.shape[-2:])}, the split's first frame is {self.native_size}: "
-                f"SCARED frames must share one size"
+                f"frame {path} is {tuple(image.shape[-2:])}, the split's first frame is "
+                f"{self.native_size}: SCARED frames must share one size"
             )
         return image
 
@@ -541,6 +544,6 @@ def check_disjoint_splits(val_file: str | os.PathLike, test_file: str | os.PathL
     for line in read_scared_split(val_file):
         if (line.folder, line.frame) in test_frames:
             raise ValueError(
-                f"{line.line.where}: validation frame {line.folder} {line.frame} is in the test split "
-                f"{test_file}; validation must not use test frames"
+                f"{line.line.where}: validation frame {line.folder} {line.frame} is in the test "
+                f"split {test_file}; validation must not use test frames"
             )

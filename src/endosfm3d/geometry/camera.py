@@ -15,7 +15,10 @@ def make_intrinsics(fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor) -> Tensor:
     """Build pinhole matrices with zero skew.
 
     Args:
-        fx, fy, cx, cy: (...,) focal lengths and principal point in pixels.
+        fx: (...,) horizontal focal length in pixels.
+        fy: (...,) vertical focal length in pixels.
+        cx: (...,) principal point, horizontal coordinate in pixels.
+        cy: (...,) principal point, vertical coordinate in pixels.
 
     Returns:
         (..., 3, 3) intrinsics.
@@ -35,7 +38,11 @@ def intrinsics_from_normalized(K_norm: Tensor, height: int, width: int) -> Tenso
 
     Args:
         K_norm: (..., 3, 3) intrinsics for an image of size 1 x 1.
-        height, width: target image size in pixels.
+        height: target image height in pixels.
+        width: target image width in pixels.
+
+    Returns:
+        (..., 3, 3) intrinsics in pixels.
     """
     return scale_intrinsics(K_norm, width, height)
 
@@ -45,7 +52,8 @@ def scale_intrinsics(K: Tensor, sx: float, sy: float) -> Tensor:
 
     Args:
         K: (..., 3, 3) intrinsics.
-        sx, sy: horizontal and vertical resize factors (new size / old size).
+        sx: horizontal resize factor (new width / old width).
+        sy: vertical resize factor (new height / old height).
 
     Returns:
         (..., 3, 3) scaled intrinsics.

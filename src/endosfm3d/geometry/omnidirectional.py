@@ -132,8 +132,11 @@ def undistortion_maps(
 
     Args:
         camera: fisheye calibration of the source frames.
-        focal, cx, cy: pinhole intrinsics of the output (continuous pixel coordinates).
-        height, width: output size.
+        focal: focal length of the output pinhole view, in pixels.
+        cx: its principal point, horizontal (continuous pixel coordinates).
+        cy: its principal point, vertical (continuous pixel coordinates).
+        height: output height.
+        width: output width.
 
     Returns:
         (map_x, map_y), each (height, width) float32 in OpenCV's pixel-index coordinates

@@ -43,7 +43,8 @@ def reproject(depth: Tensor, T_source_from_target: Tensor, K_target: Tensor, K_s
     Args:
         depth: (B, 1, H, W) target depth.
         T_source_from_target: (B, 4, 4) transform from the target to the source camera frame.
-        K_target, K_source: (B, 3, 3) intrinsics (equal for one camera).
+        K_target: (B, 3, 3) intrinsics of the target (it is backprojected with them).
+        K_source: (B, 3, 3) intrinsics of the source (equal to ``K_target`` for one camera).
 
     Returns:
         source pixel coordinates (B, 2, H, W) and source-frame depth (B, 1, H, W).

@@ -1,5 +1,8 @@
-"""Self-supervised loss terms (photometric, smoothness, appearance flow) and the objective
-that weights and sums them (:class:`Objective`, configured from ``conf/loss/``)."""
+"""Self-supervised loss terms and the objective that weights and sums them.
+
+The terms: photometric, smoothness and appearance flow; the objective: :class:`Objective`,
+configured from ``conf/loss/``.
+"""
 
 from endosfm3d.losses.objective import (
     DisparitySmoothness,

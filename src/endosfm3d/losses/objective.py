@@ -115,6 +115,7 @@ class PhotometricReprojection(LossTerm):
         self.mask_out_of_view = mask_out_of_view
 
     def __call__(self, inputs: ObjectiveInputs) -> Tensor:
+        """The photometric error, mean over scales."""
         target, flow = inputs.target, inputs.flow
         offsets = inputs.source_ids
         # the unwarped sources' errors are the same at every scale (all at full resolution)
@@ -154,10 +155,14 @@ class PhotometricReprojection(LossTerm):
 
 
 class DisparitySmoothness(LossTerm):
-    """Edge-aware smoothness of the mean-normalised disparity, ``1 / 2**s`` at scale s,
-    mean over scales (Monodepth2)."""
+    """Edge-aware smoothness of the disparity (Monodepth2).
+
+    The smoothness of the mean-normalised disparity, weighted ``1 / 2**s`` at scale s, mean
+    over scales.
+    """
 
     def __call__(self, inputs: ObjectiveInputs) -> Tensor:
+        """The weighted smoothness, mean over scales."""
         total = 0.0
         for s, disp in enumerate(inputs.output.disparities):
             image = F.interpolate(inputs.target, size=disp.shape[-2:], mode="area")
@@ -166,10 +171,14 @@ class DisparitySmoothness(LossTerm):
 
 
 class TransformConstraint(LossTerm):
-    """AF-SfMLearner's L_ax: each scale's refined target against the finest registration,
-    mean over sources and scales; None without a flow model."""
+    """AF-SfMLearner's L_ax, the appearance-flow transform constraint.
+
+    Each scale's refined target against the finest registration, mean over sources and
+    scales; None without a flow model.
+    """
 
     def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
+        """L_ax, or None without a flow model."""
         if inputs.flow is None:
             return None
         total = 0.0
@@ -182,10 +191,14 @@ class TransformConstraint(LossTerm):
 
 
 class TransformSmoothness(LossTerm):
-    """AF-SfMLearner's L_rs: residual-based smoothness of each scale's appearance flow, mean
-    over sources and scales; None without a flow model."""
+    """AF-SfMLearner's L_rs, the smoothness of the appearance flow.
+
+    Residual-based smoothness of each scale's appearance flow, mean over sources and scales;
+    None without a flow model.
+    """
 
     def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
+        """L_rs, or None without a flow model."""
         if inputs.flow is None:
             return None
         total = 0.0
@@ -198,12 +211,15 @@ class TransformSmoothness(LossTerm):
 
 
 class _FlowStepTerm(LossTerm):
-    """A term of AF-SfMLearner's position (optical-flow) step, averaged over the flow net's
-    scales and the sources; None without a flow model."""
+    """A term of AF-SfMLearner's position (optical-flow) step.
+
+    Averaged over the flow net's scales and the sources; None without a flow model.
+    """
 
     step = "flow"
 
     def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
+        """The term's mean over scales and sources, or None without a flow model."""
         if inputs.flow is None:
             return None
         num_scales = len(next(iter(inputs.flow.values())).flows)
@@ -214,14 +230,18 @@ class _FlowStepTerm(LossTerm):
         return total / num_scales
 
     def at_scale(self, inputs: ObjectiveInputs, out, s: int) -> Tensor:
+        """The term for one source's flow outputs ``out`` at scale ``s``."""
         raise NotImplementedError
 
 
 class Registration(_FlowStepTerm):
-    """Photometric error of each scale's registration against the detached refined target,
-    over the occlusion mask (AF-SfMLearner's position objective)."""
+    """AF-SfMLearner's position objective: the photometric error of the registration.
+
+    Each scale's registration against the detached refined target, over the occlusion mask.
+    """
 
     def at_scale(self, inputs, out, s):
+        """The masked photometric error of the registration at scale ``s``."""
         error = inputs.photometric(out.registrations[s], out.refined[s].detach())
         return masked_mean(error, out.visibility)
 
@@ -230,6 +250,7 @@ class PositionSmoothness(_FlowStepTerm):
     """Edge-aware first-order smoothness of the optical flow at each scale, ``1 / 2**s``."""
 
     def at_scale(self, inputs, out, s):
+        """The flow's smoothness at scale ``s``, weighted ``1 / 2**s``."""
         target = inputs.target
         image = F.interpolate(target, scale_factor=0.5**s, mode="area") if s else target
         return flow_smoothness(out.flows[s], image) / 2**s
@@ -264,8 +285,10 @@ class Objective:
         self.recompute_photometric = recompute_photometric
 
     def photometric_error(self, pred: Tensor, target: Tensor) -> Tensor:
-        """:func:`~endosfm3d.losses.photometric_error` with this objective's alpha,
-        recomputed in backward when asked (and when a gradient is being taken)."""
+        """:func:`~endosfm3d.losses.photometric_error` with this objective's alpha.
+
+        Recomputed in backward when asked (and when a gradient is being taken).
+        """
         if (
             self.recompute_photometric
             and torch.is_grad_enabled()

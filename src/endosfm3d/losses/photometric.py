@@ -31,7 +31,8 @@ def ssim_dissimilarity(x: Tensor, y: Tensor) -> Tensor:
     backward on CPU.
 
     Args:
-        x, y: (B, C, H, W) images in [0, 1].
+        x: (B, C, H, W) image in [0, 1].
+        y: (B, C, H, W) image in [0, 1].
 
     Returns:
         (B, C, H, W) dissimilarity.

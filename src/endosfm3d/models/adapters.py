@@ -95,7 +95,7 @@ class LoRALinear(nn.Module):
         return self.base(x) + self.scaling * F.linear(F.linear(self.dropout(x), down), up)
 
     def merged(self) -> nn.Linear:
-        """A plain ``nn.Linear`` computing the same function (weights merged, frozen as the base)."""
+        """A plain ``nn.Linear`` computing the same function (weights merged, frozen as base)."""
         down, up = self.factors()
         linear = nn.Linear(
             self.base.in_features,
@@ -363,7 +363,8 @@ class DVLoraAdapter(Adapter):
         out_of_range = [i for i in self.residual_blocks if not 0 <= i < len(blocks)]
         if out_of_range:
             raise ValueError(
-                f"residual_blocks {out_of_range} out of range for an encoder with {len(blocks)} blocks"
+                f"residual_blocks {out_of_range} out of range for an encoder with "
+                f"{len(blocks)} blocks"
             )
         parameters = []
         for index, block in enumerate(blocks):

@@ -8,9 +8,10 @@ the ``predicted`` option) must infer the focal length from each pair's appearanc
 
 Parameterisation, for an image of W x H pixels:
 
-* ``fx = exp(log_focal) * W * exp(log_aspect / 2)``, ``fy = exp(log_focal) * W * exp(-log_aspect / 2)``:
-  square pixels (``log_aspect = 0``) unless the aspect is learned; log units make a learning
-  rate a relative step (an Adam step changes f by at most about ``lr`` in relative terms);
+* ``fx = exp(log_focal) * W * exp(log_aspect / 2)``,
+  ``fy = exp(log_focal) * W * exp(-log_aspect / 2)``: square pixels (``log_aspect = 0``)
+  unless the aspect is learned; log units make a learning rate a relative step (an Adam step
+  changes f by at most about ``lr`` in relative terms);
 * ``cx = (0.5 + principal_offset_x) * W``, ``cy = (0.5 + principal_offset_y) * H``: the image
   centre unless released. A principal-point shift is to first order a pitch or yaw, which is
   why classical bundle adjustment keeps it fixed (COLMAP's ``refine_principal_point = false``).

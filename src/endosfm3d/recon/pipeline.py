@@ -355,7 +355,10 @@ def reconstruct(
 
         K_pairs = scale_intrinsics(inference.K_pairs, 1 / sx, 1 / sy)
         intrinsics = {
-            "units": "pixels of the input frames, continuous coordinates (centre of column j at u = j + 0.5)",
+            "units": (
+                "pixels of the input frames, continuous coordinates "
+                "(centre of column j at u = j + 0.5)"
+            ),
             "input_size": [native_h, native_w],
             "model_size": [height, width],
             "per_pair": [],
@@ -370,7 +373,9 @@ def reconstruct(
             intrinsics["sequence_estimate"] = _K_dict(K_estimate) | {
                 "method": "median over the frame pairs",
                 "spread": spread,
-                "spread_units": "p_mad_std = 1.4826 x median absolute deviation, p_iqr = 75th - 25th percentile",
+                "spread_units": (
+                    "p_mad_std = 1.4826 x median absolute deviation, p_iqr = 75th - 25th percentile"
+                ),
             }
             if options.K is None:
                 K_native, K_origin = K_estimate, "predicted"

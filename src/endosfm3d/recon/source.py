@@ -100,7 +100,8 @@ def select_frames(
     indices = list(range(num_frames))[slice(first, last, stride)]
     if not indices:
         raise ValueError(
-            f"start={start!r}, end={end!r}, stride={stride} select no frames of the {num_frames} in the input"
+            f"start={start!r}, end={end!r}, stride={stride} select no frames of the "
+            f"{num_frames} in the input"
         )
     return indices
 

@@ -86,7 +86,8 @@ def _qkv_module(block: int) -> tuple[str, tuple[str, str, str]]:
 
 
 def is_official_state_dict(state: Mapping[str, Tensor]) -> bool:
-    """Whether every key of ``state`` is in the official ``pretrained.*``/``depth_head.*`` layout."""
+    """Whether every key of ``state`` is in the official layout (``pretrained.*``,
+    ``depth_head.*``)."""
     return len(state) > 0 and all(key.startswith(OFFICIAL_PREFIXES) for key in state)
 
 

@@ -257,7 +257,8 @@ class DepthAnythingDepthNet(nn.Module):
 
     def _reset_decoder(self) -> None:
         # transformers draws decoder convs from N(0, 0.02) with zero bias, which makes the random
-        # net's disparity constant to 1e-6; PyTorch's default init (the official DPT head's) does not.
+        # net's disparity constant to 1e-6; PyTorch's default init (the official DPT head's)
+        # does not.
         for module in (*self.model.neck.modules(), *self.model.head.modules()):
             if isinstance(module, (nn.Conv2d, nn.ConvTranspose2d)):
                 module.reset_parameters()

@@ -12,8 +12,9 @@ class SpatialMultiHeadAttention(nn.Module):
     Every pixel is a token. LayerNorm runs over channels; queries, keys and values come from
     1x1 convolutions; :func:`torch.nn.functional.scaled_dot_product_attention` does the
     attention with fused kernels (measured on CPU: the N x N weights are not kept for
-    backward, so the memory stays linear in N). The output projection ``out`` is zero-initialised, so a freshly built block is the
-    identity and an ImageNet-initialised encoder keeps its features at the start.
+    backward, so the memory stays linear in N). The output projection ``out`` is
+    zero-initialised, so a freshly built block is the identity and an ImageNet-initialised
+    encoder keeps its features at the start.
 
     Cost: N = h * w tokens give O(N^2) work. For 256x320 inputs layer1 has 64 x 80 = 5120
     tokens. ``kv_stride`` > 1 average-pools the normalised map before the key/value
