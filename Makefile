@@ -4,7 +4,13 @@ CKPT ?=
 SWEEP_DIR ?=
 DIR ?=
 
-.PHONY: install train eval sweep table bench-synthetic view doc-images test test-full lint clean
+.PHONY: help install train eval sweep table bench-synthetic view doc-images test test-full lint \
+	format clean
+.DEFAULT_GOAL := help
+
+help:  ## list the targets with what they do (the default target)
+	@awk 'BEGIN {FS = ":.*## "} /^[a-z][a-z-]*:.*## / {printf "  %-16s %s\n", $$1, $$2}' \
+		$(MAKEFILE_LIST)
 
 install:  ## editable install with the dev tools
 	$(PYTHON) -m pip install -e ".[dev]"
@@ -37,9 +43,14 @@ test:  ## default suite (CPU, < 15 min on 2 cores)
 test-full:  ## everything, slow tests included
 	$(PYTHON) -m pytest -q -m "slow or not slow"
 
-lint:
+lint:  ## ruff format --check and ruff check on src, tests and experiments (pre-commit runs the same)
+	$(PYTHON) -m ruff format --check src tests experiments
 	$(PYTHON) -m ruff check src tests experiments
 
-clean:
+format:  ## ruff format, then ruff check --fix, on src, tests and experiments
+	$(PYTHON) -m ruff format src tests experiments
+	$(PYTHON) -m ruff check --fix src tests experiments
+
+clean:  ## remove run folders, logs and caches (runs/ included)
 	rm -rf runs outputs multirun lightning_logs wandb .pytest_cache .ruff_cache
 	find . -name __pycache__ -type d -prune -exec rm -rf {} +
