@@ -25,7 +25,7 @@ specular: false
 vignetting: false
 # anti-aliased frames: one ray per pixel aliases the texture's fine detail
 supersampling: 3
-frame_ids: [0, -3, -1, 1, 3]
+frame_ids: [0, -3, 3]
 cameras: per_sequence
 seed: 0
 augment: false
