@@ -17,10 +17,9 @@ ext_depth_kind: depth
 # NAME: FILE per test trajectory, e.g. ext_poses.sequence1=poses_sq1.npy
 ext_poses: {}
 
+# the GT depth range is the data config's (data.min_depth, data.max_depth)
 eval:
   alignment: median
-  min_depth: 1.0e-3
-  max_depth: 150.0
   crop: null
   snippet_length: 5
   rescale_focal: false

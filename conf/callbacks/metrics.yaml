@@ -1,8 +1,8 @@
 depth_metrics:
   _target_: endosfm3d.callbacks.metrics.DepthMetricsCallback
   alignment: median
-  min_depth: 1.0e-3
-  max_depth: 150.0
+  min_depth: ${data.min_depth}
+  max_depth: ${data.max_depth}
 intrinsics_metrics:
   _target_: endosfm3d.callbacks.metrics.IntrinsicsMetricsCallback
 pose_metrics:

@@ -14,4 +14,6 @@ undistort_focal: null
 undistort_size: null
 crop: null
 depth_gt_splits: [val, test]
+# C3VD's depth TIFFs encode 0 to 100 mm (value / 65535 * 100, 65535 = invalid)
+max_depth: 100.0
 test_depth_native: true

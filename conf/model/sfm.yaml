@@ -9,6 +9,7 @@ defaults:
 _target_: endosfm3d.lit_module.SfMLitModule
 objective: ${loss}
 frame_ids: ${data.frame_ids}
+# the network's depth range (disp_to_depth); the ground truth's is data.min_depth / max_depth
 min_depth: 0.1
 max_depth: 150.0
 alternating: true

@@ -3,8 +3,10 @@
 Runs the full protocol of a dataset's test split and writes ``metrics.json``:
 
 * depth: ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``, ``a2``, ``a3`` of the
-  disparity resized to the GT resolution, depth = 1 / disp, GT range mask, per-image
-  alignment (median by default), errors per image then averaged (REFERENCE.md section 3);
+  disparity resized to the GT resolution, depth = 1 / disp, the GT range mask of the data
+  config (``data.min_depth``, ``data.max_depth``), per-image alignment (median by default),
+  errors per image then averaged: the protocol of Monodepth2's ``evaluate_depth.py``, which
+  AF-SfMLearner and its successors keep;
 * pose, for every test trajectory the data module offers: ``snippet_ate`` and
   ``snippet_ate_std`` (the 5-frame snippet ATE, mean and population std over snippets),
   ``ape_sim3_rmse`` (the full-trajectory Sim(3)-aligned APE RMSE, what the reference code
@@ -372,8 +374,8 @@ def evaluate(cfg: DictConfig) -> dict:
     if model is not None or external is not None:
         metric = DepthMetrics(
             alignment=ev.alignment,
-            min_depth=ev.min_depth,
-            max_depth=ev.max_depth,
+            min_depth=datamodule.min_depth,
+            max_depth=datamodule.max_depth,
             crop=ev.get("crop"),
         )
         values = evaluate_depth(dataset, metric, model, external, kind, ev.batch_size, device)

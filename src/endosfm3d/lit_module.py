@@ -27,7 +27,13 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from endosfm3d.batch import Batch, SfMOutput
-from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle, warp_image
+from endosfm3d.geometry import (
+    MAX_DEPTH,
+    MIN_DEPTH,
+    disp_to_depth,
+    pose_from_axis_angle,
+    warp_image,
+)
 from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
 from endosfm3d.models.flow import AppearanceFlowOutput
@@ -98,7 +104,8 @@ class SfMLitModule(L.LightningModule):
         accumulate_grad_batches: optimiser steps every this many batches (the Trainer's option
             does not apply to manual optimisation).
         frame_ids: frame offsets of a sample, target first.
-        min_depth, max_depth: range of ``disp_to_depth``.
+        min_depth, max_depth: range of ``disp_to_depth`` (the network's depth range; the
+            ground truth's, which evaluation masks with, is the data config's).
         lr_multipliers: learning-rate factors by module path, e.g.
             ``{"pose.intrinsics_head": 10}`` for every parameter under that module (the
             longest matching path wins, others get 1).
@@ -123,8 +130,8 @@ class SfMLitModule(L.LightningModule):
         alternating: bool = True,
         accumulate_grad_batches: int = 1,
         frame_ids: Sequence[int] = (0, -1, 1),
-        min_depth: float = 0.1,
-        max_depth: float = 150.0,
+        min_depth: float = MIN_DEPTH,
+        max_depth: float = MAX_DEPTH,
         lr_multipliers: dict[str, float] | None = None,
         channels_last: bool = True,
     ):

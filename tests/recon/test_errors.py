@@ -199,6 +199,22 @@ def test_an_empty_point_cloud_is_an_error_and_writes_nothing(tmp_path, colon_vid
     assert _listing(tmp_path) == []
 
 
+def test_unset_depth_limits_are_the_networks_disp_to_depth_range(tiny_checkpoint):
+    from endosfm3d.checkpoint import load_model
+    from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH
+    from endosfm3d.recon import NetworkPredictor
+    from endosfm3d.recon.pipeline import with_depth_range
+
+    model, _ = load_model(tiny_checkpoint)
+    assert NetworkPredictor(model).depth_range == (0.1, 150.0)
+    model.max_depth = 80.0
+    options = with_depth_range(ReconstructOptions(min_depth=0.5), NetworkPredictor(model))
+    assert (options.min_depth, options.max_depth) == (0.5, 80.0)
+    # a predictor without a range (ground truth) gets the geometry's default range
+    options = with_depth_range(ReconstructOptions(), object())
+    assert (options.min_depth, options.max_depth) == (MIN_DEPTH, MAX_DEPTH)
+
+
 def test_unknown_option_keys_are_errors_naming_them(tmp_path, tiny_checkpoint, colon_video):
     from omegaconf import OmegaConf
 

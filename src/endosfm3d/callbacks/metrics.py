@@ -17,6 +17,8 @@ from endosfm3d.batch import Batch, SfMOutput
 from endosfm3d.geometry import invert_pose, relative_pose
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
+    GT_MAX_DEPTH,
+    GT_MIN_DEPTH,
     INTRINSICS_COLUMNS,
     DepthMetrics,
     IntrinsicsMetrics,
@@ -95,15 +97,16 @@ class DepthMetricsCallback(_StageMetricCallback):
 
     Args:
         alignment: "median" (community protocol), "mean_inverse", "lstsq_scale_shift", "none".
-        min_depth, max_depth: valid GT range and clamp of the aligned prediction.
+        min_depth, max_depth: valid GT range and clamp of the aligned prediction (the data
+            config's ``data.min_depth``, ``data.max_depth``).
         crop: optional (top, left, bottom, right) evaluation box.
     """
 
     def __init__(
         self,
         alignment: str = "median",
-        min_depth: float = 1e-3,
-        max_depth: float = 150.0,
+        min_depth: float = GT_MIN_DEPTH,
+        max_depth: float = GT_MAX_DEPTH,
         crop=None,
     ):
         self.kwargs = dict(alignment=alignment, min_depth=min_depth, max_depth=max_depth, crop=crop)

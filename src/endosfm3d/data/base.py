@@ -23,6 +23,7 @@ from torchvision.transforms import ColorJitter
 
 from endosfm3d import batch as keys
 from endosfm3d.geometry.camera import intrinsics_pyramid, scale_intrinsics
+from endosfm3d.metrics.depth import GT_MAX_DEPTH, GT_MIN_DEPTH
 
 log = logging.getLogger(__name__)
 
@@ -256,6 +257,9 @@ class SfMDataModule(L.LightningDataModule):
         num_scales: pyramid levels of K / inv_K in a sample.
         augment: colour jitter and horizontal flips on the training split.
         flip_prob, jitter: augmentation strengths (see :class:`FrameSequenceDataset`).
+        min_depth, max_depth: the dataset's valid ground-truth depth range (its units, mm):
+            validation and ``eval`` score only GT pixels inside it and clamp the aligned
+            prediction to it (the data config's ``data.min_depth``, ``data.max_depth``).
     """
 
     def __init__(
@@ -272,8 +276,15 @@ class SfMDataModule(L.LightningDataModule):
         augment: bool = True,
         flip_prob: float = 0.5,
         jitter: Sequence[float] = (0.2, 0.2, 0.2, 0.1),
+        min_depth: float = GT_MIN_DEPTH,
+        max_depth: float = GT_MAX_DEPTH,
     ):
         super().__init__()
+        if not 0 <= min_depth < max_depth:
+            raise ValueError(
+                f"data.min_depth, data.max_depth: need 0 <= min_depth < max_depth, got "
+                f"{min_depth}, {max_depth}"
+            )
         self.batch_size = batch_size
         self.eval_batch_size = eval_batch_size or batch_size
         self.num_workers = num_workers
@@ -281,6 +292,7 @@ class SfMDataModule(L.LightningDataModule):
         self.frame_ids, self.test_frame_ids = tuple(frame_ids), tuple(test_frame_ids)
         self.num_scales = num_scales
         self.augment, self.flip_prob, self.jitter = augment, flip_prob, tuple(jitter)
+        self.min_depth, self.max_depth = float(min_depth), float(max_depth)
         self.datasets: dict[str, Dataset] = {}
 
     def make_dataset(self, split: str) -> Dataset:

@@ -1,6 +1,8 @@
 """Pure geometry: pinhole and omnidirectional cameras, rigid motion and image warping."""
 
 from endosfm3d.geometry.camera import (
+    MAX_DEPTH,
+    MIN_DEPTH,
     backproject,
     disp_to_depth,
     intrinsics_from_normalized,
@@ -31,6 +33,8 @@ from endosfm3d.geometry.warp import (
 )
 
 __all__ = [
+    "MAX_DEPTH",
+    "MIN_DEPTH",
     "ScaramuzzaCamera",
     "backproject",
     "compose",

@@ -10,6 +10,11 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+# the depth range of disp_to_depth: Monodepth2's, which the endoscopy methods keep (mm on
+# SCARED); the model's min_depth / max_depth (conf/model/sfm.yaml)
+MIN_DEPTH = 0.1
+MAX_DEPTH = 150.0
+
 
 def make_intrinsics(fx: Tensor, fy: Tensor, cx: Tensor, cy: Tensor) -> Tensor:
     """Build pinhole matrices with zero skew.
@@ -121,10 +126,15 @@ def project(points: Tensor, K: Tensor, eps: float = 1e-7) -> tuple[Tensor, Tenso
     return pixels.reshape(b, 2, h, w), z.reshape(b, 1, h, w)
 
 
-def disp_to_depth(disp: Tensor, min_depth: float = 0.1, max_depth: float = 150.0):
+def disp_to_depth(disp: Tensor, min_depth: float = MIN_DEPTH, max_depth: float = MAX_DEPTH):
     """Map a sigmoid disparity in [0, 1] to depth, as Monodepth2 and the peers do.
 
     ``s = 1/max + (1/min - 1/max) * disp``; ``depth = 1 / s``.
+
+    Args:
+        disp: sigmoid disparity in [0, 1], any shape.
+        min_depth: the depth of disparity 1.
+        max_depth: the depth of disparity 0.
 
     Returns:
         (scaled_disp, depth), same shape as ``disp``.

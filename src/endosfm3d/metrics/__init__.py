@@ -4,6 +4,8 @@ rotation error) and intrinsics (percentage errors), as pure functions and torchm
 from endosfm3d.metrics.depth import (
     ALIGNMENT_MODES,
     DEPTH_COLUMNS,
+    GT_MAX_DEPTH,
+    GT_MIN_DEPTH,
     DepthMetrics,
     align_depth,
     depth_errors,
@@ -34,6 +36,8 @@ __all__ = [
     "ALIGNMENT_MODES",
     "DEPTH_COLUMNS",
     "FOCAL_COLUMNS",
+    "GT_MAX_DEPTH",
+    "GT_MIN_DEPTH",
     "INTRINSICS_COLUMNS",
     "DepthMetrics",
     "IntrinsicsMetrics",

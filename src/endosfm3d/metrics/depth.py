@@ -17,6 +17,10 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
+# the valid ground-truth range of the community protocol (mm; SCARED's), the default of a
+# data config's min_depth / max_depth (conf/data/shared/datamodule.yaml)
+GT_MIN_DEPTH = 1e-3
+GT_MAX_DEPTH = 150.0
 DEPTH_COLUMNS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 ALIGNMENT_MODES = ("median", "mean_inverse", "lstsq_scale_shift", "none")
 
@@ -184,8 +188,8 @@ class DepthMetrics(Metric):
 
     def __init__(
         self,
-        min_depth: float = 1e-3,
-        max_depth: float = 150.0,
+        min_depth: float = GT_MIN_DEPTH,
+        max_depth: float = GT_MAX_DEPTH,
         alignment: str = "median",
         crop: Sequence[float] | None = None,
         clamp: bool = True,

@@ -24,7 +24,14 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from endosfm3d.geometry import backproject, invert_pose, project, sample, transform_points
+from endosfm3d.geometry import (
+    MAX_DEPTH,
+    backproject,
+    invert_pose,
+    project,
+    sample,
+    transform_points,
+)
 
 log = logging.getLogger(__name__)
 
@@ -205,7 +212,7 @@ class TSDFMesh:
     """
 
     def __init__(
-        self, voxel_length: float, sdf_trunc: float | None = None, max_depth: float = 150.0
+        self, voxel_length: float, sdf_trunc: float | None = None, max_depth: float = MAX_DEPTH
     ):
         o3d = require_open3d()
         self.o3d = o3d

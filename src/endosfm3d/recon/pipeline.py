@@ -54,7 +54,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -66,7 +66,7 @@ from torch import Tensor
 from endosfm3d.calibration import IdentifiabilityReport, focal_identifiability
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
-from endosfm3d.geometry import invert_pose, scale_intrinsics
+from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH, invert_pose, scale_intrinsics
 from endosfm3d.metrics.pose import accumulate_trajectory
 from endosfm3d.models.pose.intrinsics_estimate import aggregate_intrinsics
 from endosfm3d.progress import progress_bar
@@ -116,7 +116,9 @@ class ReconstructOptions:
         mask: "auto" (detected endoscope disc), "none", or a mask image (white = tissue).
         mask_threshold: brightness threshold of the mask detection.
         min_depth, max_depth: depths outside the open interval are invalid (depth-network
-            units, mm).
+            units, mm); None: the predictor's ``depth_range``, for a trained network its
+            ``disp_to_depth`` range (the checkpoint's ``model.min_depth``, ``model.max_depth``),
+            else :data:`endosfm3d.geometry.MIN_DEPTH` / :data:`~endosfm3d.geometry.MAX_DEPTH`.
         consistency_tol, consistency_views: multi-view check, relative depth tolerance and
             neighbours that must agree (0 views disables it).
         voxel_size, max_points: voxel grid of the cloud (depth units); voxel_size None is
@@ -158,8 +160,8 @@ class ReconstructOptions:
     K: Sequence[float] | None = None
     mask: str = "auto"
     mask_threshold: float = 0.08
-    min_depth: float = 0.1
-    max_depth: float = 150.0
+    min_depth: float | None = None
+    max_depth: float | None = None
     consistency_tol: float = 0.05
     consistency_views: int = 1
     voxel_size: float | None = None
@@ -247,6 +249,18 @@ def check_K(K: Sequence[float], native_size: tuple[int, int]) -> None:
         )
 
 
+def with_depth_range(options: ReconstructOptions, predictor) -> ReconstructOptions:
+    """``options`` with ``min_depth`` / ``max_depth`` set: a None takes the predictor's
+    ``depth_range`` (a network's ``disp_to_depth`` range), or the geometry's default range for
+    a predictor without one."""
+    low, high = getattr(predictor, "depth_range", (MIN_DEPTH, MAX_DEPTH))
+    return replace(
+        options,
+        min_depth=low if options.min_depth is None else options.min_depth,
+        max_depth=high if options.max_depth is None else options.max_depth,
+    )
+
+
 def check_options(
     options: ReconstructOptions, native_size: tuple[int, int], predictor=None
 ) -> None:
@@ -265,7 +279,9 @@ def check_options(
         check_K(options.K, native_size)
     if options.batch_size < 1:
         raise ValueError(f"batch_size must be >= 1, got {options.batch_size}")
-    if not 0 < options.min_depth < options.max_depth:
+    if None not in (options.min_depth, options.max_depth) and not (
+        0 < options.min_depth < options.max_depth
+    ):
         raise ValueError(
             f"need 0 < min_depth < max_depth, got {options.min_depth}, {options.max_depth}"
         )
@@ -299,7 +315,7 @@ def reconstruct(
     Returns:
         the summary also written to ``reconstruction.json``.
     """
-    options = options or ReconstructOptions()
+    options = with_depth_range(options or ReconstructOptions(), predictor)
     out_dir = check_output(out_dir, options.overwrite, [source.path, *protected])
     check_options(options, source.native_size, predictor)
     indices = select_frames(len(source), options.start, options.end, options.stride, source.fps)

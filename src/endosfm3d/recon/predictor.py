@@ -26,6 +26,8 @@ class Predictor(Protocol):
     Attributes:
         predicts_intrinsics: whether the K returned by :meth:`motion` is an estimate worth
             using (False: it is ignored and the given or default K is used).
+        depth_range: optional (min, max) depth the predictor can output; depths outside are
+            invalid unless the options set ``min_depth`` / ``max_depth``.
     """
 
     predicts_intrinsics: bool
@@ -72,6 +74,7 @@ class NetworkPredictor:
         self.predicts_intrinsics = model.intrinsics == "predicted"
         self.learns_camera = model.intrinsics == "global"
         self.frame_ids = tuple(model.frame_ids)
+        self.depth_range = (float(model.min_depth), float(model.max_depth))
         self.autocast = self.device.type == "cuda" and torch.cuda.is_bf16_supported()
 
     def _autocast(self):
