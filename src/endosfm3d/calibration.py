@@ -30,6 +30,7 @@ import torch
 from torch import Tensor
 
 from endosfm3d.geometry import pixel_grid
+from endosfm3d.metrics import intrinsics_dict, intrinsics_parameters
 from endosfm3d.models.pose import image_unit_factors
 
 # A focal error whose re-fitted reprojection error stays below this many pixels counts as
@@ -232,7 +233,7 @@ def focal_identifiability(
         pixels = grid.reshape(3, -1)[:, keep]
         source_px = source_px[keep]
         inv_depth = 1.0 / z.reshape(-1)[keep]
-        xy = (pixels[:2].T - K_t[:2, 2]) / width
+        xy = (pixels[:2].T - intrinsics_parameters(K_t)[2:]) / width
         rotation = _axis_angle(T[:3, :3])
         rotations.append(float(rotation.norm()) * 180.0 / math.pi)
         start = torch.cat([rotation, T[:3, 3], torch.zeros(3, dtype=torch.float64)])
@@ -310,9 +311,8 @@ class VideoCalibration:
     profile: list[tuple[float, float]]
 
     def to_dict(self) -> dict:
-        fx, fy, cx, cy = (float(self.K[r, c]) for r, c in ((0, 0), (1, 1), (0, 2), (1, 2)))
         return {
-            "K": {"fx": fx, "fy": fy, "cx": cx, "cy": cy},
+            "K": intrinsics_dict(self.K),
             "focal_per_frame": [float(f) for f in self.focal_per_frame],
             "initial_focal": self.initial_focal,
             "loss_first": self.loss_first,
@@ -365,6 +365,25 @@ def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) 
             steps[b] = z
     profile = torch.cumsum(steps, 0)
     return profile - profile.mean()
+
+
+def starting_focal(model, choice: str | float, key: str) -> float:
+    """f / W where a test-time calibration of ``model``'s learnable camera starts.
+
+    Args:
+        model: a model with a learnable camera (``model.intrinsics=global``).
+        choice: "learned" (the mean of the model's cameras, its prior for an unseen camera),
+            "prior" (the training's initial focal) or f / W.
+        key: the option ``choice`` came from, named in the error.
+    """
+    if choice == "learned":
+        return float(model.camera.log_focal.detach().mean().exp())
+    if choice == "prior":
+        return float(model.camera.initial_focal)
+    try:
+        return float(choice)
+    except (TypeError, ValueError):
+        raise ValueError(f"{key}={choice!r}: expected 'learned', 'prior' or f / W") from None
 
 
 def calibrate_video(
@@ -450,9 +469,8 @@ def calibrate_video(
     # every pair warps its later frame into the earlier one (the earlier is the target)
     target_zoom, source_zoom = zoom[first], zoom[second]
     # image-unit motion relative to the starting focal (a ratio: the same at every resolution)
-    start_scale = image_unit_factors(
-        K_start.expand(len(fitted), 3, 3), K_start[0, 0].expand(len(fitted))
-    )
+    start_focal = intrinsics_parameters(K_start)[0].expand(len(fitted))
+    start_scale = image_unit_factors(K_start.expand(len(fitted), 3, 3), start_focal)
     rot = (axis_angle / start_scale[0]).detach().clone().requires_grad_(True)
     trans = (translation / start_scale[1]).detach().clone().requires_grad_(True)
     levels = {
@@ -470,7 +488,7 @@ def calibrate_video(
     def geometry(log_focal: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
         K = K_of(log_focal, scale).expand(len(fitted), 3, 3)
         K_t, K_s = zoom_intrinsics(K, target_zoom), zoom_intrinsics(K, source_zoom)
-        r_scale, t_scale = image_unit_factors(K_t, K_start[0, 0].expand(len(fitted)) * scale)
+        r_scale, t_scale = image_unit_factors(K_t, start_focal * scale)
         return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
 
     masks: dict[float, Tensor] = {}
@@ -546,7 +564,7 @@ def calibrate_video(
     )
     return VideoCalibration(
         K=K.cpu(),
-        focal_per_frame=(K[0, 0] * zoom.exp()).cpu(),
+        focal_per_frame=(intrinsics_parameters(K)[0] * zoom.exp()).cpu(),
         initial_focal=initial_focal * width,
         loss_first=loss_first,
         loss_last=loss_last,

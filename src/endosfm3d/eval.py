@@ -48,9 +48,11 @@ from endosfm3d.metrics import (
     DEPTH_COLUMNS,
     FOCAL_COLUMNS,
     INTRINSICS_COLUMNS,
+    POSE_COLUMNS,
     DepthMetrics,
     PoseMetrics,
     focal_tracking,
+    intrinsics_dict,
     intrinsics_error,
     intrinsics_parameters,
     pred_disp_to_gt_depth,
@@ -60,14 +62,6 @@ from endosfm3d.train import CONFIG_DIR, write_metrics
 
 log = logging.getLogger(__name__)
 
-# metrics.json's pose metrics (the names validation and the table use) and the keys of the
-# PoseMetrics values they are
-POSE_COLUMNS = {
-    "snippet_ate": "ate_mean",
-    "snippet_ate_std": "ate_std",
-    "ape_sim3_rmse": "ape_sim3_rmse",
-    "rotation_error": "rotation_error",
-}
 EXT_DEPTH_KINDS = ("depth", "disp")
 # frames per block when scanning an external prediction file
 _SCAN_FRAMES = 16
@@ -223,22 +217,6 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     return frames.to(device), torch.cat([K, last[None]])
 
 
-def _initial_focal(model: SfMLitModule, ev: DictConfig) -> float:
-    """f / W where test-time calibration starts: the model's learned cameras (their mean, the
-    prior of an unseen camera), the training prior, or a given number."""
-    choice = ev.calibration.initial_focal
-    if choice == "learned":
-        return float(model.camera.log_focal.mean().exp())
-    if choice == "prior":
-        return float(model.camera.initial_focal)
-    try:
-        return float(choice)
-    except (TypeError, ValueError):
-        raise ValueError(
-            f"eval.calibration.initial_focal={choice!r}: expected 'learned', 'prior' or f / W"
-        ) from None
-
-
 def evaluate_intrinsics(
     model: SfMLitModule, trajectory: Trajectory, K_pred: torch.Tensor, ev: DictConfig, device="cpu"
 ) -> tuple[dict[str, float], dict]:
@@ -259,18 +237,21 @@ def evaluate_intrinsics(
         :func:`endosfm3d.calibration.focal_identifiability`).
         details: the estimate, the truth and the calibration's report.
     """
-    from endosfm3d.calibration import calibrate_video
+    from endosfm3d.calibration import calibrate_video, starting_focal
 
     frames, K_true = trajectory_frames(trajectory, device)
     height, width = frames.shape[-2:]
     info: dict = {"units": "K in pixels of the network input; errors in %"}
     if model.intrinsics == "global":
-        start = _initial_focal(model, ev)
+        start = starting_focal(
+            model, ev.calibration.initial_focal, "eval.calibration.initial_focal"
+        )
         fit = calibrate_video(model, frames, start)
         info["calibration"] = fit.to_dict()
         K_frames = fit.K.expand(len(frames), 3, 3).clone()
+        fx, fy = intrinsics_parameters(fit.K)[:2]
         K_frames[:, 0, 0] = fit.focal_per_frame
-        K_frames[:, 1, 1] = fit.focal_per_frame * (fit.K[1, 1] / fit.K[0, 0])
+        K_frames[:, 1, 1] = fit.focal_per_frame * (fy / fx)
         K_estimate = fit.K
         K_start = make_intrinsics(
             *(torch.tensor(v) for v in (start * width, start * width, width / 2, height / 2))
@@ -292,8 +273,8 @@ def evaluate_intrinsics(
         metrics |= {f"{k}_err": float(errors[k]) for k in INTRINSICS_COLUMNS}
         start_errors = intrinsics_error(K_start.to(K_gt), K_gt)
         metrics |= {f"{k}_err_init": float(start_errors[k]) for k in FOCAL_COLUMNS}
-        info["estimate"] = dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(K_estimate).tolist()))
-        info["gt"] = dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(K_gt).tolist()))
+        info["estimate"] = intrinsics_dict(K_estimate)
+        info["gt"] = intrinsics_dict(K_gt)
     else:
         metrics |= focal_tracking(K_frames.to(K_true), K_true)
         info["focal_per_frame"] = intrinsics_parameters(K_frames)[:, 0].tolist()
@@ -393,9 +374,7 @@ def evaluate(cfg: DictConfig) -> dict:
             continue
         pose_metric.update(rel, trajectory.gt_relative)
         values = pose_metric.compute()
-        results["pose"][trajectory.name] = {
-            name: float(values[key]) for name, key in POSE_COLUMNS.items()
-        }
+        results["pose"][trajectory.name] = {name: float(values[name]) for name in POSE_COLUMNS}
         details["pose"][trajectory.name] = {"num_pairs": int(values["num_pairs"])}
         if model is not None and model.intrinsics != "fixed" and trajectory.name not in ext_poses:
             metrics, info = evaluate_intrinsics(model, trajectory, K_pred, ev, device)

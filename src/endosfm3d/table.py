@@ -35,7 +35,7 @@ import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS
+from endosfm3d.metrics import DEPTH_COLUMNS, INTRINSICS_COLUMNS, POSE_COLUMNS
 
 # overrides that never distinguish rows (the sweep's hydra/default.yaml leaves them out of
 # folder names too)
@@ -50,7 +50,6 @@ IGNORED_OVERRIDES = (
     "hydra.*",
 )
 HIGHER_IS_BETTER = ("a1", "a2", "a3", "fx_corr", "fy_corr")
-POSE_METRICS = ("snippet_ate", "snippet_ate_std", "ape_sim3_rmse", "rotation_error")
 # eval's intrinsics metrics per trajectory (endosfm3d.eval.evaluate_intrinsics), shown as
 # their mean over the trajectories that have them
 INTRINSICS_METRICS = (
@@ -64,7 +63,7 @@ INTRINSICS_METRICS = (
 PRESETS = {
     "depth": DEPTH_COLUMNS,
     # validation logs them flat, eval per trajectory
-    "pose": tuple(p for m in POSE_METRICS for p in (m, f"*/{m}")),
+    "pose": tuple(p for m in POSE_COLUMNS for p in (m, f"*/{m}")),
     "intrinsics": INTRINSICS_METRICS,
 }
 DEFAULT_COLUMNS = "depth,pose,intrinsics"

@@ -1,5 +1,6 @@
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -8,7 +9,9 @@ from endosfm3d.metrics import (
     INTRINSICS_COLUMNS,
     IntrinsicsMetrics,
     focal_tracking,
+    intrinsics_dict,
     intrinsics_error,
+    intrinsics_parameters,
 )
 
 
@@ -152,3 +155,13 @@ def test_focal_tracking_constant_prediction_has_no_correlation():
     assert math.isnan(result["fx_corr"]) and math.isnan(result["fy_corr"])
     with pytest.raises(ValueError, match="N >= 2"):
         focal_tracking(K_true[:1], K_true[:1])
+
+
+def test_intrinsics_parameters_of_tensors_and_arrays_and_their_dict():
+    K = make_intrinsics(*torch.tensor([[100.0, 90.0, 40.0, 30.0], [50.0, 45.0, 20.0, 15.0]]).T)
+    assert intrinsics_parameters(K).tolist() == [[100, 90, 40, 30], [50, 45, 20, 15]]
+    array = intrinsics_parameters(K[0].numpy())
+    assert isinstance(array, np.ndarray) and array.tolist() == [100, 90, 40, 30]
+    assert intrinsics_dict(K[1]) == {"fx": 50.0, "fy": 45.0, "cx": 20.0, "cy": 15.0}
+    with pytest.raises(ValueError, match=r"K must be \(\.\.\., 3, 3\), got \(3, 4\)"):
+        intrinsics_parameters(np.zeros((3, 4)))

@@ -179,8 +179,8 @@ def test_pose_metrics_matches_functions_and_accumulates():
     shuffled.update(pred[even], gt[even], even)
     for metric in (once, chunks, shuffled):
         out = metric.compute()
-        assert out["ate_mean"].item() == pytest.approx(expected_ate[0], abs=1e-14)
-        assert out["ate_std"].item() == pytest.approx(expected_ate[1], abs=1e-14)
+        assert out["snippet_ate"].item() == pytest.approx(expected_ate[0], abs=1e-14)
+        assert out["snippet_ate_std"].item() == pytest.approx(expected_ate[1], abs=1e-14)
         assert out["snippet_re_mean"].item() == pytest.approx(expected_re[0], abs=1e-14)
         assert out["snippet_re_std"].item() == pytest.approx(expected_re[1], abs=1e-14)
         assert out["ape_sim3_rmse"].item() == pytest.approx(expected_ape.item(), abs=1e-12)

@@ -38,13 +38,12 @@ from torchmetrics.functional import pearson_corrcoef
 
 from endosfm3d.data.base import DatasetLayoutError
 from endosfm3d.data.synthetic.storage import INTRINSICS_FILE, META_FILE, read_intrinsics, read_meta
-from endosfm3d.metrics import intrinsics_error
+from endosfm3d.metrics import FOCAL_COLUMNS, intrinsics_error, intrinsics_parameters
 
 INSTALL_HINT = 'pip install -e ".[colmap]"'
 # one shared camera for the sequence, or one per frame (zooming video)
 CAMERAS = ("single", "per_image")
 MATCHINGS = ("sequential", "exhaustive")
-FOCALS = ("fx", "fy")
 # COLMAP's own log lines (glog) below this level are dropped unless verbose
 QUIET_LOG_LEVEL = 2
 
@@ -344,13 +343,14 @@ def score_focals(focals: Sequence[float | None], K_true: Tensor) -> dict:
     K_pred[:, 0, 0] = pred
     K_pred[:, 1, 1] = pred
     errors = intrinsics_error(K_pred, K_true[registered])
-    for i, name in enumerate(FOCALS):
+    true_focals = intrinsics_parameters(K_true[registered])
+    for i, name in enumerate(FOCAL_COLUMNS):
         error = errors[name]
         empty = len(error) == 0
         out[f"{name}_err_median"] = math.nan if empty else float(error.median())
         out[f"{name}_err_max"] = math.nan if empty else float(error.max())
         out[f"{name}_err_mean"] = math.nan if empty else float(error.mean())
-        true = K_true[registered, i, i]
+        true = true_focals[:, i]
         constant = len(pred) < 2 or bool(pred.std() == 0) or bool(true.std() == 0)
         out[f"{name}_corr"] = math.nan if constant else float(pearson_corrcoef(pred, true))
     return out
@@ -378,7 +378,8 @@ def calibrate_sequence(
         raise DatasetLayoutError(
             f"{root}: {len(frames)} images but {len(K_true)} lines in {INTRINSICS_FILE}"
         )
-    initial_focal = initial_scale * float(K_true[:, 0, 0].double().mean())
+    fx_true, fy_true = intrinsics_parameters(K_true)[:, :2].unbind(-1)
+    initial_focal = initial_scale * float(fx_true.double().mean())
     result = self_calibrate(
         frames, initial_focal, camera=camera, matching=matching, prior_focal=prior_focal, seed=seed
     )
@@ -386,8 +387,8 @@ def calibrate_sequence(
         "sequence": str(root),
         "config": read_meta(root)["config"] if (root / META_FILE).is_file() else None,
         "initial_scale": initial_scale,
-        "fx_true": K_true[:, 0, 0].tolist(),
-        "fy_true": K_true[:, 1, 1].tolist(),
+        "fx_true": fx_true.tolist(),
+        "fy_true": fy_true.tolist(),
         **asdict(result),
         **score_focals(result.focals, K_true),
     }

@@ -28,6 +28,7 @@ import lightning as L
 import torch
 
 from endosfm3d.calibration import calibrate_video
+from endosfm3d.metrics import intrinsics_parameters
 
 log = logging.getLogger(__name__)
 
@@ -107,9 +108,11 @@ class CameraCalibration(L.Callback):
                 calibrate_video(pl_module, clip.to(pl_module.device), current, **self.options)
                 for clip in clips
             ]
-            determined = [fit for fit in fits if fit.identifiability.determined]
+            # f / W of each fit
+            fitted = [float(intrinsics_parameters(fit.K)[0]) / width for fit in fits]
+            determined = [f for f, fit in zip(fitted, fits) if fit.identifiability.determined]
             if determined:
-                log_focals = torch.tensor([math.log(float(f.K[0, 0]) / width) for f in determined])
+                log_focals = torch.tensor([math.log(f) for f in determined])
                 step = float(log_focals.median()) - math.log(current)
                 limit = math.log(self.max_change)
                 with torch.no_grad():
@@ -118,7 +121,7 @@ class CameraCalibration(L.Callback):
             entry = {
                 "before": current,
                 "after": float(camera.log_focal[camera_id].exp()),
-                "fits": [float(f.K[0, 0]) / width for f in fits],
+                "fits": fitted,
                 # None: the video does not constrain f at all (no rotation)
                 "tolerance_percent": [t if math.isfinite(t) else None for t in tolerances],
                 "determined": [f.identifiability.determined for f in fits],
@@ -140,7 +143,7 @@ class CameraCalibration(L.Callback):
                     current,
                 )
             if camera_id in truths:
-                true = float(truths[camera_id][0, 0]) / width
+                true = float(intrinsics_parameters(truths[camera_id])[0]) / width
                 entry["true"] = true
                 entry["error_percent"] = 100.0 * (entry["after"] / true - 1.0)
             entries[str(camera_id)] = entry

@@ -24,7 +24,7 @@ from lightning.pytorch.trainer.states import TrainerFn
 from endosfm3d.progress import format_duration, is_terminal
 
 # validation metrics shown first in the validation line, when logged
-VAL_KEYS_FIRST = ("val/loss", "val/abs_rel", "val/a1", "val/ate_snippet")
+VAL_KEYS_FIRST = ("val/loss", "val/abs_rel", "val/a1", "val/snippet_ate")
 
 
 def progress_bar(enabled: bool = True, every_n_steps: int = 50) -> L.Callback:

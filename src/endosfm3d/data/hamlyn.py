@@ -39,6 +39,7 @@ from endosfm3d.data.base import (
 )
 from endosfm3d.data.folder import natural_key
 from endosfm3d.geometry.camera import make_intrinsics
+from endosfm3d.metrics.intrinsics import intrinsics_parameters
 
 log = logging.getLogger(__name__)
 
@@ -54,8 +55,7 @@ def read_hamlyn_intrinsics(path: str | os.PathLike) -> Tensor:
     if len(values) == 4:
         fx, fy, cx, cy = values
     elif len(values) in (9, 12):
-        matrix = np.asarray(values).reshape(3, -1)
-        fx, fy, cx, cy = matrix[0, 0], matrix[1, 1], matrix[0, 2], matrix[1, 2]
+        fx, fy, cx, cy = intrinsics_parameters(np.asarray(values).reshape(3, -1)[:, :3])
     else:
         raise DatasetLayoutError(
             f"Hamlyn intrinsics {path} has {len(values)} numbers; expected 9 (3x3), 12 (3x4) or "

@@ -16,10 +16,12 @@ from endosfm3d.metrics.intrinsics import (
     INTRINSICS_COLUMNS,
     IntrinsicsMetrics,
     focal_tracking,
+    intrinsics_dict,
     intrinsics_error,
     intrinsics_parameters,
 )
 from endosfm3d.metrics.pose import (
+    POSE_COLUMNS,
     PoseMetrics,
     accumulate_trajectory,
     ape_sim3_rmse,
@@ -39,6 +41,7 @@ __all__ = [
     "GT_MAX_DEPTH",
     "GT_MIN_DEPTH",
     "INTRINSICS_COLUMNS",
+    "POSE_COLUMNS",
     "DepthMetrics",
     "IntrinsicsMetrics",
     "PoseMetrics",
@@ -48,6 +51,7 @@ __all__ = [
     "chain_snippets",
     "depth_errors",
     "focal_tracking",
+    "intrinsics_dict",
     "intrinsics_error",
     "intrinsics_parameters",
     "pred_disp_to_gt_depth",

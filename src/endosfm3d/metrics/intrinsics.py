@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import torch
 from torch import Tensor
 from torchmetrics import Metric
@@ -13,12 +14,23 @@ from torchmetrics.utilities import dim_zero_cat
 INTRINSICS_COLUMNS = ("fx", "fy", "cx", "cy")
 
 
-def intrinsics_parameters(K: Tensor, name: str = "K") -> Tensor:
+def intrinsics_parameters(K: Tensor | np.ndarray, name: str = "K") -> Tensor | np.ndarray:
     """(fx, fy, cx, cy) of pinhole intrinsics: (..., 3, 3) -> (..., 4), in ``INTRINSICS_COLUMNS``
-    order; ``name`` is the argument named in the error for another shape."""
+    order; the one place that reads them out of K.
+
+    Args:
+        K: a tensor or a NumPy array (the result is of the same kind).
+        name: the argument named in the error for another shape.
+    """
     if K.shape[-2:] != (3, 3):
         raise ValueError(f"{name} must be (..., 3, 3), got {tuple(K.shape)}")
-    return torch.stack([K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]], -1)
+    entries = [K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]]
+    return torch.stack(entries, -1) if isinstance(K, Tensor) else np.stack(entries, -1)
+
+
+def intrinsics_dict(K: Tensor | np.ndarray) -> dict[str, float]:
+    """``{"fx": ..., "fy": ..., "cx": ..., "cy": ...}`` of one (3, 3) K, for JSON summaries."""
+    return dict(zip(INTRINSICS_COLUMNS, intrinsics_parameters(K).tolist()))
 
 
 def _percentage_errors(pred: Tensor, gt: Tensor, rescale_focal: bool) -> Tensor:

@@ -21,6 +21,10 @@ from torch import Tensor
 from torchmetrics import Metric
 from torchmetrics.utilities import dim_zero_cat
 
+# the pose metrics of a trajectory in eval's metrics.json and the tables, in this order
+# (validation logs all but ape_sim3_rmse under the same names)
+POSE_COLUMNS = ("snippet_ate", "snippet_ate_std", "ape_sim3_rmse", "rotation_error")
+
 
 def _as_float64(x: Tensor | np.ndarray, name: str, trailing: tuple[int, ...]) -> Tensor:
     t = torch.as_tensor(x).to(torch.float64)
@@ -228,11 +232,11 @@ class PoseMetrics(Metric):
     """Pose errors of one trajectory from its consecutive relative poses.
 
     ``update`` takes batches of relative poses (module convention) with their pair index in
-    the trajectory; ``compute`` orders them by index and returns ``ate_mean`` / ``ate_std``
-    (:func:`snippet_ate_stats`), ``ape_sim3_rmse`` (:func:`ape_sim3_rmse` of the chained
-    trajectories), ``rotation_error`` (mean residual angle of the relative poses, radians),
-    ``snippet_re_mean`` / ``snippet_re_std`` (:func:`snippet_rotation_error_stats`) and
-    ``num_pairs``.
+    the trajectory; ``compute`` orders them by index and returns ``snippet_ate`` /
+    ``snippet_ate_std`` (:func:`snippet_ate_stats`), ``ape_sim3_rmse`` (:func:`ape_sim3_rmse`
+    of the chained trajectories), ``rotation_error`` (mean residual angle of the relative
+    poses, radians), ``snippet_re_mean`` / ``snippet_re_std``
+    (:func:`snippet_rotation_error_stats`) and ``num_pairs``.
 
     Under DDP pass ``pair_index``: a DistributedSampler interleaves pairs across processes and
     pads with repeats. Repeated indices are kept once if their ground truth agrees and rejected
@@ -278,12 +282,12 @@ class PoseMetrics(Metric):
 
     def compute(self) -> dict[str, Tensor]:
         pred, gt = self._ordered_pairs()
-        ate_mean, ate_std = snippet_ate_stats(gt, pred, self.snippet_length)
+        ate, ate_std = snippet_ate_stats(gt, pred, self.snippet_length)
         re_mean, re_std = snippet_rotation_error_stats(gt, pred, self.snippet_length)
         as_tensor = pred.new_tensor
         return {
-            "ate_mean": as_tensor(ate_mean),
-            "ate_std": as_tensor(ate_std),
+            "snippet_ate": as_tensor(ate),
+            "snippet_ate_std": as_tensor(ate_std),
             "ape_sim3_rmse": ape_sim3_rmse(accumulate_trajectory(gt), accumulate_trajectory(pred)),
             "rotation_error": rotation_error(gt, pred),
             "snippet_re_mean": as_tensor(re_mean),

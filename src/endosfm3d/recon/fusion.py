@@ -32,6 +32,7 @@ from endosfm3d.geometry import (
     sample,
     transform_points,
 )
+from endosfm3d.metrics import intrinsics_parameters
 
 log = logging.getLogger(__name__)
 
@@ -235,7 +236,7 @@ class TSDFMesh:
             depth_trunc=self.max_depth,
             convert_rgb_to_intensity=False,
         )
-        fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        fx, fy, cx, cy = intrinsics_parameters(K).tolist()
         # Open3D puts pixel centres at integer coordinates, endosfm3d at j + 0.5
         intrinsic = o3d.camera.PinholeCameraIntrinsic(w, h, fx, fy, cx - 0.5, cy - 0.5)
         extrinsic = invert_pose(c2w.double()).cpu().numpy()

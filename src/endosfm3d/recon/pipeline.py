@@ -67,7 +67,7 @@ from endosfm3d.calibration import IdentifiabilityReport, focal_identifiability
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH, invert_pose, scale_intrinsics
-from endosfm3d.metrics.pose import accumulate_trajectory
+from endosfm3d.metrics import accumulate_trajectory, intrinsics_dict
 from endosfm3d.models.pose.intrinsics_estimate import aggregate_intrinsics
 from endosfm3d.progress import progress_bar
 from endosfm3d.recon import io
@@ -189,10 +189,6 @@ class ReconstructOptions:
     binary_ply: bool = True
     seed: int = 0
     progress: bool = True
-
-
-def _K_dict(K: Tensor) -> dict[str, float]:
-    return {"fx": float(K[0, 0]), "fy": float(K[1, 1]), "cx": float(K[0, 2]), "cy": float(K[1, 2])}
 
 
 def _resize_mask(mask: Tensor, size: tuple[int, int]) -> Tensor:
@@ -383,10 +379,10 @@ def reconstruct(
         if predictor.predicts_intrinsics:
             K_estimate, spread = aggregate_intrinsics(K_pairs)
             intrinsics["per_pair"] = [
-                {"frames": [indices[k], indices[k + 1]], **_K_dict(K)}
+                {"frames": [indices[k], indices[k + 1]], **intrinsics_dict(K)}
                 for k, K in enumerate(K_pairs)
             ]
-            intrinsics["sequence_estimate"] = _K_dict(K_estimate) | {
+            intrinsics["sequence_estimate"] = intrinsics_dict(K_estimate) | {
                 "method": "median over the frame pairs",
                 "spread": spread,
                 "spread_units": (
@@ -400,7 +396,11 @@ def reconstruct(
                 "no K given and the model does not predict K: using fx = fy = 0.8 W, centred"
             )
         K_model = scale_intrinsics(K_native, sx, sy)
-        intrinsics |= {"source": K_origin, "K": _K_dict(K_native), "K_model": _K_dict(K_model)}
+        intrinsics |= {
+            "source": K_origin,
+            "K": intrinsics_dict(K_native),
+            "K_model": intrinsics_dict(K_model),
+        }
         if calibration is not None:
             scale = native_w / width
             intrinsics["calibration"] = calibration.to_dict() | {

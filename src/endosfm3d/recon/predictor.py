@@ -18,6 +18,7 @@ from torch import Tensor, nn
 
 from endosfm3d.batch import Batch
 from endosfm3d.lit_module import SfMLitModule
+from endosfm3d.metrics import intrinsics_parameters
 
 
 class Predictor(Protocol):
@@ -104,24 +105,14 @@ class NetworkPredictor:
         Returns:
             the :class:`~endosfm3d.calibration.VideoCalibration`.
         """
-        from endosfm3d.calibration import calibrate_video
+        from endosfm3d.calibration import calibrate_video, starting_focal
 
-        camera = self.model.camera
-        if initial_focal == "learned":
-            start = float(camera.log_focal.detach().mean().exp())
-        elif initial_focal == "prior":
-            start = float(camera.initial_focal)
-        else:
-            try:
-                start = float(initial_focal)
-            except ValueError:
-                raise ValueError(
-                    f"calibration_initial_focal={initial_focal!r}: expected 'learned', 'prior' "
-                    "or f / W"
-                ) from None
+        start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
         fit = calibrate_video(self.model, frames.to(self.device), start)
         with torch.no_grad():
-            camera.log_focal.fill_(math.log(float(fit.K[0, 0]) / frames.shape[-1]))
+            self.model.camera.log_focal.fill_(
+                math.log(float(intrinsics_parameters(fit.K)[0]) / frames.shape[-1])
+            )
         return fit
 
     def trainable_parameters(self) -> list[nn.Parameter]:

@@ -13,10 +13,10 @@ from pathlib import Path
 import numpy as np
 
 from endosfm3d.callbacks.images import TRAJECTORY_FORMAT
+from endosfm3d.metrics import intrinsics_parameters
 from endosfm3d.recon import io
 
 RECONSTRUCTION_FILES = ("cloud.ply", "trajectory_tum.txt", "intrinsics.json", "reconstruction.json")
-PARAMETERS = ("fx", "fy", "cx", "cy")
 
 
 @dataclass
@@ -148,8 +148,9 @@ def frustum_corners(K: np.ndarray, image_size: tuple[int, int], depth: float) ->
     height, width = image_size
     u = np.array([0.0, width, width, 0.0])
     v = np.array([0.0, 0.0, height, height])
-    x = (u - K[0, 2]) / K[0, 0]
-    y = (v - K[1, 2]) / K[1, 1]
+    fx, fy, cx, cy = intrinsics_parameters(K)
+    x = (u - cx) / fx
+    y = (v - cy) / fy
     return np.stack([x, y, np.ones(4)], 1) * depth
 
 

@@ -26,9 +26,9 @@ import numpy as np
 import viser
 import viser.transforms as vtf
 
+from endosfm3d.metrics import INTRINSICS_COLUMNS, intrinsics_parameters
 from endosfm3d.recon import io
 from endosfm3d.viewer.folders import (
-    PARAMETERS,
     Reconstruction,
     TrainingRun,
     frustum_corners,
@@ -228,11 +228,13 @@ class ReconstructionScene:
             lines += [
                 f"| {p} | {estimate[p]:.2f} | ± {spread[f'{p}_mad_std']:.2f} | "
                 f"{spread[f'{p}_iqr']:.2f} |"
-                for p in PARAMETERS
+                for p in INTRINSICS_COLUMNS
             ]
         else:
             K = intrinsics["K"]
-            lines += ["| | K |", "|---|---|"] + [f"| {p} | {K[p]:.2f} |" for p in PARAMETERS]
+            lines += ["| | K |", "|---|---|"] + [
+                f"| {p} | {K[p]:.2f} |" for p in INTRINSICS_COLUMNS
+            ]
         return "\n".join(lines)
 
     # --------------------------------------------------------------------------- frames
@@ -279,7 +281,7 @@ class ReconstructionScene:
 
     def _frame_markdown(self, position: int) -> str:
         recon = self.recon
-        K = recon.K[position]
+        fx, fy, cx, cy = intrinsics_parameters(recon.K[position])
         depth = io.read_depth_png(recon.depth_path(position))
         valid = depth[depth > 0]
         depth_range = (
@@ -289,7 +291,7 @@ class ReconstructionScene:
         return (
             f"frame **{recon.frame_indices[position]}** ({position + 1} of {len(recon.c2w)}), "
             f"t = {recon.timestamps[position]:.2f} {time_unit}  \n"
-            f"K: fx {K[0, 0]:.1f}, fy {K[1, 1]:.1f}, cx {K[0, 2]:.1f}, cy {K[1, 2]:.1f} px  \n"
+            f"K: fx {fx:.1f}, fy {fy:.1f}, cx {cx:.1f}, cy {cy:.1f} px  \n"
             f"valid depth {depth_range}"
         )
 

@@ -20,6 +20,7 @@ from torch import Tensor
 
 from endosfm3d.data.base import DatasetLayoutError, read_image
 from endosfm3d.data.synthetic.renderer import SequenceConfig, SyntheticSequence, render_sequence
+from endosfm3d.metrics.intrinsics import intrinsics_parameters
 
 # bump whenever rendering changes, so that cached sequences are rendered again
 RENDER_VERSION = 1
@@ -113,10 +114,7 @@ def write_sequence(sequence: SyntheticSequence, root: Path) -> Path:
         cv2.imwrite(str(root / "images" / frame_name(index)), bgr)
         cv2.imwrite(str(root / "depth" / frame_name(index)), depth[0].numpy().astype(np.uint16))
     _write_rows(root / POSES_FILE, sequence.poses.reshape(-1, 16))
-    K = sequence.intrinsics
-    _write_rows(
-        root / INTRINSICS_FILE, torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], -1)
-    )
+    _write_rows(root / INTRINSICS_FILE, intrinsics_parameters(sequence.intrinsics))
     config = sequence.config
     meta = {
         "format": FORMAT,

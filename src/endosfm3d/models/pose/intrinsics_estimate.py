@@ -6,11 +6,10 @@ import torch
 from torch import Tensor
 
 from endosfm3d.geometry import make_intrinsics
+from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
 
 # MAD of a normal distribution times this equals its standard deviation.
 _MAD_TO_STD = 1.4826
-
-PARAMETERS = ("fx", "fy", "cx", "cy")
 
 
 def aggregate_intrinsics(K: Tensor) -> tuple[Tensor, dict[str, float]]:
@@ -33,13 +32,13 @@ def aggregate_intrinsics(K: Tensor) -> tuple[Tensor, dict[str, float]]:
         raise ValueError(f"K must have shape (N, 3, 3) with N >= 1, got {tuple(K.shape)}")
     if not torch.isfinite(K).all():
         raise ValueError("K contains non-finite values")
-    values = torch.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], -1).double()
+    values = intrinsics_parameters(K).double()
     quartiles = torch.quantile(values, values.new_tensor([0.25, 0.5, 0.75]), dim=0)
     median = quartiles[1]
     mad = torch.quantile((values - median).abs(), 0.5, dim=0)
     K_est = make_intrinsics(*median.to(K.dtype).unbind(-1))
     spread: dict[str, float] = {"num_pairs": float(K.shape[0])}
-    for i, name in enumerate(PARAMETERS):
+    for i, name in enumerate(INTRINSICS_COLUMNS):
         spread[f"{name}_mad_std"] = float(_MAD_TO_STD * mad[i])
         spread[f"{name}_iqr"] = float(quartiles[2, i] - quartiles[0, i])
     return K_est, spread
