@@ -171,6 +171,9 @@ def test_resume_checks_the_checkpoint_before_any_work(tmp_path):
     assert list(out.iterdir()) == []
 
 
+# test_files_that_are_no_checkpoint_are_named_with_what_a_valid_one_is covers the message,
+# a text file included, in process
+@pytest.mark.slow
 def test_eval_command_on_a_text_file_exits_non_zero_naming_it(tmp_path):
     (tmp_path / "notes.ckpt").write_text("not a checkpoint")
     done = subprocess.run(

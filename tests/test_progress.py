@@ -119,6 +119,10 @@ def test_enable_progress_bar_false_trains_without_progress_output(tmp_path, caps
     assert not re.search(r"^(train|val): ", out, re.MULTILINE)
 
 
+# the callback choice and its lines are covered by the unit tests above
+# (test_the_training_callback_is_rich_on_a_terminal_lines_otherwise_none_when_disabled,
+# test_line_progress_prints_every_n_steps_and_the_last_count)
+@pytest.mark.slow
 def test_training_with_stdout_in_a_file_leaves_progress_lines_in_it(tmp_path):
     log = tmp_path / "log.txt"
     command = [

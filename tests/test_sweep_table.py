@@ -82,6 +82,10 @@ def synthetic_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("synthetic_cache")
 
 
+# the cells' folder names, the factorial and the table of such folders are covered by
+# test_sweep_subdir_names_the_row_by_its_overrides_and_groups_seeds_below_it,
+# test_ablation_sweep_config_spans_the_factorial and the table tests below
+@pytest.mark.slow
 def test_ablation_multirun_writes_every_cell_and_the_table_holds_their_metrics(
     tmp_path, synthetic_cache
 ):

@@ -18,6 +18,21 @@ UNUSED = re.compile(r"depth\.model\.neck\.fusion_stage\.layers\.0\.residual_laye
 # cancels, so their gradient is zero up to rounding, and Adam turns rounding into a full step
 SOFTMAX_INVARIANT = re.compile(r"pose\.attention\..*\.key\.bias$")
 EXPERIMENTS = sorted(p.stem for p in (Path(CONF_DIR) / "experiment").glob("*.yaml"))
+# The default suite trains the rows that together hold every design axis: the full method
+# (DA2 + DoRA, MHA pose, predicted K, flow), DARES (vector-LoRA, fixed K) and AF-SfMLearner
+# (ResNet-18 depth trained in full, flow, fixed K). The other rows only recombine those axes,
+# and tests/models/test_adapters.py::test_only_trainable_parameters_receive_gradients covers
+# each adapter's frozen and trainable parameters; they run in make test-full.
+SLOW_ROWS = {
+    "dora_mha_fixedK",
+    "endodac",
+    "lora_mha_fixedK",
+    "lora_resnet_fixedK",
+    "lora_resnet_predK",
+    "monodepth2",
+    "synthetic_bench",
+    "synthetic_bench_quick",
+}
 
 
 def _tiny_depth(experiment: str) -> list[str]:
@@ -25,7 +40,14 @@ def _tiny_depth(experiment: str) -> list[str]:
     return ["model/depth=da2_tiny"] if "da2_" in cfg_file else []
 
 
-@pytest.mark.parametrize("experiment", [e for e in EXPERIMENTS if e != "quickstart"])
+@pytest.mark.parametrize(
+    "experiment",
+    [
+        pytest.param(e, marks=pytest.mark.slow) if e in SLOW_ROWS else e
+        for e in EXPERIMENTS
+        if e != "quickstart"
+    ],
+)
 def test_training_steps_move_the_trainable_weights_only(experiment, tmp_path):
     # Two steps: on the first, factors multiplied by a zero-initialised one (LoRA's A under
     # B = 0, the attention behind its zero-initialised output projection) get no gradient.
