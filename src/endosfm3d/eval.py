@@ -42,7 +42,7 @@ from torch.utils.data import DataLoader
 from endosfm3d import batch as keys
 from endosfm3d.checkpoint import check_targets, load_model
 from endosfm3d.data.base import Trajectory, resize_image
-from endosfm3d.geometry import invert_pose, make_intrinsics
+from endosfm3d.geometry import invert_pose, make_intrinsics, scale_intrinsics
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
@@ -211,9 +211,11 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     K = torch.stack([dataset[i][keys.K][0] for i in range(count)])
     # the last frame is no pair's first: its K is the native one, scaled like the others
     native_h, native_w = dataset.load_color(count - 1, 1).shape[-2:]
-    last = dataset.native_intrinsics(count - 1).float().clone()
-    last[0] *= dataset.width / native_w
-    last[1] *= dataset.height / native_h
+    last = scale_intrinsics(
+        dataset.native_intrinsics(count - 1).float(),
+        dataset.width / native_w,
+        dataset.height / native_h,
+    )
     return frames.to(device), torch.cat([K, last[None]])
 
 

@@ -54,6 +54,28 @@ def read_image(path) -> Tensor:
     return torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1).float() / 255.0
 
 
+def read_uint16_image(path, what: str, expected: str, hint: str = "") -> np.ndarray:
+    """A single-channel 16-bit image (a depth map) as stored, (H, W) uint16.
+
+    Args:
+        path: the file.
+        what: what it is, named in the errors ("C3VD depth").
+        expected: what it should be ("a single-channel 16-bit TIFF").
+        hint: appended to the error for another dtype or shape.
+
+    Raises:
+        DatasetLayoutError: the file cannot be read, or is not single-channel 16-bit.
+    """
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None:
+        raise DatasetLayoutError(f"cannot read {what} {path} (missing or corrupt)")
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+        raise DatasetLayoutError(
+            f"{what} {path} should be {expected}, got dtype {raw.dtype} shape {raw.shape}{hint}"
+        )
+    return raw
+
+
 def resize_image(image: Tensor, height: int, width: int) -> Tensor:
     """Area-averaged down- / bilinear up-sampling of a (C, h, w) image."""
     if image.shape[-2:] == (height, width):

@@ -59,6 +59,7 @@ from endosfm3d.data.base import (
     Trajectory,
     folder_contents,
     read_image,
+    read_uint16_image,
 )
 from endosfm3d.data.splits import read_sequence_split, resolve_split_file
 from endosfm3d.geometry.camera import make_intrinsics, scale_intrinsics
@@ -83,15 +84,12 @@ C3VD_CAMERA = ScaramuzzaCamera(
 
 def read_c3vd_depth(path: str | os.PathLike) -> np.ndarray:
     """A C3VD ``*_depth.tiff`` as (H, W) float32 mm, 0 where invalid (0 or 65535 on disk)."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise DatasetLayoutError(f"cannot read C3VD depth {path} (missing or corrupt)")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise DatasetLayoutError(
-            f"C3VD depth {path} should be a single-channel 16-bit TIFF, got dtype {raw.dtype} with "
-            f"shape {raw.shape}; the mm conversion value / 65535 * 100 needs the original 16-bit "
-            "file"
-        )
+    raw = read_uint16_image(
+        path,
+        "C3VD depth",
+        "a single-channel 16-bit TIFF",
+        "; the mm conversion value / 65535 * 100 needs the original 16-bit file",
+    )
     depth = raw.astype(np.float32) * np.float32(DEPTH_SCALE_MM)
     depth[(raw == 0) | (raw == 65535)] = 0.0
     return depth

@@ -25,7 +25,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 import torch
 from torch import Tensor
@@ -36,6 +35,7 @@ from endosfm3d.data.base import (
     SfMDataModule,
     folder_contents,
     read_image,
+    read_uint16_image,
 )
 from endosfm3d.data.folder import natural_key
 from endosfm3d.geometry.camera import make_intrinsics
@@ -66,15 +66,7 @@ def read_hamlyn_intrinsics(path: str | os.PathLike) -> Tensor:
 
 def read_depth_png(path: str | os.PathLike) -> np.ndarray:
     """A 16-bit depth PNG in mm as (H, W) float32 (0 = invalid); errors name the file."""
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None:
-        raise DatasetLayoutError(f"cannot read depth {path} (missing or corrupt)")
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-        raise DatasetLayoutError(
-            f"depth {path} should be a single-channel 16-bit PNG in mm, got dtype {raw.dtype} "
-            f"shape {raw.shape}"
-        )
-    return raw.astype(np.float32)
+    return read_uint16_image(path, "depth", "a single-channel 16-bit PNG in mm").astype(np.float32)
 
 
 @dataclass

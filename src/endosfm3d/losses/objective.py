@@ -170,44 +170,51 @@ class DisparitySmoothness(LossTerm):
         return total / inputs.num_scales
 
 
-class TransformConstraint(LossTerm):
+class _TransformTerm(LossTerm):
+    """A main-step term on the appearance-flow outputs of each source.
+
+    Averaged over the sources and the depth scales; None without a flow model.
+    """
+
+    def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
+        """The term's mean over sources and scales, or None without a flow model."""
+        if inputs.flow is None:
+            return None
+        total = 0.0
+        for out in inputs.flow.values():
+            for s in range(inputs.num_scales):
+                total = total + self.at_scale(inputs, out, s) / len(inputs.flow)
+        return total / inputs.num_scales
+
+    def at_scale(self, inputs: ObjectiveInputs, out, s: int) -> Tensor:
+        """The term for one source's flow outputs ``out`` at scale ``s``."""
+        raise NotImplementedError
+
+
+class TransformConstraint(_TransformTerm):
     """AF-SfMLearner's L_ax, the appearance-flow transform constraint.
 
     Each scale's refined target against the finest registration, mean over sources and
     scales; None without a flow model.
     """
 
-    def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
-        """L_ax, or None without a flow model."""
-        if inputs.flow is None:
-            return None
-        total = 0.0
-        for out in inputs.flow.values():
-            for s in range(inputs.num_scales):
-                total = total + transform_constraint(
-                    out.refined[s], out.registrations[0], out.visibility
-                ) / len(inputs.flow)
-        return total / inputs.num_scales
+    def at_scale(self, inputs, out, s):
+        """The refined target at scale ``s`` against the finest registration."""
+        return transform_constraint(out.refined[s], out.registrations[0], out.visibility)
 
 
-class TransformSmoothness(LossTerm):
+class TransformSmoothness(_TransformTerm):
     """AF-SfMLearner's L_rs, the smoothness of the appearance flow.
 
     Residual-based smoothness of each scale's appearance flow, mean over sources and scales;
     None without a flow model.
     """
 
-    def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
-        """L_rs, or None without a flow model."""
-        if inputs.flow is None:
-            return None
-        total = 0.0
-        for out in inputs.flow.values():
-            for s in range(inputs.num_scales):
-                total = total + residual_smoothness(
-                    out.transforms[s], inputs.target, out.registrations[s], out.visibility
-                ) / len(inputs.flow)
-        return total / inputs.num_scales
+    def at_scale(self, inputs, out, s):
+        """The residual-based smoothness of the appearance flow at scale ``s``."""
+        return residual_smoothness(
+            out.transforms[s], inputs.target, out.registrations[s], out.visibility
+        )
 
 
 class _FlowStepTerm(LossTerm):

@@ -86,7 +86,21 @@ def side_by_side(left: np.ndarray, right: np.ndarray, width: int = PANEL_IMAGE_W
     return cv2.resize(image, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST)
 
 
-class ReconstructionScene:
+class _ServedScene:
+    """What both scenes on a viser server share: its address and its shutdown."""
+
+    server: viser.ViserServer
+
+    @property
+    def url(self) -> str:
+        return f"http://{self.server.get_host()}:{self.server.get_port()}"
+
+    def stop(self) -> None:
+        """Stop the server."""
+        self.server.stop()
+
+
+class ReconstructionScene(_ServedScene):
     """A reconstruction on ``server``; :meth:`set_frame` moves the highlight.
 
     Args:
@@ -311,17 +325,13 @@ class ReconstructionScene:
         serializer.insert_sleep(1.0 / fps)
         return serializer.as_html()
 
-    @property
-    def url(self) -> str:
-        return f"http://{self.server.get_host()}:{self.server.get_port()}"
-
     def stop(self) -> None:
         """Stop the play thread and the server."""
         self._stop.set()
-        self.server.stop()
+        super().stop()
 
 
-class TrainingRunScene:
+class TrainingRunScene(_ServedScene):
     """A training run's validation snippets on ``server``: GT centres (dark) and the aligned
     predictions (one colour per snippet); :meth:`set_validation` picks the validation."""
 
@@ -404,10 +414,3 @@ class TrainingRunScene:
             self.set_validation(index)
             serializer.insert_sleep(1.0 / fps)
         return serializer.as_html()
-
-    @property
-    def url(self) -> str:
-        return f"http://{self.server.get_host()}:{self.server.get_port()}"
-
-    def stop(self) -> None:
-        self.server.stop()
