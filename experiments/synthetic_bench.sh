@@ -7,7 +7,7 @@
 # Environment: OUT (runs/synthetic_bench, or runs/synthetic_bench_quick with QUICK=1), SEEDS
 # (0,1,2), INITS (initial f / W of the learnable rows: 0.533,1.025 = 0.65x and 1.25x the true
 # 0.82), QUICK (1: the 64x80 quick variant), JOBS (2 trainings side by side, one thread each),
-# PYTHON (python).
+# ROWS (uncalibrated,global,fixed,predicted: which intrinsics rows to train), PYTHON (python).
 # A re-launch trains only what is missing (skip_finished=true) and resumes unfinished runs
 # (ckpt_path=auto); runs already evaluated are not evaluated again.
 set -euo pipefail
@@ -18,6 +18,7 @@ OUT=${OUT:-runs/$EXPERIMENT}
 SEEDS=${SEEDS:-0,1,2}
 INITS=${INITS:-0.533,1.025}
 JOBS=${JOBS:-2}
+ROWS=${ROWS:-uncalibrated,global,fixed,predicted}
 PYTHON=${PYTHON:-python}
 # spinning OpenMP threads slow every step badly on shared cores
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
@@ -27,13 +28,17 @@ export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 # sizes one process cannot keep two cores busy)
 rows=()
 IFS=, read -r -a inits <<< "$INITS"
-for init in "${inits[@]}"; do
-  rows+=("model/intrinsics=uncalibrated model.camera.initial_focal=$init")
+IFS=, read -r -a row_names <<< "$ROWS"
+for name in "${row_names[@]}"; do
+  case "$name" in
+    uncalibrated | global)
+      for init in "${inits[@]}"; do
+        rows+=("model/intrinsics=$name model.camera.initial_focal=$init")
+      done ;;
+    fixed | predicted) rows+=("model/intrinsics=$name") ;;
+    *) echo "ROWS: unknown row '$name' (uncalibrated, global, fixed, predicted)" >&2; exit 2 ;;
+  esac
 done
-for init in "${inits[@]}"; do
-  rows+=("model/intrinsics=global model.camera.initial_focal=$init")
-done
-rows+=("model/intrinsics=fixed" "model/intrinsics=predicted")
 train_rows() {  # train_rows ROW...: the rows one after the other
   local row
   for row in "$@"; do

@@ -23,3 +23,7 @@ num_workers: 0
 cache_dir: null
 # shared: one camera films every sequence; per_sequence: each training video its own camera
 cameras: shared
+# true: every epoch trains on num_train_sequences new sequences (epoch e: training seeds
+# e * num_train_sequences ...), rendered as the epoch starts; validation and test stay fixed.
+# Needs trainer.reload_dataloaders_every_n_epochs=1 and cameras=shared
+fresh_train_sequences: false

@@ -6,6 +6,7 @@ import math
 
 import pytest
 import torch
+from torch import Tensor
 
 from endosfm3d import batch as keys
 from endosfm3d.data.base import DatasetLayoutError
@@ -316,3 +317,108 @@ def test_bad_pose_file_names_file_and_line(tmp_path):
     (root / "poses.txt").write_text(lines[0] + "\n1 2 3\n")
     with pytest.raises(DatasetLayoutError, match=r"poses.txt:2: expected 16 numbers"):
         SyntheticDataset([root], 4, 4)
+
+
+def _fresh_module(tmp_path, **overrides) -> SyntheticDataModule:
+    arguments = dict(
+        num_train_sequences=2,
+        num_val_sequences=1,
+        num_test_sequences=1,
+        frames_per_sequence=4,
+        height=8,
+        width=10,
+        batch_size=2,
+        augment=False,
+        cache_dir=str(tmp_path),
+        fresh_train_sequences=True,
+    )
+    return SyntheticDataModule(**{**arguments, **overrides})
+
+
+class _EpochTrainer:
+    """What the DataModule reads of a Trainer: the epoch and the loader reload interval."""
+
+    def __init__(self, epoch: int, reload_every: int = 1):
+        self.current_epoch = epoch
+        self.reload_dataloaders_every_n_epochs = reload_every
+
+
+def _served(module: SyntheticDataModule, split: str) -> Tensor:
+    """Every target frame the ``split`` loader serves, in order (unshuffled)."""
+    dataset = module.dataset(split)
+    return torch.stack([dataset[i][keys.FRAMES][0] for i in range(len(dataset))])
+
+
+def test_fresh_training_sequences_are_new_each_epoch_and_fixed_by_seed_and_epoch(tmp_path):
+    module = _fresh_module(tmp_path)
+    epochs = [{c.seed for c in module.sequence_configs("train", e)} for e in range(4)]
+    assert all(len(seeds) == 2 for seeds in epochs)
+    assert len(set().union(*epochs)) == 8
+    # epoch 0 is the fixed split; the same (seed, epoch) gives the same sequences
+    fixed = _fresh_module(tmp_path / "other", fresh_train_sequences=False)
+    assert module.sequence_configs("train", 0) == fixed.sequence_configs("train")
+    assert fixed.sequence_configs("train", 3) == fixed.sequence_configs("train")
+    again = _fresh_module(tmp_path / "again")
+    assert module.sequence_configs("train", 3) == again.sequence_configs("train", 3)
+    reseeded = _fresh_module(tmp_path, seed=1)
+    assert module.sequence_configs("train", 3) != reseeded.sequence_configs("train", 3)
+    # scenes cycle within every epoch, so each epoch shows both
+    assert [c.scene for c in module.sequence_configs("train", 3)] == ["colon", "abdomen"]
+    for split in ("val", "test"):
+        assert module.sequence_configs(split, 5) == fixed.sequence_configs(split)
+
+
+def test_fresh_training_seeds_never_meet_validation_or_test_seeds(tmp_path):
+    module = _fresh_module(tmp_path, num_val_sequences=3, num_test_sequences=3)
+    train = {c.seed for e in range(50) for c in module.sequence_configs("train", e)}
+    held_out = {c.seed for s in ("val", "test") for c in module.sequence_configs(s)}
+    assert len(train) == 100 and len(held_out) == 6 and not train & held_out
+    with pytest.raises(ValueError, match="index"):
+        module.sequence_configs("train", 2**19)
+
+
+def test_the_training_loader_serves_the_epochs_sequences_and_validation_never_changes(tmp_path):
+    module = _fresh_module(tmp_path)
+    module.prepare_data()
+    served, validation = {}, []
+    for epoch in (0, 1, 2, 1):
+        module.trainer = _EpochTrainer(epoch)
+        loader = module.train_dataloader()
+        assert loader.dataset is module.dataset("train")
+        served[epoch] = _served(module, "train")
+        module.val_dataloader()
+        validation.append(_served(module, "val"))
+        expected = [ensure_sequence(c, tmp_path) for c in module.sequence_configs("train", epoch)]
+        assert module.dataset("train").roots == expected
+    assert not torch.equal(served[0], served[1]) and not torch.equal(served[1], served[2])
+    # back to epoch 1 (a resumed run): the same frames again, read from the cache
+    assert torch.equal(served[1], _served(_resumed_at(tmp_path, 1), "train"))
+    assert all(torch.equal(validation[0], v) for v in validation[1:])
+
+
+def _resumed_at(tmp_path, epoch: int) -> SyntheticDataModule:
+    module = _fresh_module(tmp_path)
+    module.trainer = _EpochTrainer(epoch)
+    module.train_dataloader()
+    return module
+
+
+def test_fresh_training_sequences_need_a_loader_per_epoch_and_shared_cameras(tmp_path):
+    module = _fresh_module(tmp_path)
+    module.trainer = _EpochTrainer(0, reload_every=0)
+    with pytest.raises(ValueError, match="reload_dataloaders_every_n_epochs=1"):
+        module.train_dataloader()
+    with pytest.raises(ValueError, match="cameras=shared"):
+        _fresh_module(tmp_path, cameras="per_sequence")
+
+
+def test_datamodule_passes_the_shared_arguments_to_the_base(tmp_path):
+    module = SyntheticDataModule(
+        cache_dir=str(tmp_path), flip_prob=0.25, jitter=(0.1, 0.1, 0.1, 0.0), eval_batch_size=3
+    )
+    assert (module.height, module.width, module.batch_size, module.num_workers) == (128, 160, 8, 0)
+    assert module.frame_ids == module.test_frame_ids == (0, -1, 1)
+    assert module.eval_batch_size == 3 and module.augment is True
+    arguments = module.sample_arguments("train")
+    assert arguments["flip_prob"] == 0.25 and arguments["jitter"] == (0.1, 0.1, 0.1, 0.0)
+    assert module.sample_arguments("val")["augment"] is False

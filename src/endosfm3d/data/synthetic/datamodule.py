@@ -7,6 +7,7 @@ from pathlib import Path
 
 import torch
 from torch import Tensor
+from torch.utils.data import DataLoader
 
 from endosfm3d import batch as keys
 from endosfm3d.data.base import FrameSequenceDataset, SfMDataModule, Trajectory, read_image
@@ -27,6 +28,13 @@ SPLITS = ("train", "val", "test")
 CAMERA_MODES = ("shared", "per_sequence")
 # seeds of one split are base * 3 + split id, shifted past every sequence index
 _SEQUENCES_PER_SPLIT = 2**20
+
+
+def trajectory_name(index: int, config: SequenceConfig) -> str:
+    """``test{index}_{scene}_{intrinsics}``, the scene suffixed by its camera motion unless it
+    is the default one: e.g. ``test0_colon_fixed``, ``test5_colon-rotating_zoom``."""
+    scene = config.scene if config.motion == "default" else f"{config.scene}-{config.motion}"
+    return f"test{index}_{scene}_{config.intrinsics}"
 
 
 def sequence_seed(seed: int, split: str, index: int) -> int:
@@ -122,11 +130,20 @@ class SyntheticDataModule(SfMDataModule):
     sequence is shared between splits; sequence i of a split shows ``scenes[i % len]`` with
     the intrinsics mode ``intrinsics[i % len]``.
 
+    With ``fresh_train_sequences`` the training split of epoch e is ``num_train_sequences``
+    sequences never seen before, the indices ``e * num_train_sequences + i`` of the training
+    seeds (epoch 0 is the fixed split), so a run trains on as many distinct videos as it has
+    epochs instead of repeating a few until it fits their noise. An epoch's sequences depend
+    on (``seed``, epoch) only, which keeps a resumed run exact; validation and test stay
+    fixed. They are rendered when their epoch starts, in the training process, and kept in
+    the cache like the others. The trainer must build the training loader anew every epoch
+    (``trainer.reload_dataloaders_every_n_epochs=1``).
+
     Args:
         scenes: scene names ("colon", "abdomen") to cycle through.
-        num_train_sequences, num_val_sequences, num_test_sequences: sequences per split.
+        num_train_sequences, num_val_sequences, num_test_sequences: sequences per split (per
+            epoch for the training split with ``fresh_train_sequences``).
         frames_per_sequence: frames of every sequence.
-        height, width: render size (also the network input size).
         intrinsics: "fixed", "offcentre" or "zoom" (see :class:`SequenceConfig`), or a list
             of modes to cycle through: ``[fixed, fixed, zoom, zoom]`` with two scenes gives
             every (scene, mode) pair.
@@ -136,15 +153,21 @@ class SyntheticDataModule(SfMDataModule):
         vignetting: render radial vignetting.
         supersampling: rays per pixel side (odd; see :class:`SequenceConfig`).
         seed: base seed of all splits.
-        frame_ids: offsets of the frames in a sample, target (0) first.
-        num_scales: pyramid levels of K in a sample.
-        augment: colour jitter and flips on the training split.
-        batch_size, num_workers, eval_batch_size: see :class:`SfMDataModule`.
         cache_dir: where rendered sequences are kept (default ~/.cache/endosfm3d/synthetic).
         cameras: "shared": every sequence is filmed by one camera (samples carry no camera
             id); "per_sequence": training sequence i is camera i (a learnable camera then
             calibrates each training video on its own, ``model.camera.num_cameras`` =
             ``num_train_sequences``) and validation / test sequences are unseen cameras (-1).
+        fresh_train_sequences: new training sequences every epoch (see above); needs
+            ``cameras="shared"``, since a per-sequence camera would film another video every
+            epoch.
+        height, width: render size (also the network input size).
+        batch_size, num_workers, frame_ids: as :class:`SfMDataModule`'s, with defaults for
+            a CPU.
+        test_frame_ids: frame offsets of test samples; None for ``frame_ids`` (the test
+            split is scored like the validation split).
+        **kwargs: the other arguments every dataset shares (scales, augmentation, eval
+            batch size), see :class:`SfMDataModule`.
     """
 
     def __init__(
@@ -154,24 +177,33 @@ class SyntheticDataModule(SfMDataModule):
         num_val_sequences: int = 2,
         num_test_sequences: int = 2,
         frames_per_sequence: int = 40,
-        height: int = 128,
-        width: int = 160,
         intrinsics: Sequence[str] | str = "fixed",
         motions: Sequence[str] | str = "default",
         specular: bool = True,
         vignetting: bool = True,
         supersampling: int = 1,
         seed: int = 0,
-        frame_ids: Sequence[int] = (0, -1, 1),
-        num_scales: int = 4,
-        augment: bool = True,
-        batch_size: int = 8,
-        num_workers: int = 0,
-        eval_batch_size: int | None = None,
         cache_dir: str | None = None,
         cameras: str = "shared",
+        fresh_train_sequences: bool = False,
+        *,
+        height: int = 128,
+        width: int = 160,
+        batch_size: int = 8,
+        num_workers: int = 0,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        test_frame_ids: Sequence[int] | None = None,
+        **kwargs,
     ):
-        super().__init__(batch_size, num_workers, eval_batch_size)
+        super().__init__(
+            batch_size,
+            num_workers,
+            height=height,
+            width=width,
+            frame_ids=frame_ids,
+            test_frame_ids=frame_ids if test_frame_ids is None else test_frame_ids,
+            **kwargs,
+        )
         self.scenes = (scenes,) if isinstance(scenes, str) else tuple(scenes)
         if not self.scenes:
             raise ValueError("scenes must name at least one scene")
@@ -181,7 +213,6 @@ class SyntheticDataModule(SfMDataModule):
             "test": num_test_sequences,
         }
         self.frames_per_sequence = frames_per_sequence
-        self.height, self.width = height, width
         self.intrinsics = (intrinsics,) if isinstance(intrinsics, str) else tuple(intrinsics)
         if not self.intrinsics:
             raise ValueError("intrinsics must name at least one mode")
@@ -191,18 +222,28 @@ class SyntheticDataModule(SfMDataModule):
         self.specular, self.vignetting = specular, vignetting
         self.supersampling = supersampling
         self.seed = seed
-        self.frame_ids = tuple(frame_ids)
-        self.num_scales = num_scales
-        self.augment = augment
         self.cache_dir = cache_dir
         if cameras not in CAMERA_MODES:
             raise ValueError(f"data.cameras must be one of {CAMERA_MODES}, got {cameras!r}")
+        if fresh_train_sequences and cameras != "shared":
+            raise ValueError(
+                "data.fresh_train_sequences needs data.cameras=shared: with per_sequence "
+                "cameras, camera i would film another video every epoch"
+            )
         self.cameras = cameras
+        self.fresh_train_sequences = fresh_train_sequences
+        self._train_epoch = 0
         # fail on bad arguments at construction rather than at the first dataloader
         self.sequence_configs("train")
 
-    def sequence_configs(self, split: str) -> list[SequenceConfig]:
-        """Configs of the sequences of ``split`` (validates every argument)."""
+    def sequence_configs(self, split: str, epoch: int = 0) -> list[SequenceConfig]:
+        """Configs of the sequences of ``split`` (validates every argument).
+
+        ``epoch`` picks the training sequences of that epoch with ``fresh_train_sequences``;
+        it is ignored otherwise and for validation and test.
+        """
+        count = self.num_sequences[split]
+        first = epoch * count if split == "train" and self.fresh_train_sequences else 0
         return [
             SequenceConfig(
                 scene=self.scenes[index % len(self.scenes)],
@@ -214,34 +255,50 @@ class SyntheticDataModule(SfMDataModule):
                 specular=self.specular,
                 vignetting=self.vignetting,
                 supersampling=self.supersampling,
-                seed=sequence_seed(self.seed, split, index),
+                seed=sequence_seed(self.seed, split, first + index),
             )
-            for index in range(self.num_sequences[split])
+            for index in range(count)
         ]
+
+    def _configs(self, split: str) -> list[SequenceConfig]:
+        """The sequences ``split`` serves now: the current epoch's for training."""
+        return self.sequence_configs(split, self._train_epoch if split == "train" else 0)
 
     def prepare_data(self) -> None:
         for split in SPLITS:
-            for config in self.sequence_configs(split):
+            for config in self._configs(split):
                 ensure_sequence(config, self.cache_dir)
 
     def make_dataset(self, split: str) -> SyntheticDataset:
-        roots = [ensure_sequence(c, self.cache_dir) for c in self.sequence_configs(split)]
-        return SyntheticDataset(
-            roots,
-            self.height,
-            self.width,
-            frame_ids=self.frame_ids,
-            num_scales=self.num_scales,
-            augment=self.augment and split == "train",
-            cameras=self.camera_ids(split),
-        )
+        sample_arguments = self.sample_arguments(split)  # refuses an unknown split first
+        roots = [ensure_sequence(c, self.cache_dir) for c in self._configs(split)]
+        return SyntheticDataset(roots, cameras=self.camera_ids(split), **sample_arguments)
+
+    def train_dataloader(self) -> DataLoader:
+        """The training loader; with ``fresh_train_sequences``, over the sequences of the
+        trainer's current epoch (epoch 0 without a trainer)."""
+        if self.fresh_train_sequences:
+            epoch = 0
+            if self.trainer is not None:
+                if self.trainer.reload_dataloaders_every_n_epochs != 1:
+                    raise ValueError(
+                        "data.fresh_train_sequences=true needs "
+                        "trainer.reload_dataloaders_every_n_epochs=1, or every epoch would "
+                        "train on the sequences of the epoch the loader was built in"
+                    )
+                epoch = self.trainer.current_epoch
+            if epoch != self._train_epoch:
+                self._train_epoch = epoch
+                self.datasets.pop("train", None)
+        return super().train_dataloader()
 
     def camera_videos(self, split: str = "train") -> dict[int, list[Tensor]]:
         """The frames (N, 3, H, W) of every video of ``split`` by the camera that filmed it
-        (camera 0 for all with shared cameras), for self-calibration rounds."""
+        (camera 0 for all with shared cameras), for self-calibration rounds; the training
+        videos are the current epoch's."""
         videos: dict[int, list[Tensor]] = {}
         ids = self.camera_ids(split) or [0] * self.num_sequences[split]
-        for camera, config in zip(ids, self.sequence_configs(split)):
+        for camera, config in zip(ids, self._configs(split)):
             root = ensure_sequence(config, self.cache_dir)
             frames = torch.stack(
                 [read_image(root / "images" / frame_name(i)) for i in range(config.num_frames)]
@@ -250,10 +307,11 @@ class SyntheticDataModule(SfMDataModule):
         return videos
 
     def camera_intrinsics(self, split: str = "train") -> dict[int, Tensor]:
-        """The true K (3, 3) of the first frame of each camera's first video of ``split``."""
+        """The true K (3, 3) of the first frame of each camera's first video of ``split``
+        (the current epoch's training videos)."""
         truths: dict[int, Tensor] = {}
         ids = self.camera_ids(split) or [0] * self.num_sequences[split]
-        for camera, config in zip(ids, self.sequence_configs(split)):
+        for camera, config in zip(ids, self._configs(split)):
             root = ensure_sequence(config, self.cache_dir)
             truths.setdefault(camera, read_intrinsics(root / INTRINSICS_FILE)[0])
         return truths
@@ -269,7 +327,8 @@ class SyntheticDataModule(SfMDataModule):
         """Every test sequence as a pose-protocol trajectory of consecutive frame pairs.
 
         ``K`` is the sequence's K when it is constant (fixed / offcentre modes) and None for
-        zooming sequences, whose intrinsics are scored per frame instead.
+        zooming sequences, whose intrinsics are scored per frame instead. Names are
+        :func:`trajectory_name`'s.
         """
         trajectories = []
         for index, config in enumerate(self.sequence_configs("test")):
@@ -279,5 +338,5 @@ class SyntheticDataModule(SfMDataModule):
             gt_relative = relative_pose(poses[:-1], poses[1:])
             Ks = dataset.intrinsics[0]
             K = Ks[0] if torch.allclose(Ks, Ks[:1].expand_as(Ks)) else None
-            trajectories.append(Trajectory(f"test{index}_{config.scene}", dataset, gt_relative, K))
+            trajectories.append(Trajectory(trajectory_name(index, config), dataset, gt_relative, K))
         return trajectories
