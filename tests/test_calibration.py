@@ -85,6 +85,8 @@ def test_a_frozen_camera_is_bit_identical_for_its_frozen_steps_then_moves(tmp_pa
         [
             "+experiment=quickstart",
             "model/intrinsics=global",
+            # this test's own Trainer builds the loader once
+            "data.fresh_train_sequences=false",
             "model.camera.freeze_steps=3",
             "model.camera.lr=0.05",
             "trainer.max_steps=5",
