@@ -243,28 +243,30 @@ def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
             )
             by_scene[scene].append(report.to_dict())
         cache.write_text(json.dumps(by_scene, indent=2) + "\n")
-    lines = [
-        "| scene | residual of a 5 % focal error (px) | focal tolerance (%) "
-        "| rotation per pair (deg) | "
-        + " | ".join(f"f % ({label})" for label in sorted({k.split(" | ")[0] for k in summary}))
-        + " |",
-    ]
     labels = sorted({k.split(" | ")[0] for k in summary})
-    lines.append("|---|---|---|---|" + "---|" * len(labels))
+    header = [
+        "scene",
+        "residual of a 5 % focal error (px)",
+        "focal tolerance (%)",
+        "rotation per pair (deg)",
+        *(f"f % ({label})" for label in labels),
+    ]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for scene in SCENES:
         reports = by_scene.get(scene, [])
         if not reports:
             continue
-        errors = [
-            _mean_std(summary.get(f"{label} | {scene}", {}).get("fx_err", [])) for label in labels
+        cells = [
+            scene,
+            f"{statistics.fmean(r['residual_px'] for r in reports):.4f}",
+            f"{statistics.fmean(r['focal_tolerance'] for r in reports):.1f}",
+            f"{statistics.fmean(r['rotation_deg'] for r in reports):.2f}",
+            *(
+                _mean_std(summary.get(f"{label} | {scene}", {}).get("fx_err", []))
+                for label in labels
+            ),
         ]
-        lines.append(
-            f"| {scene} | {statistics.fmean(r['residual_px'] for r in reports):.4f} | "
-            f"{statistics.fmean(r['focal_tolerance'] for r in reports):.1f} | "
-            f"{statistics.fmean(r['rotation_deg'] for r in reports):.2f} | "
-            + " | ".join(errors)
-            + " |"
-        )
+        lines.append("| " + " | ".join(cells) + " |")
     (out / "identifiability.md").write_text("\n".join(lines) + "\n")
 
 
