@@ -25,7 +25,11 @@ specular: false
 vignetting: false
 # anti-aliased frames: one ray per pixel aliases the texture's fine detail
 supersampling: 3
-frame_ids: [0, -3, 3]
+# +-1 gives the untrained nets a warp that beats the identity (with (0, -3, 3) alone the
+# automask left depth without gradient: fixed-K AbsRel stayed at the untrained 0.2538 for 816
+# steps); +-3 carries more of the rotation that identifies f. 120-step probes from random
+# weights: (0, -1, 1) 0.2524 -> 0.2142, these five 0.2538 -> 0.2300, (0, -3, 3) unchanged
+frame_ids: [0, -3, -1, 1, 3]
 cameras: per_sequence
 seed: 0
 augment: false
