@@ -1,5 +1,6 @@
 # @package _global_
-# The README's main job: about 9 minutes on 2 CPU cores on the built-in synthetic data, AbsRel before/after.
+# The README's main job: about 9 minutes on 2 CPU cores on the built-in synthetic data, AbsRel
+# before/after.
 # Every epoch trains on 4 sequences rendered for it (data.fresh_train_sequences: 48 distinct
 # training videos over the run, validation on 2 fixed ones); with the 4 sequences of the fixed
 # split repeated instead, validation AbsRel rose after the first third of the run. The lr drops

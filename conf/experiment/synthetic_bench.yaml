@@ -1,10 +1,10 @@
 # @package _global_
 # The synthetic self-calibration benchmark (bash experiments/synthetic_bench.sh): ResNet-18
-# depth and pose, no flow nets, Monodepth2 loss, frames (0, -3, -1, +1, +3), 8 epochs of 204 steps at
-# 128x160. Its rows are the intrinsics axis: model/intrinsics=fixed (the reference), predicted (the paper's per-pair
-# head), global (one camera per video by gradient descent), uncalibrated (the shipped
-# self-calibration), each from model.camera.initial_focal (0.533 = 0.65 x and 1.025 = 1.25 x the
-# true 0.82).
+# depth and pose, no flow nets, Monodepth2 loss, frames (0, -3, -1, +1, +3), 8 epochs of 204
+# steps at 128x160. Its rows are the intrinsics axis: model/intrinsics=fixed (the reference),
+# predicted (the paper's per-pair head), global (one camera per video by gradient descent),
+# uncalibrated (the shipped self-calibration), each from model.camera.initial_focal (0.533 =
+# 0.65 x and 1.025 = 1.25 x the true 0.82).
 defaults:
   - override /data: synthetic_bench
   - override /model/depth: resnet18
