@@ -88,6 +88,7 @@ def main(argv: list[str] | None = None) -> None:
                 "fx_err": 100 * abs(fx / float(K_true[0, 0]) - 1),
                 "source": intrinsics["source"],
                 "focal_tolerance": report["focal_tolerance"],
+                "pair_spread": report["pair_spread"],
                 "determined": report["determined"],
             }
             rows.append(row)

@@ -28,6 +28,22 @@ class GroundTruthDepth(nn.Module):
         return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
 
 
+class DistortedDepth(GroundTruthDepth):
+    """GT depth raised to ``exponent`` about its median: the shape of the scene wrong, its
+    median right (what a poorly trained depth net gives)."""
+
+    def __init__(self, sequence, exponent: float):
+        super().__init__(sequence)
+        self.exponent = exponent
+
+    def forward(self, images):
+        disparity = super().forward(images)[0]
+        depth = 1 / (disparity * (1 / MIN_DEPTH - 1 / MAX_DEPTH) + 1 / MAX_DEPTH)
+        median = depth.median()
+        depth = (depth / median) ** self.exponent * median
+        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+
+
 class ObservedMotion(nn.Module):
     """The true motion of a pair in image units at ``reference_focal``: what a pose net
     trained on the video's flow predicts, whatever focal length the caller assumes."""

@@ -3,16 +3,23 @@ test-time calibration of one video, on exact synthetic geometry."""
 
 from __future__ import annotations
 
+import json
 import math
 
 import pytest
 import torch
-from calibration_oracles import GroundTruthDepth, ObservedMotion
+from calibration_oracles import DistortedDepth, GroundTruthDepth, ObservedMotion
 from config_helpers import compose_train
 from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
-from endosfm3d.calibration import calibrate_video, focal_identifiability, frame_zoom
+from endosfm3d.calibration import (
+    IdentifiabilityReport,
+    calibrate_video,
+    focal_identifiability,
+    frame_zoom,
+    profile_minima,
+)
 from endosfm3d.data.synthetic import SequenceConfig, render_sequence
 from endosfm3d.geometry import relative_pose, warp_image
 from endosfm3d.lit_module import SfMLitModule
@@ -220,3 +227,136 @@ def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_
     assert abs(error) < 0.02, f"focal {float(fit.K[0, 0]):.2f} px, true {true * 80:.2f} px"
     assert fit.loss_last < fit.loss_first
     assert math.isfinite(fit.identifiability.residual_px)
+    # exact depth: the pairs agree, and the result counts as a measurement
+    report = fit.identifiability
+    assert report.determined, report.message
+    assert report.num_fitted_pairs == len(fit.pair_focals) == 16
+    assert report.pair_spread < 10 and report.pairs_at_edge <= 1
+
+
+def test_a_wrong_depth_map_makes_the_calibration_not_determined():
+    # depth^0.5 about its median: the loss still curves sharply in f (the geometry alone
+    # would rate f determined to about +-7 %), but the fitted focal is off and the pairs
+    # disagree, so the report must not present it as a measurement
+    sequence = _render("colon", "rotating", seed=5, frames=16)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    model = SfMLitModule(
+        DistortedDepth(sequence, exponent=0.5),
+        ObservedMotion(sequence, true * 0.7),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    fit = calibrate_video(model, sequence.images, true * 0.7, gaps=[1, 3], max_pairs=16)
+    report = fit.identifiability
+    assert report.focal_tolerance < report.max_tolerance
+    assert not report.determined
+    assert report.pair_spread > 20
+    assert "pairs disagree" in report.message
+    assert report.to_dict()["pair_spread"] == pytest.approx(report.pair_spread)
+
+
+def _geometry_report(determined: bool = True) -> IdentifiabilityReport:
+    return IdentifiabilityReport(
+        relative_change=0.05,
+        residual_px=0.04,
+        residual_px_per_pair=[0.04],
+        focal_tolerance=6.0,
+        threshold_px=0.05,
+        max_tolerance=25.0,
+        determined=determined,
+        num_pairs=1,
+        num_points=500,
+        rotation_deg=3.0,
+        message="focal length determined",
+    )
+
+
+def test_pair_spread_is_the_robust_standard_deviation_of_the_pairs_focals():
+    focals = [100.0, 102.0, 98.0, 101.0, 130.0]
+    logs = [math.log(f) for f in focals]
+    median = sorted(logs)[2]
+    mad = sorted(abs(x - median) for x in logs)[2]
+    report = _geometry_report().with_pair_fits(focals, pairs_at_edge=0)
+    assert report.pair_spread == pytest.approx(100 * 1.4826 * mad)
+    assert report.determined and report.num_fitted_pairs == 5
+    # a spread over the limit, or too many minima at the search edge, is not a measurement
+    assert not _geometry_report().with_pair_fits(focals, 0, max_spread=1.0).determined
+    edge = _geometry_report().with_pair_fits(focals, pairs_at_edge=2)
+    assert not edge.determined and "2 of 5 at the edge" in edge.message
+    # agreement cannot make determined a video whose geometry does not determine f
+    assert not _geometry_report(determined=False).with_pair_fits(focals, 0).determined
+
+
+def test_profile_minima_finds_the_vertex_between_grid_points_and_flags_the_edges():
+    grid = torch.linspace(-0.4, 0.4, 9, dtype=torch.float64)
+    centres = torch.tensor([0.013, -0.21, 0.9, -0.9], dtype=torch.float64)
+    losses = (grid[:, None] - centres[None]) ** 2 + 1.0
+    vertex, at_edge = profile_minima(grid, losses)
+    torch.testing.assert_close(vertex[:2], centres[:2])
+    assert at_edge.tolist() == [False, False, True, True]
+    torch.testing.assert_close(vertex[2:], torch.tensor([0.4, -0.4], dtype=torch.float64))
+
+
+class _CameraVideos:
+    """A datamodule stand-in: one camera filming one video, with its true K."""
+
+    def __init__(self, sequence):
+        self.sequence = sequence
+
+    def camera_videos(self):
+        return {0: [self.sequence.images]}
+
+    def camera_intrinsics(self):
+        return {0: self.sequence.intrinsics[0]}
+
+
+def _calibration_round(tmp_path, depth_net, sequence, start: float):
+    from types import SimpleNamespace
+
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    model = SfMLitModule(
+        depth_net,
+        ObservedMotion(sequence, start),
+        intrinsics="global",
+        camera=PinholeCamera(initial_focal=start, lr=None),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    )
+    trainer = SimpleNamespace(
+        current_epoch=0,
+        max_epochs=1,
+        global_step=10,
+        datamodule=_CameraVideos(sequence),
+        log_dir=str(tmp_path),
+        default_root_dir=str(tmp_path),
+    )
+    CameraCalibration(start=0.0).on_train_epoch_end(trainer, model)
+    rounds = json.loads((tmp_path / "calibration.json").read_text())
+    return model, rounds
+
+
+def test_a_calibration_round_moves_the_camera_to_its_video_s_focal(tmp_path):
+    sequence = _render("colon", "rotating", seed=5, frames=16)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    start = true * 0.85
+    model, rounds = _calibration_round(tmp_path, GroundTruthDepth(sequence), sequence, start)
+    entry = rounds[0]["cameras"]["0"]
+    assert entry["before"] == pytest.approx(start, rel=1e-5)
+    assert entry["determined"] == [True]
+    assert float(model.camera.log_focal[0].exp()) == pytest.approx(entry["after"], rel=1e-6)
+    assert abs(entry["error_percent"]) < 3, entry
+    assert entry["true"] == pytest.approx(true)
+
+
+def test_a_calibration_round_keeps_a_camera_whose_fit_is_not_a_measurement(tmp_path):
+    # a depth net that is still wrong: the pairs disagree, so the camera must not move
+    sequence = _render("colon", "rotating", seed=5, frames=16)
+    start = float(sequence.intrinsics[0, 0, 0]) / 80 * 0.85
+    depth_net = DistortedDepth(sequence, exponent=0.5)
+    model, rounds = _calibration_round(tmp_path, depth_net, sequence, start)
+    entry = rounds[0]["cameras"]["0"]
+    assert entry["determined"] == [False]
+    # the pairs' own minima scatter, or pile at the edge of the search (0.7x-1.4x)
+    spread, at_edge = entry["pair_spread_percent"][0], entry["pairs_at_edge"][0]
+    assert spread > 15 or at_edge > 16 / 4, (spread, at_edge)
+    assert entry["after"] == entry["before"]
+    assert float(model.camera.log_focal[0].exp()) == pytest.approx(start, rel=1e-6)

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import torch
 from torch import Tensor
@@ -38,6 +38,14 @@ from endosfm3d.models.pose import image_unit_factors
 DEFAULT_THRESHOLD_PX = 0.05
 # focal tolerances above this (%) are reported as "not determined by this video"
 DEFAULT_MAX_TOLERANCE = 25.0
+# A calibration whose frame pairs disagree by more than this (robust standard deviation of
+# their focal estimates, %) or whose search edge holds the minimum of more than this fraction
+# of pairs is not a measurement. Measured on a 16-frame rotating colon video at 64x80: with
+# exact depth the pairs spread by 4.5-9.6 % with at most 1 of 16 minima at the edge; with the
+# depth distorted (depth^0.5 or depth^2, median kept) by 26-62 % with 2-12 at the edge, while
+# the curvature of the loss alone still rated f "determined to about +-6-9 %".
+DEFAULT_MAX_SPREAD = 15.0
+DEFAULT_MAX_EDGE_FRACTION = 0.25
 
 
 @dataclass
@@ -55,6 +63,12 @@ class IdentifiabilityReport:
         num_pairs, num_points: pairs and correspondences used.
         rotation_deg: mean rotation angle of the pairs (degrees).
         message: one line for logs and reports.
+        pair_spread: after a calibration (:meth:`with_pair_fits`), the robust standard
+            deviation (1.4826 x median absolute deviation, %) of the focal lengths that the
+            frame pairs give one by one; NaN before.
+        pairs_at_edge: of those pairs, how many have their best focal at the edge of the
+            search (no minimum inside it).
+        num_fitted_pairs: pairs the calibration fitted one by one (0 before).
     """
 
     relative_change: float
@@ -68,11 +82,62 @@ class IdentifiabilityReport:
     num_points: int
     rotation_deg: float
     message: str
+    pair_spread: float = math.nan
+    pairs_at_edge: int = 0
+    num_fitted_pairs: int = 0
+
+    def with_pair_fits(
+        self,
+        pair_focals: Sequence[float],
+        pairs_at_edge: int,
+        max_spread: float = DEFAULT_MAX_SPREAD,
+        max_edge_fraction: float = DEFAULT_MAX_EDGE_FRACTION,
+    ) -> IdentifiabilityReport:
+        """This report, checked against the focal lengths the frame pairs give one by one.
+
+        The curvature of the loss (``focal_tolerance``) says how sharply a focal error is
+        seen *if the depth and motion are right*; it cannot see a depth map that is wrong,
+        which moves the minimum without flattening it. Pairs see different parts of the
+        scene, so a wrong depth moves their minima apart: the calibration is a measurement
+        only when the pairs agree (spread at most ``max_spread`` %) and locate their minima
+        inside the search (at most ``max_edge_fraction`` at its edge).
+
+        Args:
+            pair_focals: each fitted pair's best focal (any unit: only ratios count).
+            pairs_at_edge: how many of them lie at the edge of the search.
+        """
+        log_focals = torch.tensor([math.log(f) for f in pair_focals], dtype=torch.float64)
+        if len(log_focals) == 0:
+            raise ValueError("with_pair_fits needs the focal of at least one pair")
+        deviation = (log_focals - log_focals.median()).abs().median()
+        spread = 100.0 * 1.4826 * float(deviation)
+        consistent = spread <= max_spread and pairs_at_edge <= max_edge_fraction * len(pair_focals)
+        message = self.message
+        if self.determined and not consistent:
+            message = (
+                f"focal length NOT determined: the frame pairs disagree (their focal lengths "
+                f"spread by {spread:.0f} %, {pairs_at_edge} of {len(pair_focals)} at the edge "
+                f"of the search; a measurement needs at most {max_spread:.0f} % and "
+                f"{max_edge_fraction:.0%}), which is what a wrong depth map does, although a "
+                f"{100 * self.relative_change:.0f} % focal error would be visible on this "
+                f"video's geometry ({self.residual_px:.3f} px). The reported focal length is "
+                "not a measurement."
+            )
+        elif self.determined:
+            message = f"{message}; the frame pairs agree to {spread:.1f} %"
+        return replace(
+            self,
+            determined=self.determined and consistent,
+            message=message,
+            pair_spread=spread,
+            pairs_at_edge=int(pairs_at_edge),
+            num_fitted_pairs=len(pair_focals),
+        )
 
     def to_dict(self) -> dict:
         """JSON-ready: an infinite tolerance (nothing determined at all) becomes None."""
         values = asdict(self)
-        for key in ("focal_tolerance", "rotation_deg"):
+        for key in ("focal_tolerance", "rotation_deg", "pair_spread"):
             if not math.isfinite(values[key]):
                 values[key] = None
         return values
@@ -298,7 +363,11 @@ class VideoCalibration:
         loss_first, loss_last: photometric loss before and after the fit.
         steps: Adam steps taken.
         profile: (f / W, photometric loss) of the profile search, motion re-fitted at each.
-        identifiability: the report for the fitted geometry (see :func:`focal_identifiability`).
+        identifiability: the report for the fitted geometry (see :func:`focal_identifiability`),
+            checked against the pairs' own focal lengths
+            (:meth:`IdentifiabilityReport.with_pair_fits`).
+        pair_focals: the best focal length (pixels) of every fitted pair on its own, from the
+            profile search.
     """
 
     K: Tensor
@@ -309,6 +378,7 @@ class VideoCalibration:
     steps: int
     identifiability: IdentifiabilityReport
     profile: list[tuple[float, float]]
+    pair_focals: list[float]
 
     def to_dict(self) -> dict:
         return {
@@ -319,6 +389,7 @@ class VideoCalibration:
             "loss_last": self.loss_last,
             "steps": self.steps,
             "profile": [list(p) for p in self.profile],
+            "pair_focals": list(self.pair_focals),
             "identifiability": self.identifiability.to_dict(),
         }
 
@@ -367,6 +438,33 @@ def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) 
     return profile - profile.mean()
 
 
+def profile_minima(log_focals: Tensor, losses: Tensor) -> tuple[Tensor, Tensor]:
+    """Where each profile of a focal search has its minimum.
+
+    Args:
+        log_focals: (S,) the searched log focal lengths, increasing.
+        losses: (S, P) the loss of each of P profiles (frame pairs) at each focal.
+
+    Returns:
+        (P,) log focal of each minimum (a parabola through the lowest point and its two
+        neighbours, so between grid points), and (P,) whether the lowest point is the first
+        or last of the search: a minimum at the edge is not located by the search.
+    """
+    lowest = losses.argmin(0)
+    at_edge = (lowest == 0) | (lowest == len(log_focals) - 1)
+    middle = lowest.clamp(1, len(log_focals) - 2)
+    columns = torch.arange(losses.shape[1])
+    x0, x1, x2 = (log_focals[middle + k] for k in (-1, 0, 1))
+    y0, y1, y2 = (losses[middle + k, columns] for k in (-1, 0, 1))
+    # vertex of the parabola through (x0, y0), (x1, y1), (x2, y2)
+    numerator = (x1 - x0) ** 2 * (y1 - y2) - (x1 - x2) ** 2 * (y1 - y0)
+    denominator = (x1 - x0) * (y1 - y2) - (x1 - x2) * (y1 - y0)
+    curved = denominator.abs() > 1e-12
+    vertex = x1 - 0.5 * numerator / torch.where(curved, denominator, torch.ones_like(x1))
+    vertex = torch.where(curved, vertex.clamp(x0, x2), x1)
+    return torch.where(at_edge, log_focals[lowest], vertex), at_edge
+
+
 def starting_focal(model, choice: str | float, key: str) -> float:
     """f / W where a test-time calibration of ``model``'s learnable camera starts.
 
@@ -401,6 +499,8 @@ def calibrate_video(
     batch_size: int = 8,
     threshold_px: float = DEFAULT_THRESHOLD_PX,
     max_tolerance: float = DEFAULT_MAX_TOLERANCE,
+    max_spread: float = DEFAULT_MAX_SPREAD,
+    max_edge_fraction: float = DEFAULT_MAX_EDGE_FRACTION,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -429,6 +529,8 @@ def calibrate_video(
         max_pairs: at most this many pairs, spread evenly over the video, enter the fit.
         batch_size: frames per network call.
         threshold_px, max_tolerance: see :func:`focal_identifiability`.
+        max_spread, max_edge_fraction: see :meth:`IdentifiabilityReport.with_pair_fits`;
+            the profile search gives every pair's own best focal as well.
     """
     import torch.nn.functional as F
 
@@ -493,11 +595,14 @@ def calibrate_video(
 
     masks: dict[float, Tensor] = {}
 
-    def loss_at(log_focal: Tensor, scale: float = 1.0) -> Tensor:
+    def loss_at(log_focal: Tensor, scale: float = 1.0, per_pair: bool = False) -> Tensor:
         target, source, depth = levels[scale]
         T, K_t, K_s = geometry(log_focal, scale)
         warped, _ = warp_image(source, depth, T, K_t, K_s)
         error = photometric_error(warped, target, ssim_alpha)
+        if per_pair:
+            mask = masks[scale].expand_as(error)
+            return (error * mask).sum((1, 2, 3)) / mask.sum((1, 2, 3)).clamp_min(1e-7)
         return masked_mean(error, masks[scale])
 
     # One mask per level for the whole fit: the pixels that stay inside the source at every
@@ -532,7 +637,7 @@ def calibrate_video(
         loss_first = float(loss_at(start))
     descend(motion_only(), start, motion_steps, 0.5)
     fitted_motion = (rot.detach().clone(), trans.detach().clone())
-    profile = []
+    profile, pair_profiles = [], []
     for factor in search:
         with torch.no_grad():
             rot.copy_(fitted_motion[0])
@@ -540,7 +645,14 @@ def calibrate_video(
         candidate = torch.tensor(math.log(initial_focal * factor), device=device)
         value = descend(motion_only(), candidate, search_steps, 0.5)
         profile.append((value, float(candidate), rot.detach().clone(), trans.detach().clone()))
+        with torch.no_grad():
+            pair_profiles.append(loss_at(candidate, 0.5, per_pair=True).cpu())
     _, best, best_rot, best_trans = min(profile, key=lambda entry: entry[0])
+    order = sorted(range(len(profile)), key=lambda k: profile[k][1])
+    pair_log_focal, pair_at_edge = profile_minima(
+        torch.tensor([profile[k][1] for k in order], dtype=torch.float64),
+        torch.stack([pair_profiles[k] for k in order]).double(),
+    )
     with torch.no_grad():
         rot.copy_(best_rot)
         trans.copy_(best_trans)
@@ -561,6 +673,11 @@ def calibrate_video(
         [K_s[i] for i in chosen],
         threshold_px=threshold_px,
         max_tolerance=max_tolerance,
+    ).with_pair_fits(
+        pair_log_focal.exp().tolist(),
+        int(pair_at_edge.sum()),
+        max_spread=max_spread,
+        max_edge_fraction=max_edge_fraction,
     )
     return VideoCalibration(
         K=K.cpu(),
@@ -571,4 +688,5 @@ def calibrate_video(
         steps=motion_steps + len(search) * search_steps + steps,
         identifiability=report,
         profile=[(math.exp(c), value) for value, c, _, _ in profile],
+        pair_focals=(pair_log_focal.exp() * width).tolist(),
     )

@@ -236,7 +236,9 @@ def evaluate_intrinsics(
         calibration's start); on a zooming trajectory, ``fx_corr``, ``fy_corr`` (Pearson r
         of the per-frame focal with the truth) and ``fx_err``, ``fy_err`` (mean per-frame %
         error). A calibrated camera adds ``focal_tolerance`` (%, see
-        :func:`endosfm3d.calibration.focal_identifiability`).
+        :func:`endosfm3d.calibration.focal_identifiability`) and ``focal_pair_spread`` (%,
+        how far the frame pairs' own focal lengths disagree, see
+        :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`).
         details: the estimate, the truth and the calibration's report.
     """
     from endosfm3d.calibration import calibrate_video, starting_focal
@@ -258,7 +260,10 @@ def evaluate_intrinsics(
         K_start = make_intrinsics(
             *(torch.tensor(v) for v in (start * width, start * width, width / 2, height / 2))
         )
-        metrics = {"focal_tolerance": fit.identifiability.focal_tolerance}
+        metrics = {
+            "focal_tolerance": fit.identifiability.focal_tolerance,
+            "focal_pair_spread": fit.identifiability.pair_spread,
+        }
     else:
         K_frames = torch.cat([K_pred, K_pred[-1:]])
         K_estimate = make_intrinsics(
@@ -424,7 +429,7 @@ def format_table(results: dict) -> str:
         lines.append(
             "(*_err: % error of the trajectory's estimate, or mean per-frame % error on a zoom; "
             "*_err_init: where it started; *_corr: per-frame r with the true focal; "
-            "focal_tolerance: %, see endosfm3d.calibration)"
+            "focal_tolerance, focal_pair_spread: %, see endosfm3d.calibration)"
         )
     return "\n".join(lines)
 

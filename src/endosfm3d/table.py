@@ -59,6 +59,7 @@ INTRINSICS_METRICS = (
     "fx_corr",
     "fy_corr",
     "focal_tolerance",
+    "focal_pair_spread",
 )
 PRESETS = {
     "depth": DEPTH_COLUMNS,
@@ -86,6 +87,7 @@ DISPLAY = {
     "fx_err_init": ("fx % at start", r"$f_x$ \% at start"),
     "fy_err_init": ("fy % at start", r"$f_y$ \% at start"),
     "focal_tolerance": ("f tolerance %", r"$f$ tolerance \%"),
+    "focal_pair_spread": ("f pair spread %", r"$f$ pair spread \%"),
     "fx_corr": ("fx r", r"$f_x$ $r$"),
     "fy_corr": ("fy r", r"$f_y$ $r$"),
 }

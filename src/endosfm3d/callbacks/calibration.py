@@ -48,8 +48,11 @@ class CameraCalibration(L.Callback):
             so that one poor fit early in training cannot throw the camera far off.
         dirpath: where ``calibration.json`` goes (None: the trainer's log folder).
 
-    A video whose fit reports the focal length as not determined (see
-    :func:`endosfm3d.calibration.focal_identifiability`) leaves its camera unchanged.
+    A video whose fit reports the focal length as not determined leaves its camera unchanged:
+    either its geometry does not fix f (see
+    :func:`endosfm3d.calibration.focal_identifiability`), or its frame pairs disagree on f,
+    which is what a depth net that is still wrong gives (see
+    :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`).
     """
 
     def __init__(
@@ -124,6 +127,10 @@ class CameraCalibration(L.Callback):
                 "fits": fitted,
                 # None: the video does not constrain f at all (no rotation)
                 "tolerance_percent": [t if math.isfinite(t) else None for t in tolerances],
+                # how far the video's frame pairs disagree on f (%); over the limit the fit
+                # is not a measurement (a depth net that is still wrong), see with_pair_fits
+                "pair_spread_percent": [f.identifiability.pair_spread for f in fits],
+                "pairs_at_edge": [f.identifiability.pairs_at_edge for f in fits],
                 "determined": [f.identifiability.determined for f in fits],
             }
             if determined:
@@ -136,11 +143,10 @@ class CameraCalibration(L.Callback):
                 )
             else:
                 log.warning(
-                    "camera %s: the focal length is NOT determined by its video (tolerance %s "
-                    "%%): kept at f / W %.4f, the prior, not a measurement",
+                    "camera %s: kept at f / W %.4f, the prior, not a measurement (%s)",
                     camera_id,
-                    f"{min(tolerances):.0f}" if math.isfinite(min(tolerances)) else "infinite",
                     current,
+                    fits[0].identifiability.message,
                 )
             if camera_id in truths:
                 true = float(intrinsics_parameters(truths[camera_id])[0]) / width

@@ -414,6 +414,7 @@ def reconstruct(
         summary["identifiability"] = {
             "determined": report.determined,
             "focal_tolerance_percent": report.focal_tolerance,
+            "pair_spread_percent": report.pair_spread,
             "message": report.message,
         }
         (log.info if report.determined else log.warning)("%s: %s", source.path, report.message)
