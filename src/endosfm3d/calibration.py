@@ -40,10 +40,11 @@ DEFAULT_THRESHOLD_PX = 0.05
 DEFAULT_MAX_TOLERANCE = 25.0
 # A calibration whose frame pairs disagree by more than this (robust standard deviation of
 # their focal estimates, %) or whose search edge holds the minimum of more than this fraction
-# of pairs is not a measurement. Measured on a 16-frame rotating colon video at 64x80: with
-# exact depth the pairs spread by 4.5-9.6 % with at most 1 of 16 minima at the edge; with the
-# depth distorted (depth^0.5 or depth^2, median kept) by 26-62 % with 2-12 at the edge, while
-# the curvature of the loss alone still rated f "determined to about +-6-9 %".
+# of pairs is not a measurement. Measured on 16-frame colon videos (rotating and default
+# motion, 64x80; experiments/calibration_wrong_depth.py): with exact depth the pairs spread by
+# 4.5-9.6 % with at most 1 of 16 minima at the edge; with the depth distorted (depth^0.5 or
+# depth^2, median kept) by 26-62 % with 2-8 at the edge and the fit 1-19 % off, while the
+# curvature of the loss alone still rated f "determined to about +-6-9 %".
 DEFAULT_MAX_SPREAD = 15.0
 DEFAULT_MAX_EDGE_FRACTION = 0.25
 

@@ -1,0 +1,78 @@
+"""Does the calibration know when its depth is wrong?
+
+Runs ``endosfm3d.calibration.calibrate_video`` on 16-frame synthetic colon videos (rotating and
+default motion, 64x80) with exact motion and three depth maps: the ground truth, and the
+ground truth raised to the power 0.5 or 2 about its median (the scene's shape wrong, its scale
+right). Prints, per case, the focal error reached, the geometry's focal tolerance, the spread
+of the frame pairs' own focal lengths, how many of them lie at the search edge and whether the
+report counts the result as determined.
+
+    python experiments/calibration_wrong_depth.py        # about 3 minutes on one core
+
+The stand-in networks are the test suite's (``tests/calibration_oracles.py``).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from calibration_oracles import DistortedDepth, GroundTruthDepth, ObservedMotion  # noqa: E402
+
+from endosfm3d.calibration import calibrate_video  # noqa: E402
+from endosfm3d.data.synthetic import SequenceConfig, render_sequence  # noqa: E402
+from endosfm3d.lit_module import SfMLitModule  # noqa: E402
+from endosfm3d.losses import Objective, PhotometricReprojection  # noqa: E402
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    columns = ["video", "depth", "start", "f error %", "tolerance %", "pair spread %"]
+    columns += ["at edge", "determined"]
+    print("| " + " | ".join(columns) + " |")
+    print("|" + "---|" * len(columns))
+    for motion in ("rotating", "default"):
+        sequence = render_sequence(
+            SequenceConfig(
+                scene="colon",
+                motion=motion,
+                num_frames=16,
+                height=64,
+                width=80,
+                specular=False,
+                vignetting=False,
+                seed=5,
+            )
+        )
+        true = float(sequence.intrinsics[0, 0, 0])
+        for depth_name, exponent in (("exact", None), ("depth^0.5", 0.5), ("depth^2", 2.0)):
+            for factor in (0.7, 1.3):
+                depth = (
+                    GroundTruthDepth(sequence)
+                    if exponent is None
+                    else DistortedDepth(sequence, exponent)
+                )
+                start = true / 80 * factor
+                model = SfMLitModule(
+                    depth,
+                    ObservedMotion(sequence, start),
+                    objective=Objective({"photometric": PhotometricReprojection()}),
+                ).eval()
+                fit = calibrate_video(model, sequence.images, start, gaps=[1, 3], max_pairs=16)
+                report = fit.identifiability
+                print(
+                    f"| colon {motion} | {depth_name} | {factor}x "
+                    f"| {100 * (float(fit.K[0, 0]) / true - 1):+.1f} "
+                    f"| {report.focal_tolerance:.1f} | {report.pair_spread:.1f} "
+                    f"| {report.pairs_at_edge} of {report.num_fitted_pairs} "
+                    f"| {'yes' if report.determined else 'no'} |",
+                    flush=True,
+                )
+
+
+if __name__ == "__main__":
+    main()
