@@ -102,6 +102,27 @@ def test_depth_callback_median_scaling_and_resize():
     assert _run(DepthMetricsCallback(), batch, off)["val/abs_rel"] > 1e-3
 
 
+def test_depth_callback_counts_and_warns_about_depth_at_the_network_s_limits(caplog):
+    batch = _batch()
+    limits = dict(min_depth=0.1, max_depth=150.0)
+    inside = SfMOutput(disparities=[], depths=[batch.depth_gt * 0.02])
+    assert _run(DepthMetricsCallback(), batch, inside, **limits)["val/depth_at_limit"] == 0.0
+    # rows 0-3 of 8 at the near limit or 1.05x above it; 0.12 (1.2x) and 5.0 are not
+    depth = torch.full_like(batch.depth_gt, 5.0)
+    depth[..., :2, :] = 0.1
+    depth[..., 2:4, :] = 0.105
+    depth[..., 4:6, :] = 0.12
+    saturated = SfMOutput(disparities=[], depths=[depth])
+    with caplog.at_level("WARNING", logger="endosfm3d.callbacks.metrics"):
+        logged = _run(DepthMetricsCallback(), batch, saturated, **limits)
+    assert logged["val/depth_at_limit"] == pytest.approx(0.5)
+    assert "50 % of the predicted depth" in caplog.text and "model.min_depth=0.1" in caplog.text
+    caplog.clear()
+    with caplog.at_level("WARNING", logger="endosfm3d.callbacks.metrics"):
+        _run(DepthMetricsCallback(), batch, inside, **limits)
+    assert "depth limits" not in caplog.text
+
+
 def test_intrinsics_callback_percentage_error_only_when_predicted():
     batch = _batch()
     K_pred = batch.K[:, 0].clone()

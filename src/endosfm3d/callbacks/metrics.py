@@ -89,11 +89,24 @@ class _StageMetricCallback(L.Callback):
         self._end(pl_module, "test")
 
 
+# fraction of predicted pixels at the network's depth limits above which validation warns
+DEPTH_AT_LIMIT_WARNING = 0.25
+# a pixel is "at the limit" within this factor of model.min_depth or model.max_depth (a
+# sigmoid output above about 0.91 at the near limit)
+DEPTH_LIMIT_FACTOR = 1.1
+
+
 class DepthMetricsCallback(_StageMetricCallback):
     """AbsRel, SqRel, RMSE, RMSElog, a1-a3 of the full-resolution depth, per-image aligned.
 
     Logged as ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``, ``a2``, ``a3``
-    (:data:`~endosfm3d.metrics.DEPTH_COLUMNS`), with ``scale_median`` and ``skipped``.
+    (:data:`~endosfm3d.metrics.DEPTH_COLUMNS`), with ``scale_median``, ``skipped`` and
+    ``depth_at_limit``: the fraction of predicted pixels within 10 % of the network's depth
+    range (``model.min_depth``, ``model.max_depth``), where its sigmoid saturates. Monocular
+    depth has no scale, and the scale can drift into a limit during training: measured on the
+    quick-start data, the predicted median depth fell from 0.2 to about 0.11 with
+    ``model.min_depth=0.1``, the abdomen's pixels all sat at 0.100-0.106 and validation AbsRel
+    rose after step 200. Above ``DEPTH_AT_LIMIT_WARNING`` of the pixels the callback warns.
 
     Args:
         alignment: "median" (community protocol), "mean_inverse", "lstsq_scale_shift", "none".
@@ -113,11 +126,20 @@ class DepthMetricsCallback(_StageMetricCallback):
 
     def reset(self, device):
         self.metric = DepthMetrics(**self.kwargs).to(device)
+        self.pixels_at_limit = torch.zeros((), device=device)
+        self.pixels = torch.zeros((), device=device)
 
     def update(self, batch, output, pl_module):
+        pred = output.depths[0]
+        limits = getattr(pl_module, "min_depth", None), getattr(pl_module, "max_depth", None)
+        if None not in limits:
+            at_limit = (pred <= limits[0] * DEPTH_LIMIT_FACTOR) | (
+                pred >= limits[1] / DEPTH_LIMIT_FACTOR
+            )
+            self.pixels_at_limit += at_limit.sum()
+            self.pixels += pred.numel()
         if batch.depth_gt is None:
             return False
-        pred = output.depths[0]
         if pred.shape[-2:] != batch.depth_gt.shape[-2:]:
             # the protocol resizes disparity, not depth, to the GT resolution
             disp = F.interpolate(
@@ -129,7 +151,26 @@ class DepthMetricsCallback(_StageMetricCallback):
 
     def results(self):
         values = self.metric.compute()
-        return {k: values[k] for k in (*DEPTH_COLUMNS, "scale_median", "skipped")}
+        results = {k: values[k] for k in (*DEPTH_COLUMNS, "scale_median", "skipped")}
+        if self.pixels > 0:
+            results["depth_at_limit"] = self.pixels_at_limit / self.pixels
+        return results
+
+    def _end(self, pl_module, stage: str) -> None:
+        super()._end(pl_module, stage)
+        fraction = float(self.pixels_at_limit / self.pixels) if self.pixels > 0 else 0.0
+        if fraction > DEPTH_AT_LIMIT_WARNING:
+            log.warning(
+                "%s: %.0f %% of the predicted depth sits at the network's depth limits "
+                "(model.min_depth=%g, model.max_depth=%g), where its sigmoid saturates and "
+                "passes almost no gradient: the scale of the monocular depth has drifted "
+                "into a limit. Widen the range (e.g. model.min_depth=%g).",
+                stage,
+                100 * fraction,
+                pl_module.min_depth,
+                pl_module.max_depth,
+                pl_module.min_depth / 10,
+            )
 
 
 class IntrinsicsMetricsCallback(_StageMetricCallback):
