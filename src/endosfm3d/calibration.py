@@ -596,15 +596,14 @@ def calibrate_video(
 
     masks: dict[float, Tensor] = {}
 
-    def loss_at(log_focal: Tensor, scale: float = 1.0, per_pair: bool = False) -> Tensor:
+    def error_at(log_focal: Tensor, scale: float) -> Tensor:
         target, source, depth = levels[scale]
         T, K_t, K_s = geometry(log_focal, scale)
         warped, _ = warp_image(source, depth, T, K_t, K_s)
-        error = photometric_error(warped, target, ssim_alpha)
-        if per_pair:
-            mask = masks[scale].expand_as(error)
-            return (error * mask).sum((1, 2, 3)) / mask.sum((1, 2, 3)).clamp_min(1e-7)
-        return masked_mean(error, masks[scale])
+        return photometric_error(warped, target, ssim_alpha)
+
+    def loss_at(log_focal: Tensor, scale: float = 1.0) -> Tensor:
+        return masked_mean(error_at(log_focal, scale), masks[scale])
 
     # One mask per level for the whole fit: the pixels that stay inside the source at every
     # focal of the search. A mask that followed the focal would let the fit leave out the
@@ -620,7 +619,10 @@ def calibrate_video(
                 common = common * warp_image(source, depth, T, K_t, K_s)[1]
             masks[scale] = common
 
-    def descend(parameters: list, log_focal: Tensor, count: int, scale: float) -> float:
+    def descend(
+        parameters: list, log_focal: Tensor, count: int, scale: float
+    ) -> tuple[float, Tensor]:
+        """``count`` Adam steps; the loss after them, overall and per pair (one warp)."""
         optimizer = torch.optim.Adam(parameters)
         for _ in range(count):
             loss = loss_at(log_focal, scale)
@@ -628,7 +630,10 @@ def calibrate_video(
             loss.backward()
             optimizer.step()
         with torch.no_grad():
-            return float(loss_at(log_focal, scale))
+            error = error_at(log_focal, scale)
+            mask = masks[scale].expand_as(error)
+            per_pair = (error * mask).sum((1, 2, 3)) / mask.sum((1, 2, 3)).clamp_min(1e-7)
+            return float(masked_mean(error, masks[scale])), per_pair.cpu()
 
     def motion_only() -> list:
         return [{"params": [rot, trans], "lr": motion_lr}]
@@ -644,10 +649,9 @@ def calibrate_video(
             rot.copy_(fitted_motion[0])
             trans.copy_(fitted_motion[1])
         candidate = torch.tensor(math.log(initial_focal * factor), device=device)
-        value = descend(motion_only(), candidate, search_steps, 0.5)
+        value, per_pair = descend(motion_only(), candidate, search_steps, 0.5)
         profile.append((value, float(candidate), rot.detach().clone(), trans.detach().clone()))
-        with torch.no_grad():
-            pair_profiles.append(loss_at(candidate, 0.5, per_pair=True).cpu())
+        pair_profiles.append(per_pair)
     _, best, best_rot, best_trans = min(profile, key=lambda entry: entry[0])
     order = sorted(range(len(profile)), key=lambda k: profile[k][1])
     pair_log_focal, pair_at_edge = profile_minima(
@@ -658,7 +662,9 @@ def calibrate_video(
         rot.copy_(best_rot)
         trans.copy_(best_trans)
     log_focal = torch.tensor(best, device=device, requires_grad=True)
-    loss_last = descend([{"params": [log_focal], "lr": lr}, *motion_only()], log_focal, steps, 1.0)
+    loss_last, _ = descend(
+        [{"params": [log_focal], "lr": lr}, *motion_only()], log_focal, steps, 1.0
+    )
     with torch.no_grad():
         T, K_t, K_s = geometry(log_focal, 1.0)
         K = K_of(log_focal)
