@@ -21,10 +21,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
-from calibration_oracles import DistortedDepth, GroundTruthDepth, ObservedMotion  # noqa: E402
+from calibration_oracles import (  # noqa: E402
+    DistortedDepth,
+    GroundTruthDepth,
+    ObservedMotion,
+    render_clean,
+)
 
 from endosfm3d.calibration import calibrate_video  # noqa: E402
-from endosfm3d.data.synthetic import SequenceConfig, render_sequence  # noqa: E402
 from endosfm3d.lit_module import SfMLitModule  # noqa: E402
 from endosfm3d.losses import Objective, PhotometricReprojection  # noqa: E402
 
@@ -36,18 +40,7 @@ def main() -> None:
     print("| " + " | ".join(columns) + " |")
     print("|" + "---|" * len(columns))
     for motion in ("rotating", "default"):
-        sequence = render_sequence(
-            SequenceConfig(
-                scene="colon",
-                motion=motion,
-                num_frames=16,
-                height=64,
-                width=80,
-                specular=False,
-                vignetting=False,
-                seed=5,
-            )
-        )
+        sequence = render_clean("colon", motion, seed=5)
         true = float(sequence.intrinsics[0, 0, 0])
         for depth_name, exponent in (("exact", None), ("depth^0.5", 0.5), ("depth^2", 2.0)):
             for factor in (0.7, 1.3):

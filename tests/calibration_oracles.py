@@ -6,10 +6,28 @@ import torch
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from torch import nn
 
+from endosfm3d.data.synthetic import SequenceConfig, render_sequence
 from endosfm3d.geometry import relative_pose
 from endosfm3d.models.pose import PoseIntrinsicsOutput, image_unit_factors
 
 MIN_DEPTH, MAX_DEPTH = 0.1, 150.0
+
+
+def render_clean(scene: str, motion: str, seed: int, frames: int = 16, size=(64, 80)):
+    """A synthetic video without specular highlights or vignetting, whose photometric error
+    at the true geometry is at the renderer's floor."""
+    return render_sequence(
+        SequenceConfig(
+            scene=scene,
+            motion=motion,
+            num_frames=frames,
+            height=size[0],
+            width=size[1],
+            specular=False,
+            vignetting=False,
+            seed=seed,
+        )
+    )
 
 
 class GroundTruthDepth(nn.Module):

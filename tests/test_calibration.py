@@ -8,7 +8,7 @@ import math
 
 import pytest
 import torch
-from calibration_oracles import DistortedDepth, GroundTruthDepth, ObservedMotion
+from calibration_oracles import DistortedDepth, GroundTruthDepth, ObservedMotion, render_clean
 from config_helpers import compose_train
 from hydra.utils import instantiate
 
@@ -161,21 +161,6 @@ def test_the_zoom_warp_reproduces_a_zooming_pair_and_one_K_does_not():
     assert one_camera > 1.5 * zoom_aware, (zoom_aware, one_camera)
 
 
-def _render(scene: str, motion: str, seed: int, frames: int = 16, size=(64, 80)):
-    return render_sequence(
-        SequenceConfig(
-            scene=scene,
-            motion=motion,
-            num_frames=frames,
-            height=size[0],
-            width=size[1],
-            specular=False,
-            vignetting=False,
-            seed=seed,
-        )
-    )
-
-
 def _report(sequence, gap: int = 3):
     targets = range(0, len(sequence.images) - gap, 3)
     return focal_identifiability(
@@ -189,8 +174,8 @@ def _report(sequence, gap: int = 3):
 
 
 def test_identifiability_is_larger_with_rotation_than_for_pure_forward_motion():
-    rotating = _report(_render("colon", "rotating", seed=12))
-    forward = _report(_render("colon", "forward", seed=12))
+    rotating = _report(render_clean("colon", "rotating", seed=12))
+    forward = _report(render_clean("colon", "forward", seed=12))
     assert rotating.rotation_deg > 5 and forward.rotation_deg < 1e-3
     assert rotating.residual_px > 0.01
     assert forward.residual_px < 1e-4 and rotating.residual_px > 100 * forward.residual_px
@@ -198,9 +183,9 @@ def test_identifiability_is_larger_with_rotation_than_for_pure_forward_motion():
     assert forward.focal_tolerance > rotating.focal_tolerance
     # a zero focal change costs nothing: the re-fit is exact
     zero = focal_identifiability(
-        [rotating_sequence_depth := _render("colon", "rotating", seed=12).depths[0, 0]],
+        [rotating_sequence_depth := render_clean("colon", "rotating", seed=12).depths[0, 0]],
         [torch.eye(4, dtype=torch.float64)],
-        [_render("colon", "rotating", seed=12).intrinsics[0]],
+        [render_clean("colon", "rotating", seed=12).intrinsics[0]],
         relative_change=1e-9,
     )
     assert rotating_sequence_depth.shape == (64, 80)
@@ -215,7 +200,7 @@ def test_frame_zoom_integrates_consecutive_pairs_about_a_zero_mean():
 
 @pytest.mark.parametrize("factor", [0.7, 1.3])
 def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_motion(factor):
-    sequence = _render("colon", "rotating", seed=5, frames=16)
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
     model = SfMLitModule(
         GroundTruthDepth(sequence),
@@ -238,7 +223,7 @@ def test_a_wrong_depth_map_makes_the_calibration_not_determined():
     # depth^0.5 about its median: the loss still curves sharply in f (the geometry alone
     # would rate f determined to about +-7 %), but the fitted focal is off and the pairs
     # disagree, so the report must not present it as a measurement
-    sequence = _render("colon", "rotating", seed=5, frames=16)
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
     model = SfMLitModule(
         DistortedDepth(sequence, exponent=0.5),
@@ -335,7 +320,7 @@ def _calibration_round(tmp_path, depth_net, sequence, start: float):
 
 
 def test_a_calibration_round_moves_the_camera_to_its_video_s_focal(tmp_path):
-    sequence = _render("colon", "rotating", seed=5, frames=16)
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
     start = true * 0.85
     model, rounds = _calibration_round(tmp_path, GroundTruthDepth(sequence), sequence, start)
@@ -349,7 +334,7 @@ def test_a_calibration_round_moves_the_camera_to_its_video_s_focal(tmp_path):
 
 def test_a_calibration_round_keeps_a_camera_whose_fit_is_not_a_measurement(tmp_path):
     # a depth net that is still wrong: the pairs disagree, so the camera must not move
-    sequence = _render("colon", "rotating", seed=5, frames=16)
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
     start = float(sequence.intrinsics[0, 0, 0]) / 80 * 0.85
     depth_net = DistortedDepth(sequence, exponent=0.5)
     model, rounds = _calibration_round(tmp_path, depth_net, sequence, start)

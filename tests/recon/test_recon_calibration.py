@@ -15,10 +15,9 @@ import logging
 
 import pytest
 import torch
-from calibration_oracles import GroundTruthDepth, ObservedMotion
+from calibration_oracles import GroundTruthDepth, ObservedMotion, render_clean
 from conftest import write_video
 
-from endosfm3d.data.synthetic import SequenceConfig, render_sequence
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.models.camera import PinholeCamera
@@ -26,18 +25,7 @@ from endosfm3d.recon import FrameSource, NetworkPredictor, ReconstructOptions, r
 
 
 def _video(tmp_path_factory, motion: str):
-    sequence = render_sequence(
-        SequenceConfig(
-            scene="colon",
-            motion=motion,
-            num_frames=16,
-            height=64,
-            width=80,
-            specular=False,
-            vignetting=False,
-            seed=12,
-        )
-    )
+    sequence = render_clean("colon", motion, seed=12)
     # what the stand-in nets see is the decoded video, not the render
     path = write_video(tmp_path_factory.mktemp(motion) / f"{motion}.mp4", sequence.images)
     source = FrameSource(path)
