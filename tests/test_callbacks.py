@@ -123,6 +123,20 @@ def test_depth_callback_counts_and_warns_about_depth_at_the_network_s_limits(cap
     assert "depth limits" not in caplog.text
 
 
+def test_depth_at_limit_reads_the_network_s_own_depth_when_the_mean_is_divided_out():
+    """With model.normalize_depth the depth maps have mean 1 whatever the sigmoid does, so
+    the count comes from the disparities (the sigmoid outputs) instead."""
+    batch = _batch()
+    limits = dict(min_depth=0.1, max_depth=150.0)
+    sigmoid = torch.full_like(batch.depth_gt, 0.5)
+    sigmoid[..., :2, :] = 1.0  # depth 0.1, the near limit
+    sigmoid[..., 2:3, :] = 0.0  # depth 150, the far limit
+    normalized = torch.ones_like(batch.depth_gt)
+    out = SfMOutput(disparities=[sigmoid], depths=[normalized])
+    logged = _run(DepthMetricsCallback(), batch, out, **limits)
+    assert logged["val/depth_at_limit"] == pytest.approx(3 / 8)
+
+
 def test_intrinsics_callback_percentage_error_only_when_predicted():
     batch = _batch()
     K_pred = batch.K[:, 0].clone()

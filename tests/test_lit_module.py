@@ -117,3 +117,41 @@ def test_execution_switches_keep_loss_and_gradients(tmp_path, switch):
     assert grads_on.keys() == grads_off.keys() and grads_on
     for name, grad in grads_on.items():
         torch.testing.assert_close(grad, grads_off[name], rtol=1e-3, atol=1e-5, msg=name)
+
+
+def test_normalize_depth_makes_the_loss_blind_to_the_network_s_depth_scale(tmp_path):
+    """Scaling model.min_depth and model.max_depth together by 10 scales disp_to_depth's
+    depth by exactly 10. Normalised, the loss and every gradient stay the same (the scale has
+    no gradient to drift along); unnormalised, the same pose then moves the camera a tenth as
+    far relative to the scene, and the loss changes."""
+    results = {}
+    for normalize in (True, False):
+        for factor in (1.0, 10.0):
+            cfg = compose_train(
+                [
+                    "+experiment=quickstart",
+                    "data.height=48",
+                    "data.width=64",
+                    f"model.normalize_depth={normalize}",
+                    f"model.min_depth={0.1 * factor}",
+                    f"model.max_depth={150 * factor}",
+                ],
+                tmp_path,
+            )
+            torch.manual_seed(0)
+            model = instantiate(cfg.model, _convert_="partial").eval()
+            _, batch = _batch(cfg)
+            if normalize and factor == 1.0:
+                depths = model.predict_depth(batch.frames[:, 0])[1]
+                for depth in depths:
+                    torch.testing.assert_close(depth.mean((2, 3)), torch.ones(2, 1))
+            loss = model.losses(batch)[0]["loss"]
+            loss.backward()
+            grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+            results[normalize, factor] = loss.detach(), grads
+    loss_1, grads_1 = results[True, 1.0]
+    loss_10, grads_10 = results[True, 10.0]
+    torch.testing.assert_close(loss_1, loss_10, rtol=1e-5, atol=1e-6)
+    for name, grad in grads_1.items():
+        torch.testing.assert_close(grad, grads_10[name], rtol=1e-3, atol=1e-6, msg=name)
+    assert abs(results[False, 1.0][0] - results[False, 10.0][0]) > 1e-4

@@ -19,6 +19,10 @@ trainer:
   max_epochs: 8
   check_val_every_n_epoch: 4
 model:
+  # the depth's mean divided out before the warp: unnormalised, the monocular scale drifted
+  # into model.min_depth (120-step probe, frames (0, -3, -1, 1, 3): 60 % of the pixels at the
+  # limit, val AbsRel 0.2538 -> 0.2437); normalised, none at the limit and 0.2538 -> 0.2122
+  normalize_depth: true
   optimizer:
     lr: 2.0e-4
   scheduler:

@@ -12,6 +12,9 @@ frame_ids: ${data.frame_ids}
 # the network's depth range (disp_to_depth); the ground truth's is data.min_depth / max_depth
 min_depth: 0.1
 max_depth: 150.0
+# divide each predicted depth map by its mean before the warp and everything downstream, so
+# the monocular scale gets no gradient and cannot drift into min_depth / max_depth
+normalize_depth: false
 alternating: true
 channels_last: true
 optimizer:

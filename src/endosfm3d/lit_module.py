@@ -106,6 +106,13 @@ class SfMLitModule(L.LightningModule):
         frame_ids: frame offsets of a sample, target first.
         min_depth, max_depth: range of ``disp_to_depth`` (the network's depth range; the
             ground truth's, which evaluation masks with, is the data config's).
+        normalize_depth: divide every predicted depth map by its per-image mean, so that the
+            warp, the poses and every consumer of :meth:`predict_depth` see depth in units of
+            the image's mean depth (Wang et al. 2018, "Learning Depth from Monocular Videos
+            using Direct Methods"). Monocular depth has no scale; unnormalised, nothing holds
+            the network's scale, and on the synthetic benchmark it drifted into
+            ``min_depth`` where the sigmoid passes no gradient (see ``depth_at_limit``). With
+            the mean divided out the loss cannot depend on that scale, so it gets no gradient.
         lr_multipliers: learning-rate factors by module path, e.g.
             ``{"pose.intrinsics_head": 10}`` for every parameter under that module (the
             longest matching path wins, others get 1).
@@ -132,6 +139,7 @@ class SfMLitModule(L.LightningModule):
         frame_ids: Sequence[int] = (0, -1, 1),
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
+        normalize_depth: bool = False,
         lr_multipliers: dict[str, float] | None = None,
         channels_last: bool = True,
     ):
@@ -167,6 +175,7 @@ class SfMLitModule(L.LightningModule):
         self.accumulate_grad_batches = accumulate_grad_batches
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
+        self.normalize_depth = normalize_depth
         self.lr_multipliers = dict(lr_multipliers or {})
         trainable = [name for name, p in self.named_parameters() if p.requires_grad]
         for prefix in self.lr_multipliers:
@@ -193,8 +202,19 @@ class SfMLitModule(L.LightningModule):
         depths = []
         for disp in disparities:
             disp_full = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
-            depths.append(disp_to_depth(disp_full, self.min_depth, self.max_depth)[1])
+            depth = disp_to_depth(disp_full, self.min_depth, self.max_depth)[1]
+            if self.normalize_depth:
+                depth = depth / depth.mean((2, 3), keepdim=True)
+            depths.append(depth)
         return disparities, depths
+
+    @property
+    def depth_range(self) -> tuple[float, float]:
+        """The (min, max) depth :meth:`predict_depth` can return: ``disp_to_depth``'s range,
+        or with ``normalize_depth`` the ratios that a mean between the two limits allows."""
+        if self.normalize_depth:
+            return self.min_depth / self.max_depth, self.max_depth / self.min_depth
+        return self.min_depth, self.max_depth
 
     def predict_motion(
         self,

@@ -210,6 +210,9 @@ def test_unset_depth_limits_are_the_networks_disp_to_depth_range(tiny_checkpoint
     model.max_depth = 80.0
     options = with_depth_range(ReconstructOptions(min_depth=0.5), NetworkPredictor(model))
     assert (options.min_depth, options.max_depth) == (0.5, 80.0)
+    # depth divided by its mean lies between the limits' ratios
+    model.normalize_depth = True
+    assert NetworkPredictor(model).depth_range == pytest.approx((0.1 / 80.0, 80.0 / 0.1))
     # a predictor without a range (ground truth) gets the geometry's default range
     options = with_depth_range(ReconstructOptions(), object())
     assert (options.min_depth, options.max_depth) == (MIN_DEPTH, MAX_DEPTH)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from endosfm3d.batch import Batch, SfMOutput
-from endosfm3d.geometry import invert_pose, relative_pose
+from endosfm3d.geometry import disp_to_depth, invert_pose, relative_pose
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
     GT_MAX_DEPTH,
@@ -102,7 +102,8 @@ class DepthMetricsCallback(_StageMetricCallback):
     Logged as ``abs_rel``, ``sq_rel``, ``rmse``, ``rmse_log``, ``a1``, ``a2``, ``a3``
     (:data:`~endosfm3d.metrics.DEPTH_COLUMNS`), with ``scale_median``, ``skipped`` and
     ``depth_at_limit``: the fraction of predicted pixels within 10 % of the network's depth
-    range (``model.min_depth``, ``model.max_depth``), where its sigmoid saturates. Monocular
+    range (``model.min_depth``, ``model.max_depth``), where its sigmoid saturates (read from
+    the disparities, so also with ``model.normalize_depth``). Monocular
     depth has no scale, and the scale can drift into a limit during training: measured on the
     quick-start data, the predicted median depth fell from 0.2 to about 0.11 with
     ``model.min_depth=0.1``, the abdomen's pixels all sat at 0.100-0.106 and validation AbsRel
@@ -133,11 +134,13 @@ class DepthMetricsCallback(_StageMetricCallback):
         pred = output.depths[0]
         limits = getattr(pl_module, "min_depth", None), getattr(pl_module, "max_depth", None)
         if None not in limits:
-            at_limit = (pred <= limits[0] * DEPTH_LIMIT_FACTOR) | (
-                pred >= limits[1] / DEPTH_LIMIT_FACTOR
+            # the network's own depth, before model.normalize_depth divides out its mean
+            raw = disp_to_depth(output.disparities[0], *limits)[1] if output.disparities else pred
+            at_limit = (raw <= limits[0] * DEPTH_LIMIT_FACTOR) | (
+                raw >= limits[1] / DEPTH_LIMIT_FACTOR
             )
             self.pixels_at_limit += at_limit.sum()
-            self.pixels += pred.numel()
+            self.pixels += raw.numel()
         if batch.depth_gt is None:
             return False
         if pred.shape[-2:] != batch.depth_gt.shape[-2:]:

@@ -75,7 +75,7 @@ class NetworkPredictor:
         self.predicts_intrinsics = model.intrinsics == "predicted"
         self.learns_camera = model.intrinsics == "global"
         self.frame_ids = tuple(model.frame_ids)
-        self.depth_range = (float(model.min_depth), float(model.max_depth))
+        self.depth_range = tuple(float(v) for v in model.depth_range)
         self.autocast = self.device.type == "cuda" and torch.cuda.is_bf16_supported()
 
     def _autocast(self):
