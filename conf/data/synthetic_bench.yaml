@@ -25,11 +25,14 @@ specular: false
 vignetting: false
 # anti-aliased frames: one ray per pixel aliases the texture's fine detail
 supersampling: 3
-# +-1 gives the untrained nets a warp that beats the identity (with (0, -3, 3) alone the
-# automask left depth without gradient: fixed-K AbsRel stayed at the untrained 0.2538 for 816
-# steps); +-3 carries more of the rotation that identifies f. 120-step probes from random
-# weights: (0, -1, 1) 0.2524 -> 0.2142, these five 0.2538 -> 0.2300, (0, -3, 3) unchanged
-frame_ids: [0, -3, -1, 1, 3]
+# frames +-1. Measured in fixed-K probes from random weights (val AbsRel at steps 0 / ~120 /
+# ~400): (0, -3, 3) stayed at the untrained 0.2538 (the automask left depth without gradient);
+# (0, -3, -1, 1, 3) drifted into model.min_depth unnormalised (60 % of pixels at the limit,
+# 0.2538 -> 0.2437 at 120) and, with model.normalize_depth, learned first and then diverged
+# (0.2538 -> 0.2122 -> 0.4790: the depth's 1-99 % range grew to 16-24x where the truth's is
+# 1.2-7.6x); (0, -1, 1) normalised: 0.2523 -> 0.1839 (step 227) -> 0.1810 (456), the best, but
+# it also comes apart later: 0.3357 (911). The README's benchmark section has the whole table.
+frame_ids: [0, -1, 1]
 cameras: per_sequence
 seed: 0
 augment: false

@@ -1,10 +1,10 @@
 # @package _global_
 # The synthetic self-calibration benchmark (bash experiments/synthetic_bench.sh): ResNet-18
-# depth and pose, no flow nets, Monodepth2 loss, frames (0, -3, -1, +1, +3), 8 epochs of 204
-# steps at 128x160. Its rows are the intrinsics axis: model/intrinsics=fixed (the reference),
-# predicted (the paper's per-pair head), global (one camera per video by gradient descent),
-# uncalibrated (the shipped self-calibration), each from model.camera.initial_focal (0.533 =
-# 0.65 x and 1.025 = 1.25 x the true 0.82).
+# depth and pose, no flow nets, Monodepth2 loss, frames (0, -1, +1), depth normalised by its
+# mean, 8 epochs of 228 steps at 128x160. Its rows are the intrinsics axis:
+# model/intrinsics=fixed (the reference), predicted (the paper's per-pair head), global (one
+# camera per video by gradient descent), uncalibrated (the shipped self-calibration), each from
+# model.camera.initial_focal (0.533 = 0.65 x and 1.025 = 1.25 x the true 0.82).
 defaults:
   - override /data: synthetic_bench
   - override /model/depth: resnet18
@@ -20,8 +20,8 @@ trainer:
   check_val_every_n_epoch: 4
 model:
   # the depth's mean divided out before the warp: unnormalised, the monocular scale drifted
-  # into model.min_depth (120-step probe, frames (0, -3, -1, 1, 3): 60 % of the pixels at the
-  # limit, val AbsRel 0.2538 -> 0.2437); normalised, none at the limit and 0.2538 -> 0.2122
+  # into model.min_depth (120-step probe, five frames: 60 % of the pixels at the limit, val
+  # AbsRel 0.2538 -> 0.2437); normalised, none at the limit (see data/synthetic_bench.yaml)
   normalize_depth: true
   optimizer:
     lr: 2.0e-4
