@@ -123,18 +123,22 @@ def test_depth_callback_counts_and_warns_about_depth_at_the_network_s_limits(cap
     assert "depth limits" not in caplog.text
 
 
-def test_depth_at_limit_reads_the_network_s_own_depth_when_the_mean_is_divided_out():
+def test_depth_at_limit_reads_the_network_s_own_depth_when_the_mean_is_divided_out(caplog):
     """With model.normalize_depth the depth maps have mean 1 whatever the sigmoid does, so
-    the count comes from the disparities (the sigmoid outputs) instead."""
+    the count comes from the disparities (the sigmoid outputs) instead, and the warning does
+    not advise widening a range the loss cannot see."""
     batch = _batch()
-    limits = dict(min_depth=0.1, max_depth=150.0)
+    limits = dict(min_depth=0.1, max_depth=150.0, normalize_depth=True)
     sigmoid = torch.full_like(batch.depth_gt, 0.5)
     sigmoid[..., :2, :] = 1.0  # depth 0.1, the near limit
     sigmoid[..., 2:3, :] = 0.0  # depth 150, the far limit
     normalized = torch.ones_like(batch.depth_gt)
     out = SfMOutput(disparities=[sigmoid], depths=[normalized])
-    logged = _run(DepthMetricsCallback(), batch, out, **limits)
+    with caplog.at_level("WARNING", logger="endosfm3d.callbacks.metrics"):
+        logged = _run(DepthMetricsCallback(), batch, out, **limits)
     assert logged["val/depth_at_limit"] == pytest.approx(3 / 8)
+    assert "38 % of the predicted depth" in caplog.text
+    assert "does not push the scale" in caplog.text and "Widen" not in caplog.text
 
 
 def test_intrinsics_callback_percentage_error_only_when_predicted():

@@ -13,7 +13,8 @@ frame_ids: ${data.frame_ids}
 min_depth: 0.1
 max_depth: 150.0
 # divide each predicted depth map by its mean before the warp and everything downstream, so
-# the monocular scale gets no gradient and cannot drift into min_depth / max_depth
+# the loss does not push the monocular scale into min_depth / max_depth (each frame is then in
+# units of its own mean depth: see SfMLitModule for what that costs a fused reconstruction)
 normalize_depth: false
 alternating: true
 channels_last: true

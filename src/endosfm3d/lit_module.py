@@ -112,7 +112,14 @@ class SfMLitModule(L.LightningModule):
             using Direct Methods"). Monocular depth has no scale; unnormalised, nothing holds
             the network's scale, and on the synthetic benchmark it drifted into
             ``min_depth`` where the sigmoid passes no gradient (see ``depth_at_limit``). With
-            the mean divided out the loss cannot depend on that scale, so it gets no gradient.
+            the mean divided out the loss cannot depend on that scale, so it gets no gradient
+            (nor any pull back: the scale can still wander, and the depth's range can still
+            grow into the limits). Each map is in units of its own mean, and the pose net's
+            translation in units of the target's: where the mean depth changes along a
+            video, consecutive frames' depths and chained poses do not share one scale, so a
+            whole-trajectory Sim(3) fit (``ape_sim3_rmse``) or a fused point cloud is
+            distorted by it. Per-image results (median-scaled depth, snippet ATE, the
+            calibration, which re-fits the motion per pair) are not.
         lr_multipliers: learning-rate factors by module path, e.g.
             ``{"pose.intrinsics_head": 10}`` for every parameter under that module (the
             longest matching path wins, others get 1).

@@ -163,16 +163,28 @@ class DepthMetricsCallback(_StageMetricCallback):
         super()._end(pl_module, stage)
         fraction = float(self.pixels_at_limit / self.pixels) if self.pixels > 0 else 0.0
         if fraction > DEPTH_AT_LIMIT_WARNING:
+            if getattr(pl_module, "normalize_depth", False):
+                # the loss does not see the scale, so the depth's own range has spread to
+                # the limits, or the scale wandered there unopposed
+                cause = (
+                    "with model.normalize_depth the loss does not push the scale, so the "
+                    "depth's range has grown into the limits or its scale has wandered there"
+                )
+            else:
+                cause = (
+                    "the scale of the monocular depth has drifted into a limit. Widen the range "
+                    f"(e.g. model.min_depth={pl_module.min_depth / 10:g}) or set "
+                    "model.normalize_depth=true"
+                )
             log.warning(
                 "%s: %.0f %% of the predicted depth sits at the network's depth limits "
                 "(model.min_depth=%g, model.max_depth=%g), where its sigmoid saturates and "
-                "passes almost no gradient: the scale of the monocular depth has drifted "
-                "into a limit. Widen the range (e.g. model.min_depth=%g).",
+                "passes almost no gradient: %s.",
                 stage,
                 100 * fraction,
                 pl_module.min_depth,
                 pl_module.max_depth,
-                pl_module.min_depth / 10,
+                cause,
             )
 
 
