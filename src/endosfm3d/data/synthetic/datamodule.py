@@ -30,11 +30,16 @@ CAMERA_MODES = ("shared", "per_sequence")
 _SEQUENCES_PER_SPLIT = 2**20
 
 
+def scene_label(config: SequenceConfig) -> str:
+    """The scene suffixed by its camera motion unless it is the default one: ``colon``,
+    ``colon-rotating``."""
+    return config.scene if config.motion == "default" else f"{config.scene}-{config.motion}"
+
+
 def trajectory_name(index: int, config: SequenceConfig) -> str:
-    """``test{index}_{scene}_{intrinsics}``, the scene suffixed by its camera motion unless it
-    is the default one: e.g. ``test0_colon_fixed``, ``test5_colon-rotating_zoom``."""
-    scene = config.scene if config.motion == "default" else f"{config.scene}-{config.motion}"
-    return f"test{index}_{scene}_{config.intrinsics}"
+    """``test{index}_{scene}_{intrinsics}`` with the :func:`scene_label`: e.g.
+    ``test0_colon_fixed``, ``test5_colon-rotating_zoom``."""
+    return f"test{index}_{scene_label(config)}_{config.intrinsics}"
 
 
 def sequence_seed(seed: int, split: str, index: int) -> int:
