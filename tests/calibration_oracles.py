@@ -91,3 +91,11 @@ class ObservedMotion(nn.Module):
         )
         translation = T[:, :3, 3] / torch.stack([reference / fx, reference / fy, one], -1)
         return PoseIntrinsicsOutput(axis_angle, translation, K)
+
+
+class NoMotion(nn.Module):
+    """A pose net that learned nothing: no motion for every pair."""
+
+    def forward(self, a, b):
+        zeros = torch.zeros(a.shape[0], 3)
+        return PoseIntrinsicsOutput(zeros, zeros, torch.eye(3).repeat(a.shape[0], 1, 1))

@@ -8,12 +8,19 @@ import math
 
 import pytest
 import torch
-from calibration_oracles import DistortedDepth, GroundTruthDepth, ObservedMotion, render_clean
+from calibration_oracles import (
+    DistortedDepth,
+    GroundTruthDepth,
+    NoMotion,
+    ObservedMotion,
+    render_clean,
+)
 from config_helpers import compose_train
 from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
 from endosfm3d.calibration import (
+    MOTION_REFINEMENT,
     IdentifiabilityReport,
     calibrate_video,
     focal_identifiability,
@@ -217,6 +224,29 @@ def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_
     assert report.determined, report.message
     assert report.num_fitted_pairs == len(fit.pair_focals) == 16
     assert report.pair_spread < 10 and report.pairs_at_edge <= 1
+
+
+@pytest.mark.parametrize("factor", [0.7, 1.3])
+def test_direct_alignment_rescues_the_calibration_from_a_pose_net_that_learned_nothing(factor):
+    """Exact depth, no motion from the pose net: the Adam steps alone cannot reach the pairs'
+    motion (measured +71 / +58 %, not determined); started by direct alignment they do
+    (measured +1.1 / +4.3 %, determined)."""
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        NoMotion(),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    fits = {
+        refinement is not None: calibrate_video(
+            model, sequence.images, true * factor, gaps=[1], max_pairs=15, refinement=refinement
+        )
+        for refinement in (None, MOTION_REFINEMENT)
+    }
+    errors = {key: abs(float(fit.K[0, 0]) / (true * 80) - 1) for key, fit in fits.items()}
+    assert errors[False] > 0.2 and not fits[False].identifiability.determined
+    assert errors[True] < 0.06 and fits[True].identifiability.determined, errors
 
 
 def test_a_wrong_depth_map_makes_the_calibration_not_determined():

@@ -8,7 +8,14 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
-from checkpoint_probe import log_depth_agreement  # noqa: E402
+from calibration_oracles import GroundTruthDepth, NoMotion, ObservedMotion, render_clean  # noqa: E402
+from checkpoint_probe import (  # noqa: E402
+    GEOMETRY_COLUMNS,
+    geometry_errors,
+    log_depth_agreement,
+)
+
+from endosfm3d.lit_module import SfMLitModule  # noqa: E402
 
 
 def test_log_depth_agreement_of_scaled_squared_and_inverted_depth():
@@ -29,3 +36,22 @@ def test_log_depth_agreement_of_scaled_squared_and_inverted_depth():
     inverted = log_depth_agreement(1.0 / gt, gt)
     assert inverted["slope"] == pytest.approx(-1.0)
     assert inverted["correlation"] == pytest.approx(-1.0)
+
+
+def test_geometry_errors_tell_a_failed_pose_net_from_a_working_one():
+    video = render_clean("colon", "default", seed=3, frames=5, size=(64, 80))
+    depth = GroundTruthDepth(video)
+    args = (video.images, video.depths, video.poses, video.intrinsics, 1, 2)
+    exact = geometry_errors(SfMLitModule(depth, ObservedMotion(video, 0.8)), *args)
+    stuck = geometry_errors(SfMLitModule(depth, NoMotion()), *args)
+    assert len(exact) == len(stuck) == 2
+    for working, failed in zip(exact, stuck):
+        # exact networks: every mix is the truth (the data's floor), far below no motion
+        for column in GEOMETRY_COLUMNS[1:]:
+            assert working[column] == pytest.approx(working["truth"], rel=1e-4), column
+        assert working["truth"] < 0.6 * working["no motion"]
+        # a pose net stuck at no motion: its columns are the no-motion error, the depth's
+        # column with the true motion is the truth
+        assert failed["model"] == pytest.approx(failed["no motion"], rel=1e-4)
+        assert failed["true depth, model motion"] == pytest.approx(failed["no motion"], rel=1e-4)
+        assert failed["model depth, true motion"] == pytest.approx(failed["truth"], rel=1e-4)

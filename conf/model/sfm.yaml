@@ -16,6 +16,13 @@ max_depth: 150.0
 # the loss does not push the monocular scale into min_depth / max_depth (each frame is then in
 # units of its own mean depth: see SfMLitModule for what that costs a fused reconstruction)
 normalize_depth: false
+# warp and compare each scale at its own resolution (an image pyramid, SfMLearner's and
+# Monodepth's loss) instead of every scale at full resolution (Monodepth2's): the coarse levels
+# widen the pose's basin when frames move by several pixels over fine texture
+photometric_pyramid: false
+# refine each pair's motion by direct alignment in training and teach it to the pose net
+# (loss.terms.motion_distillation); e.g. {_target_: endosfm3d.geometry.MotionRefinement}
+motion_refinement: null
 alternating: true
 channels_last: true
 optimizer:

@@ -99,10 +99,12 @@ class SfMOutput:
         K_pred: the pose net's intrinsics-head K (B, 3, 3), averaged over the source pairs; set
             whether or not the warp uses it.
         warped: per (source frame id, scale s), the source image warped into the target view
-            with ``depths[s]``, (B, 3, H, W).
+            with ``depths[s]``, (B, 3, H, W); with ``model.photometric_pyramid`` scale s > 0 is
+            warped at that scale's resolution instead (the source area-downsampled, the depth
+            of ``disparities[s]``), (B, 3, H / 2**s, W / 2**s).
         extras: further per-pair tensors, keyed by tuples that start with their name. The model
             always writes ``("valid", source frame id, scale s)``: the warp-validity mask
-            (B, 1, H, W) of ``warped[(source frame id, s)]``, 1 where the sample fell inside the
+            of ``warped[(source frame id, s)]``'s size, 1 where the sample fell inside the
             source image in front of the camera.
     """
 

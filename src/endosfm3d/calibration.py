@@ -29,7 +29,7 @@ from dataclasses import asdict, dataclass, replace
 import torch
 from torch import Tensor
 
-from endosfm3d.geometry import pixel_grid
+from endosfm3d.geometry import MotionRefinement, pixel_grid
 from endosfm3d.metrics import intrinsics_dict, intrinsics_parameters
 from endosfm3d.models.pose import image_unit_factors
 
@@ -47,6 +47,14 @@ DEFAULT_MAX_TOLERANCE = 25.0
 # curvature of the loss alone still rated f "determined to about +-6-9 %".
 DEFAULT_MAX_SPREAD = 15.0
 DEFAULT_MAX_EDGE_FRACTION = 0.25
+# The direct alignment that can start every pair's motion (calibrate_video's refinement).
+# Measured on a fixed-K benchmark checkpoint (step 228 with motion refinement in training;
+# experiments/checkpoint_probe.py with and without --refine-motion), six fits from 0.65x and
+# 1.25x: with it the rotating colon's fits came out +2.6 / +1.3 % (pairs spread by 14 / 11 %,
+# reported determined), without it +0.3 / +0.0 % (spread 15 / 24 %, not determined); colon
+# +6.9 / +3.5 % against +4.5 / +3.7 %. It makes the pairs agree more but not the focal more
+# accurate, so it is off by default.
+MOTION_REFINEMENT = MotionRefinement(levels=(3, 2, 1, 0))
 
 
 @dataclass
@@ -502,6 +510,7 @@ def calibrate_video(
     max_tolerance: float = DEFAULT_MAX_TOLERANCE,
     max_spread: float = DEFAULT_MAX_SPREAD,
     max_edge_fraction: float = DEFAULT_MAX_EDGE_FRACTION,
+    refinement: MotionRefinement | None = None,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -511,6 +520,10 @@ def calibrate_video(
     so that the focal length is judged with each pair's best motion rather than the pose
     net's (whose errors would otherwise pass into f):
 
+    0. with ``refinement``, every pair's motion is first refined by direct alignment at the
+       initial focal (:class:`~endosfm3d.geometry.MotionRefinement`, coarse to fine), for a
+       pose net whose motion is outside the basin of the Adam steps below (see
+       :data:`MOTION_REFINEMENT` for what it measured);
     1. ``motion_steps`` Adam steps on every pair's motion at the initial focal, at half
        resolution;
     2. a profile search at half resolution: for each focal in ``initial_focal * search``
@@ -532,8 +545,11 @@ def calibrate_video(
         threshold_px, max_tolerance: see :func:`focal_identifiability`.
         max_spread, max_edge_fraction: see :meth:`IdentifiabilityReport.with_pair_fits`;
             the profile search gives every pair's own best focal as well.
+        refinement: the direct alignment of stage 0 (e.g. :data:`MOTION_REFINEMENT`); None
+            (default) starts from the pose net's motion.
     """
     import torch.nn.functional as F
+    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
     from endosfm3d.geometry import make_intrinsics, pose_from_axis_angle, warp_image
     from endosfm3d.lit_module import zoom_intrinsics
@@ -571,6 +587,17 @@ def calibrate_video(
     second = torch.tensor([b for _, b in fitted], device=device)
     # every pair warps its later frame into the earlier one (the earlier is the target)
     target_zoom, source_zoom = zoom[first], zoom[second]
+    if refinement is not None:
+        K_pairs = K_start.expand(len(fitted), 3, 3)
+        T = refinement(
+            frames[first],
+            frames[second],
+            depths[first],
+            pose_from_axis_angle(axis_angle, translation),
+            zoom_intrinsics(K_pairs, target_zoom),
+            zoom_intrinsics(K_pairs, source_zoom),
+        )
+        axis_angle, translation = rotation_matrix_to_axis_angle(T[:, :3, :3]), T[:, :3, 3]
     # image-unit motion relative to the starting focal (a ratio: the same at every resolution)
     start_focal = intrinsics_parameters(K_start)[0].expand(len(fitted))
     start_scale = image_unit_factors(K_start.expand(len(fitted), 3, 3), start_focal)

@@ -32,8 +32,10 @@ from endosfm3d.geometry import (
     MIN_DEPTH,
     disp_to_depth,
     pose_from_axis_angle,
+    scale_intrinsics,
     warp_image,
 )
+from endosfm3d.geometry.direct_alignment import MotionRefinement
 from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
 from endosfm3d.models.flow import AppearanceFlowOutput
@@ -73,6 +75,18 @@ def zoom_intrinsics(K: Tensor, log_zoom: Tensor) -> Tensor:
     scale = torch.ones_like(K)
     scale[:, :2, :2] = log_zoom.exp()[:, None, None]
     return K * scale
+
+
+def pyramid_level(
+    image: Tensor, intrinsics: Sequence[Tensor], size: Sequence[int]
+) -> tuple[Tensor, list[Tensor]]:
+    """An image (B, C, H, W) area-downsampled to ``size`` (h, w) and its intrinsics (each
+    (B, 3, 3) at H x W) for that size: with continuous pixel coordinates (see
+    :mod:`endosfm3d.batch`) resizing scales K's rows by exactly w / W and h / H."""
+    height, width = image.shape[-2:]
+    h, w = int(size[0]), int(size[1])
+    small = F.interpolate(image, size=(h, w), mode="area")
+    return small, [scale_intrinsics(K, w / width, h / height) for K in intrinsics]
 
 
 def _under(name: str, path: str) -> bool:
@@ -120,6 +134,24 @@ class SfMLitModule(L.LightningModule):
             whole-trajectory Sim(3) fit (``ape_sim3_rmse``) or a fused point cloud is
             distorted by it. Per-image results (median-scaled depth, snippet ATE, the
             calibration, which re-fits the motion per pair) are not.
+        photometric_pyramid: warp and compare scale s at that scale's own resolution (the
+            source and target area-downsampled, the depth of the disparity at its native size,
+            K scaled), as SfMLearner and Monodepth did, instead of Monodepth2's comparison of
+            every scale at full resolution. The pyramid's coarse levels give the pose a basin
+            as wide as the image's low frequencies: on the synthetic benchmark, where frames
+            move by several pixels over a finely textured surface, gradient descent on a free
+            pose at the true depth reached the true motion from zero for 1 of 4 pairs with the
+            full-resolution loss and for 4 of 4 with the pyramid, and the pose net trained
+            with the full-resolution loss never left the photometric error of no motion.
+        motion_refinement: in training, each pair's motion from the pose net is refined by
+            direct alignment at the current depth
+            (:class:`~endosfm3d.geometry.direct_alignment.MotionRefinement`, no gradient) and
+            the refined motion warps the sources, so the depth learns from a motion that
+            explains the pair. The pose net then learns from the ``motion_distillation`` term
+            (its motion against the refined one) instead of through the warp; the pose net's
+            own motion is stored as ``extras[("net_motion", offset)]``. Validation, test and
+            every consumer of :meth:`predict_motion` use the pose net alone. None: the pose
+            net's motion warps (Monodepth2).
         lr_multipliers: learning-rate factors by module path, e.g.
             ``{"pose.intrinsics_head": 10}`` for every parameter under that module (the
             longest matching path wins, others get 1).
@@ -147,6 +179,8 @@ class SfMLitModule(L.LightningModule):
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
         normalize_depth: bool = False,
+        photometric_pyramid: bool = False,
+        motion_refinement: MotionRefinement | None = None,
         lr_multipliers: dict[str, float] | None = None,
         channels_last: bool = True,
     ):
@@ -183,6 +217,8 @@ class SfMLitModule(L.LightningModule):
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
         self.normalize_depth = normalize_depth
+        self.photometric_pyramid = photometric_pyramid
+        self.motion_refinement = motion_refinement
         self.lr_multipliers = dict(lr_multipliers or {})
         trainable = [name for name, p in self.named_parameters() if p.requires_grad]
         for prefix in self.lr_multipliers:
@@ -206,14 +242,19 @@ class SfMLitModule(L.LightningModule):
         """
         disparities = [d.float() for d in self.depth(self.net_input(images))]
         size = images.shape[-2:]
-        depths = []
-        for disp in disparities:
-            disp_full = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
-            depth = disp_to_depth(disp_full, self.min_depth, self.max_depth)[1]
-            if self.normalize_depth:
-                depth = depth / depth.mean((2, 3), keepdim=True)
-            depths.append(depth)
+        depths = [
+            self.depth_of(F.interpolate(disp, size=size, mode="bilinear", align_corners=False))
+            for disp in disparities
+        ]
         return disparities, depths
+
+    def depth_of(self, disparity: Tensor) -> Tensor:
+        """The depth (B, 1, h, w) of a sigmoid disparity map at its own size: ``disp_to_depth``
+        and, with ``normalize_depth``, divided by its per-image mean."""
+        depth = disp_to_depth(disparity, self.min_depth, self.max_depth)[1]
+        if self.normalize_depth:
+            depth = depth / depth.mean((2, 3), keepdim=True)
+        return depth
 
     @property
     def depth_range(self) -> tuple[float, float]:
@@ -321,21 +362,34 @@ class SfMLitModule(L.LightningModule):
             batch.K[:, 0],
             batch.camera,
         )
+        refine = self.motion_refinement is not None and self.training
         for i, (offset, pair) in enumerate(zip(offsets, pairs), start=1):
-            out.poses[offset] = pair.T_source_from_target
+            T = pair.T_source_from_target
+            if refine:
+                out.extras[("net_motion", offset)] = T
+                T = self.motion_refinement(
+                    batch.frames[:, 0],
+                    batch.frames[:, i],
+                    depths[0].detach(),
+                    T.detach(),
+                    pair.K_target.detach(),
+                    pair.K_source.detach(),
+                )
+            out.poses[offset] = T
             if pair.log_zoom is not None:
                 out.extras[("log_zoom", offset)] = pair.log_zoom
             # geometry in float32 even under bf16 autocast: bf16 pixel coordinates are off by
             # up to a pixel past coordinate 256
             with torch.autocast(batch.frames.device.type, enabled=False):
                 for s, depth in enumerate(depths):
-                    warped, valid = warp_image(
-                        batch.frames[:, i].float(),
-                        depth,
-                        pair.T_source_from_target.float(),
-                        pair.K_target.float(),
-                        pair.K_source.float(),
-                    )
+                    source = batch.frames[:, i].float()
+                    K_target, K_source = pair.K_target.float(), pair.K_source.float()
+                    if self.photometric_pyramid and s > 0:
+                        depth = self.depth_of(disparities[s])
+                        source, (K_target, K_source) = pyramid_level(
+                            source, (K_target, K_source), depth.shape[-2:]
+                        )
+                    warped, valid = warp_image(source, depth, T.float(), K_target, K_source)
                     out.warped[(offset, s)] = warped
                     out.extras[("valid", offset, s)] = valid
         out.K_pred = torch.stack([p.K_head for p in pairs]).mean(0)

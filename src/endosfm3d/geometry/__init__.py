@@ -12,6 +12,7 @@ from endosfm3d.geometry.camera import (
     project,
     scale_intrinsics,
 )
+from endosfm3d.geometry.direct_alignment import MotionRefinement
 from endosfm3d.geometry.omnidirectional import (
     ScaramuzzaCamera,
     scaramuzza_project,
@@ -35,6 +36,7 @@ from endosfm3d.geometry.warp import (
 __all__ = [
     "MAX_DEPTH",
     "MIN_DEPTH",
+    "MotionRefinement",
     "ScaramuzzaCamera",
     "backproject",
     "compose",

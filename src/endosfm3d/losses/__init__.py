@@ -5,8 +5,10 @@ configured from ``conf/loss/``.
 """
 
 from endosfm3d.losses.objective import (
+    DisparityAnchor,
     DisparitySmoothness,
     LossTerm,
+    MotionDistillation,
     Objective,
     ObjectiveInputs,
     PhotometricReprojection,
@@ -24,7 +26,9 @@ from endosfm3d.losses.photometric import (
 from endosfm3d.losses.smoothness import edge_aware_smoothness, image_gradients
 
 __all__ = [
+    "DisparityAnchor",
     "DisparitySmoothness",
+    "MotionDistillation",
     "LossTerm",
     "Objective",
     "ObjectiveInputs",

@@ -14,7 +14,7 @@ config.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import torch
@@ -63,6 +63,17 @@ class ObjectiveInputs:
     def source(self, offset: int) -> Tensor:
         """(B, 3, H, W) clean source frame at ``offset``."""
         return self.batch.frames[:, 1 + self.source_ids.index(offset)]
+
+    @staticmethod
+    def at_size(image: Tensor, size: Sequence[int]) -> Tensor:
+        """``image`` (B, C, H, W) area-resized to ``size`` (itself if it has that size).
+
+        A warp at a pyramid level (``model.photometric_pyramid``) is compared with the target
+        at its own resolution.
+        """
+        if tuple(image.shape[-2:]) == tuple(size):
+            return image
+        return F.interpolate(image, size=tuple(size), mode="area")
 
     @property
     def num_scales(self) -> int:
@@ -118,24 +129,33 @@ class PhotometricReprojection(LossTerm):
         """The photometric error, mean over scales."""
         target, flow = inputs.target, inputs.flow
         offsets = inputs.source_ids
-        # the unwarped sources' errors are the same at every scale (all at full resolution)
-        identity = (
-            [inputs.photometric(inputs.source(o), target) for o in offsets]
-            if self.automask
-            else None
-        )
+        # the unwarped sources' errors, per image size (one size unless the warps are a
+        # pyramid)
+        identity_at: dict[tuple[int, int], list[Tensor]] = {}
         total = 0.0
         for s in range(inputs.num_scales):
             errors, masks = [], []
+            size = tuple(inputs.output.warped[(offsets[0], s)].shape[-2:])
             for offset in offsets:
                 reference, mask = target, None
                 if flow is not None:
                     reference, mask = flow[offset].refined[s], flow[offset].visibility
+                reference = inputs.at_size(reference, size)
+                mask = None if mask is None else inputs.at_size(mask, size)
                 if self.mask_out_of_view:
                     valid = inputs.output.extras[("valid", offset, s)]
                     mask = valid if mask is None else mask * valid
                 errors.append(inputs.photometric(inputs.output.warped[(offset, s)], reference))
                 masks.append(mask)
+            identity = None
+            if self.automask:
+                if size not in identity_at:
+                    small = inputs.at_size(target, size)
+                    identity_at[size] = [
+                        inputs.photometric(inputs.at_size(inputs.source(o), size), small)
+                        for o in offsets
+                    ]
+                identity = identity_at[size]
             if self.min_reprojection or self.automask:
                 if self.mask_out_of_view:
                     # an out-of-view sample must not win the per-pixel minimum
@@ -168,6 +188,63 @@ class DisparitySmoothness(LossTerm):
             image = F.interpolate(inputs.target, size=disp.shape[-2:], mode="area")
             total = total + edge_aware_smoothness(disp, image) / 2**s
         return total / inputs.num_scales
+
+
+class DisparityAnchor(LossTerm):
+    """Holds the depth net's sigmoid disparity in its responsive range.
+
+    The term is the squared distance of each image's mean disparity from ``centre``, mean
+    over images and scales.
+
+    Monocular depth has no scale, so the network's is a gauge that the photometric loss does
+    not fix (with ``model.normalize_depth`` it cannot even see it). Left free it drifts: on
+    the synthetic benchmark with motion refinement every disparity reached 1 within 456
+    steps (every depth at ``model.min_depth``), where the sigmoid passes no gradient and the
+    depth is flat. Pinning the mean fixes the gauge without competing with the photometric
+    term (which, normalised, is blind to it); the depth's shape stays free.
+
+    Args:
+        weight: term weight.
+        centre: the mean disparity aimed at (0.5: the sigmoid's steepest point).
+    """
+
+    def __init__(self, weight: float = 1.0, centre: float = 0.5):
+        super().__init__(weight)
+        self.centre = centre
+
+    def __call__(self, inputs: ObjectiveInputs) -> Tensor:
+        """The mean squared offset of the images' mean disparity from the centre."""
+        total = 0.0
+        for disp in inputs.output.disparities:
+            total = total + (disp.mean((1, 2, 3)) - self.centre).square().mean()
+        return total / inputs.num_scales
+
+
+class MotionDistillation(LossTerm):
+    """The pose net's motion against the one direct alignment refined from it.
+
+    With ``model.motion_refinement``: L1 over the rotation matrix's entries plus L1 over the
+    translation in units of the mean depth, mean over pairs and sources.
+
+    It teaches the pose net the motion that explains each pair (the refinement's result
+    carries no gradient). None without a refinement (no ``("net_motion", offset)`` extras).
+    """
+
+    def __call__(self, inputs: ObjectiveInputs) -> Tensor | None:
+        """The mean distillation error, or None without a refinement."""
+        extras = inputs.output.extras
+        offsets = [o for o in inputs.source_ids if ("net_motion", o) in extras]
+        if not offsets:
+            return None
+        # translation in units of the depth the warp used (1 with model.normalize_depth)
+        depth_unit = inputs.output.depths[0].detach().mean((1, 2, 3)).clamp_min(1e-6)
+        total = 0.0
+        for offset in offsets:
+            net, refined = extras[("net_motion", offset)], inputs.output.poses[offset].detach()
+            rotation = (net[:, :3, :3] - refined[:, :3, :3]).abs().sum((1, 2))
+            translation = (net[:, :3, 3] - refined[:, :3, 3]).abs().sum(1) / depth_unit
+            total = total + (rotation + translation).mean()
+        return total / len(offsets)
 
 
 class _TransformTerm(LossTerm):
