@@ -8,6 +8,12 @@ Two tables for the checkpoint's own synthetic data (its run config's ``data``):
   true one per image: the slope of log(pred) on log(gt) (1: the right contrast; below 1
   compressed, above 1 exaggerated, below 0 inverted), their correlation, and the 1-99 %
   depth range (max / min) of prediction and truth;
+* **geometry per scene**: which network fails. The photometric error (SSIM + L1, the
+  objective's) of frame pairs at the model's gap, warped with each mix of the checkpoint's
+  and the true depth and motion: no motion, model depth and motion, model depth with the true
+  motion, the true depth with the model's motion, and the truth (the data's floor). A depth
+  that explains the pair with the true motion while the model's own motion explains it no
+  better than no motion points at the pose net;
 * **calibration**: :func:`endosfm3d.calibration.calibrate_video` on every fixed-K video of
   the split with the checkpoint's depth and motion, from 0.65x and from 1.25x the true focal:
   the focal error reached and the identifiability report (tolerance, pair spread, pairs at
@@ -22,19 +28,25 @@ import argparse
 import time
 
 import torch
+import torch.nn.functional as F
 from hydra.utils import instantiate
+from torch import Tensor
 
-from endosfm3d.calibration import calibrate_video
+from endosfm3d.calibration import MOTION_REFINEMENT, calibrate_video
 from endosfm3d.checkpoint import load_model
 from endosfm3d.data.base import read_image
 from endosfm3d.data.synthetic.datamodule import scene_label
 from endosfm3d.data.synthetic.storage import (
     INTRINSICS_FILE,
+    POSES_FILE,
     ensure_sequence,
     frame_name,
     read_depth,
     read_intrinsics,
+    read_poses,
 )
+from endosfm3d.geometry import relative_pose, warp_image
+from endosfm3d.losses import photometric_error
 from endosfm3d.metrics import align_depth, depth_errors
 
 START_FACTORS = (0.65, 1.25)
@@ -94,6 +106,95 @@ def depth_table(model, sequences, every: int) -> list[str]:
     return lines
 
 
+GEOMETRY_COLUMNS = (
+    "no motion",
+    "model",
+    "model depth, true motion",
+    "true depth, model motion",
+    "truth",
+)
+
+
+@torch.no_grad()
+def geometry_errors(
+    model, frames: Tensor, depths: Tensor, poses: Tensor, intrinsics: Tensor, gap: int, every: int
+) -> list[dict[str, float]]:
+    """Per frame pair (i, i + gap), every ``every``-th i: the photometric error of the source
+    warped into the target with each :data:`GEOMETRY_COLUMNS` mix of model and truth.
+
+    The model's depth and motion share one arbitrary scale, the truth another: a mix brings
+    the model's part to the truth's by the medians of the two depths. Pixels without true
+    depth, or whose warp falls outside the source, are left out of every column.
+
+    Args:
+        frames: (N, 3, H, W) video; depths: (N, 1, H, W) true depth (0: none);
+        poses: (N, 4, 4) true camera-to-world; intrinsics: (N, 3, 3) true K per frame.
+    """
+    rows = []
+    for i in range(0, len(frames) - gap, every):
+        j = i + gap
+        target, source = frames[i : i + 1], frames[j : j + 1]
+        has_depth = depths[i : i + 1] > 0
+        # pixels without true depth (a lumen past the render's range) are far: filled with
+        # the farthest true depth so that their warp is defined
+        true_depth = torch.where(has_depth, depths[i : i + 1], depths[i][has_depth[0]].max())
+        model_depth = model.predict_depth(target)[1][0]
+        T_model, K_model = model.predict_motion(target, source, gap, K=intrinsics[i : i + 1])
+        T_true = relative_pose(poses[j], poses[i])[None]
+        scale = true_depth[has_depth].median() / model_depth[has_depth].median()
+        T_scaled = T_model.clone()
+        T_scaled[:, :3, 3] *= scale
+        K_true, K_true_source = intrinsics[i : i + 1], intrinsics[j : j + 1]
+        warps = {
+            "model": (model_depth, T_model, K_model, K_model),
+            "model depth, true motion": (model_depth * scale, T_true, K_true, K_true_source),
+            "true depth, model motion": (true_depth, T_scaled, K_model, K_model),
+            "truth": (true_depth, T_true, K_true, K_true_source),
+        }
+        warped, valid = {}, has_depth.clone()
+        for name, (depth, T, K, K_source) in warps.items():
+            warped[name], seen = warp_image(source, depth.clamp_min(1e-6), T, K, K_source)
+            valid &= seen > 0
+        warped["no motion"] = source
+        # SSIM's 3 x 3 window: a pixel next to a left-out one is left out too
+        valid = -F.max_pool2d(-valid.float(), 3, stride=1, padding=1) > 0
+
+        rows.append(
+            {
+                name: float(photometric_error(warped[name], target)[valid].mean())
+                for name in GEOMETRY_COLUMNS
+            }
+        )
+    return rows
+
+
+def geometry_table(model, sequences, gap: int, every: int) -> list[str]:
+    """Markdown rows of :func:`geometry_errors` per scene (medians over pairs)."""
+    by_scene: dict[str, list[dict]] = {}
+    for sequence, root, frames in sequences:
+        count = len(frames)
+        depths = torch.stack([read_depth(root / "depth" / frame_name(i)) for i in range(count)])
+        by_scene.setdefault(scene_label(sequence), []).extend(
+            geometry_errors(
+                model,
+                frames,
+                depths.reshape(count, 1, *frames.shape[-2:]),
+                read_poses(root / POSES_FILE),
+                read_intrinsics(root / INTRINSICS_FILE),
+                gap,
+                every,
+            )
+        )
+    lines = [
+        "| scene | pairs | " + " | ".join(GEOMETRY_COLUMNS) + " |",
+        "|---|---|" + "---|" * len(GEOMETRY_COLUMNS),
+    ]
+    for name, rows in by_scene.items():
+        medians = [float(torch.tensor([r[c] for r in rows]).median()) for c in GEOMETRY_COLUMNS]
+        lines.append(f"| {name} | {len(rows)} | " + " | ".join(f"{m:.4f}" for m in medians) + " |")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -101,6 +202,14 @@ def main() -> None:
     parser.add_argument("--gaps", default=None, help="calibration frame gaps (default: model's)")
     parser.add_argument("--every", type=int, default=7, help="depth: every this many frames")
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument(
+        "--skip-calibration", action="store_true", help="only the depth and geometry tables"
+    )
+    parser.add_argument(
+        "--refine-motion",
+        action="store_true",
+        help="start the calibration's pair motions by direct alignment (MOTION_REFINEMENT)",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -116,6 +225,12 @@ def main() -> None:
     print(f"depth per scene ({args.split}, every {args.every}th frame)")
     print("\n".join(depth_table(model, sequences, args.every)))
 
+    gap = min(abs(int(o)) for o in model.frame_ids[1:])
+    print(f"\nphotometric error by geometry ({args.split}, gap {gap}, every {args.every}th pair)")
+    print("\n".join(geometry_table(model, sequences, gap, args.every)))
+
+    if args.skip_calibration:
+        return
     print(f"\ncalibration of the fixed-K {args.split} videos (gaps {gaps or 'of the model'})")
     print("| scene | start | f error | tolerance | pair spread | at edge | determined | time |")
     print("|---|---|---|---|---|---|---|---|")
@@ -126,7 +241,13 @@ def main() -> None:
         width = frames.shape[-1]
         for factor in START_FACTORS:
             start = time.perf_counter()
-            fit = calibrate_video(model, frames, factor * true_focal / width, gaps=gaps)
+            fit = calibrate_video(
+                model,
+                frames,
+                factor * true_focal / width,
+                gaps=gaps,
+                refinement=MOTION_REFINEMENT if args.refine_motion else None,
+            )
             report = fit.identifiability
             error = 100 * (float(fit.K[0, 0]) / true_focal - 1)
             print(
