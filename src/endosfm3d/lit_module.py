@@ -138,11 +138,11 @@ class SfMLitModule(L.LightningModule):
             source and target area-downsampled, the depth of the disparity at its native size,
             K scaled), as SfMLearner and Monodepth did, instead of Monodepth2's comparison of
             every scale at full resolution. The pyramid's coarse levels give the pose a basin
-            as wide as the image's low frequencies: on the synthetic benchmark, where frames
-            move by several pixels over a finely textured surface, gradient descent on a free
-            pose at the true depth reached the true motion from zero for 1 of 4 pairs with the
-            full-resolution loss and for 4 of 4 with the pyramid, and the pose net trained
-            with the full-resolution loss never left the photometric error of no motion.
+            as wide as the image's low frequencies: on a synthetic abdomen pair that rotates by
+            4 degrees, gradient descent on a free motion at the true depth from no motion
+            ended 3.9 degrees off with the full-resolution loss and 0.14 degrees off with the
+            pyramid (tests/losses/test_photometric_pyramid.py). In the benchmark's training it
+            did not help the pose net (see the README).
         motion_refinement: in training, each pair's motion from the pose net is refined by
             direct alignment at the current depth
             (:class:`~endosfm3d.geometry.direct_alignment.MotionRefinement`, no gradient) and
@@ -367,14 +367,16 @@ class SfMLitModule(L.LightningModule):
             T = pair.T_source_from_target
             if refine:
                 out.extras[("net_motion", offset)] = T
-                T = self.motion_refinement(
-                    batch.frames[:, 0],
-                    batch.frames[:, i],
-                    depths[0].detach(),
-                    T.detach(),
-                    pair.K_target.detach(),
-                    pair.K_source.detach(),
-                )
+                # float32 geometry, as for the warp below
+                with torch.autocast(batch.frames.device.type, enabled=False):
+                    T = self.motion_refinement(
+                        batch.frames[:, 0].float(),
+                        batch.frames[:, i].float(),
+                        depths[0].detach().float(),
+                        T.detach().float(),
+                        pair.K_target.detach().float(),
+                        pair.K_source.detach().float(),
+                    )
             out.poses[offset] = T
             if pair.log_zoom is not None:
                 out.extras[("log_zoom", offset)] = pair.log_zoom
