@@ -16,7 +16,9 @@ training pairs (frames 0 and +-1) and learns either
 Every ``every`` steps it prints, on 8 validation batches, the photometric error at the net's
 motion (per-pixel minimum over the sources; no motion scores about 0.10 and the truth about
 0.015 on this data), the translation error relative to the true translation, and the
-fraction of pixels a warped source wins over the unwarped ones. CPU, minutes.
+fraction of pixels a warped source wins over the unwarped ones. Pixels without true depth
+(0.6 % of the benchmark's) are kept at a depth of 1e-3, a small error common to every
+motion. CPU, minutes.
 """
 
 from __future__ import annotations

@@ -97,5 +97,6 @@ class NoMotion(nn.Module):
     """A pose net that learned nothing: no motion for every pair."""
 
     def forward(self, a, b):
-        zeros = torch.zeros(a.shape[0], 3)
-        return PoseIntrinsicsOutput(zeros, zeros, torch.eye(3).repeat(a.shape[0], 1, 1))
+        zeros = a.new_zeros(a.shape[0], 3)
+        eye = torch.eye(3, dtype=a.dtype, device=a.device)
+        return PoseIntrinsicsOutput(zeros, zeros, eye.repeat(a.shape[0], 1, 1))

@@ -53,7 +53,8 @@ DEFAULT_MAX_EDGE_FRACTION = 0.25
 # 1.25x: with it the rotating colon's fits came out +2.6 / +1.3 % (pairs spread by 14 / 11 %,
 # reported determined), without it +0.3 / +0.0 % (spread 15 / 24 %, not determined); colon
 # +6.9 / +3.5 % against +4.5 / +3.7 %. It makes the pairs agree more but not the focal more
-# accurate, so it is off by default.
+# accurate, so it is off by default. (Measured before MotionRefinement's step test compared
+# errors on the pixels in view before and after a step.)
 MOTION_REFINEMENT = MotionRefinement(levels=(3, 2, 1, 0))
 
 

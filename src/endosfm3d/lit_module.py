@@ -36,7 +36,7 @@ from endosfm3d.geometry import (
     warp_image,
 )
 from endosfm3d.geometry.direct_alignment import MotionRefinement
-from endosfm3d.losses import Objective, PhotometricReprojection
+from endosfm3d.losses import MotionDistillation, Objective, PhotometricReprojection
 from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
 from endosfm3d.models.flow import AppearanceFlowOutput
 
@@ -219,6 +219,13 @@ class SfMLitModule(L.LightningModule):
         self.normalize_depth = normalize_depth
         self.photometric_pyramid = photometric_pyramid
         self.motion_refinement = motion_refinement
+        if motion_refinement is not None and not any(
+            isinstance(term, MotionDistillation) for term in self.objective.terms.values()
+        ):
+            raise ValueError(
+                "model.motion_refinement warps with the refined motion, so the pose net learns "
+                "only from a loss.terms entry of endosfm3d.losses.MotionDistillation; there is none"
+            )
         self.lr_multipliers = dict(lr_multipliers or {})
         trainable = [name for name, p in self.named_parameters() if p.requires_grad]
         for prefix in self.lr_multipliers:

@@ -31,18 +31,20 @@ def _errors(T, T_true):
 
 
 @pytest.mark.parametrize(
-    "scene, motion, indices",
+    "scene, motion, indices, levels",
     [
-        ("abdomen", "default", [0, 2, 3]),
-        ("colon", "rotating", [0, 2, 3]),
-        ("colon", "default", [0, 2]),
+        ("abdomen", "default", [0, 2, 3], (3, 2, 1, 0)),
+        ("colon", "rotating", [0, 2, 3], (3, 2, 1, 0)),
+        ("colon", "default", [0, 2], (3, 2, 1, 0)),
+        # the benchmark's training levels
+        ("abdomen", "default", [0, 2, 3], (3, 2, 1)),
     ],
 )
-def test_refinement_from_no_motion_reaches_the_true_motion(scene, motion, indices):
+def test_refinement_from_no_motion_reaches_the_true_motion(scene, motion, indices, levels):
     target, source, depth, T_true, K_t, K_s = _pairs(scene, motion, 0, indices)
     start = torch.eye(4).repeat(len(indices), 1, 1)
     true_angle = rotation_matrix_to_axis_angle(T_true[:, :3, :3]).norm(dim=1)
-    T = MotionRefinement(levels=(3, 2, 1, 0), iterations=5)(target, source, depth, start, K_t, K_s)
+    T = MotionRefinement(levels=levels, iterations=5)(target, source, depth, start, K_t, K_s)
     angle, translation = _errors(T, T_true)
     # from 1.7-7.3 degrees of rotation (measured after: 0.02-0.45 degrees, 1-14 %)
     assert (true_angle > torch.deg2rad(torch.tensor(1.5))).all()

@@ -157,7 +157,7 @@ def test_pyramid_level_scales_K_by_the_resize_of_continuous_pixel_coordinates():
 def test_the_pyramid_option_runs_with_automask_out_of_view_masking_and_appearance_flow(tmp_path):
     """Every reference (target, identity, flow refinement, masks) is brought to each level's
     size; the full-resolution level is unchanged by the option."""
-    losses = {}
+    losses, level0 = {}, {}
     for pyramid in (False, True):
         cfg = compose_train(
             [
@@ -183,9 +183,12 @@ def test_the_pyramid_option_runs_with_automask_out_of_view_masking_and_appearanc
         assert flow is not None
         assert torch.isfinite(values["loss"])
         losses[pyramid] = float(values["photometric"])
+        level0[pyramid] = output.warped[(1, 0)], output.extras[("valid", 1, 0)]
         if pyramid:
             assert output.warped[(1, 3)].shape[-2:] == (8, 10)
         else:
             assert output.warped[(1, 3)].shape[-2:] == (64, 80)
+    for full, pyramid in zip(level0[False], level0[True]):
+        assert torch.equal(full, pyramid)
     # the levels differ, so the photometric term does
     assert abs(losses[True] - losses[False]) > 1e-5

@@ -37,7 +37,8 @@ class MotionRefinement:
     level (level l: the frames area-downsampled by ``2**l``, K scaled with them) it takes
     ``iterations`` damped Gauss-Newton steps on the mean squared RGB residual over the pixels
     that warp inside the source, with the Jacobian from forward differences (one warp per
-    parameter); a step that does not lower the residual is refused and the damping raised.
+    parameter); a step that does not lower the residual (on the pixels in view before and
+    after it) or that loses half of them is refused, and the damping raised.
     The coarse levels see motions of many full-resolution pixels; the fine ones settle it.
 
     Args:
@@ -114,12 +115,9 @@ class MotionRefinement:
         steps = torch.stack([_STEP_PX / focal] * 3 + [_STEP_PX * mean_depth / focal] * 3, 1)
         r, mask = residual(params)
 
-        def cost(p: Tensor, keep: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-            r_p, valid = residual(p)
-            m = keep * valid
-            return (r_p.square() * m).sum(1) / m.sum(1).clamp_min(1.0), r_p, valid
+        def mean_square(x: Tensor, m: Tensor) -> Tensor:
+            return (x.square() * m).sum(1) / m.sum(1).clamp_min(1.0)
 
-        error = (r.square() * mask).sum(1) / mask.sum(1).clamp_min(1.0)
         damping = torch.full((b,), self.damping, device=params.device)
         eye = torch.eye(6, device=params.device)
         for _ in range(self.iterations):
@@ -135,11 +133,18 @@ class MotionRefinement:
             damped = H + (damping[:, None] * diagonal).diag_embed() + 1e-9 * eye
             delta = -torch.linalg.solve(damped, g)[..., 0]
             candidate = params + delta
-            new_error, new_r, new_valid = cost(candidate, mask)
-            better = (new_error < error) & torch.isfinite(new_error)
+            new_r, new_valid = residual(candidate)
+            # both errors on the pixels seen from both motions, so that a step cannot look
+            # better by pushing pixels out of view; one that loses half of them is refused
+            common = mask * new_valid
+            new_error = mean_square(new_r, common)
+            better = (
+                (new_error < mean_square(r, common))
+                & torch.isfinite(new_error)
+                & (common.sum(1) >= 0.5 * mask.sum(1))
+            )
             params = torch.where(better[:, None], candidate, params)
-            error = torch.where(better, new_error, error)
             r = torch.where(better[:, None], new_r, r)
-            mask = torch.where(better[:, None], mask * new_valid, mask)
+            mask = torch.where(better[:, None], common, mask)
             damping = torch.where(better, damping / 3, damping * 4)
         return params

@@ -200,8 +200,9 @@ class DisparityAnchor(LossTerm):
     not fix (with ``model.normalize_depth`` it cannot even see it). Left free it drifts: on
     the synthetic benchmark with motion refinement every disparity reached 1 within 456
     steps (every depth at ``model.min_depth``), where the sigmoid passes no gradient and the
-    depth is flat. Pinning the mean fixes the gauge without competing with the photometric
-    term (which, normalised, is blind to it); the depth's shape stays free.
+    depth is flat. Pinning the mean fixes the gauge; the photometric term (normalised, blind
+    to the scale) does not resist it as long as the disparity the depth's shape needs fits
+    in the sigmoid's range about that mean (roughly: its maximum under twice its mean).
 
     Args:
         weight: term weight.
