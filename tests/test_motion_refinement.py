@@ -113,3 +113,16 @@ def test_motion_distillation_is_zero_at_the_refined_motion_and_counts_translatio
     assert float(value(shifted)) == pytest.approx(0.15, rel=1e-6)
     output = SfMOutput(disparities=[depth], depths=[depth], poses={1: T})
     assert MotionDistillation()(ObjectiveInputs(batch, output, None, None)) is None
+
+
+def test_a_refinement_without_a_distillation_term_is_refused():
+    """The warp uses the refined motion, so without distillation the pose net would learn
+    nothing, silently."""
+    video = render_clean("colon", "default", seed=0, frames=2, size=(32, 40))
+    with pytest.raises(ValueError, match="MotionDistillation"):
+        SfMLitModule(
+            GroundTruthDepth(video),
+            _LinearMotion(video.intrinsics[:1]),
+            motion_refinement=MotionRefinement(),
+            objective=Objective({"photometric": PhotometricReprojection()}),
+        )
