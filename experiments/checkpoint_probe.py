@@ -34,17 +34,8 @@ from torch import Tensor
 
 from endosfm3d.calibration import MOTION_REFINEMENT, calibrate_video
 from endosfm3d.checkpoint import load_model
-from endosfm3d.data.base import read_image
 from endosfm3d.data.synthetic.datamodule import scene_label
-from endosfm3d.data.synthetic.storage import (
-    INTRINSICS_FILE,
-    POSES_FILE,
-    ensure_sequence,
-    frame_name,
-    read_depth,
-    read_intrinsics,
-    read_poses,
-)
+from endosfm3d.data.synthetic.storage import ensure_sequence, read_sequence
 from endosfm3d.geometry import relative_pose, warp_image
 from endosfm3d.losses import photometric_error
 from endosfm3d.metrics import align_depth, depth_errors
@@ -75,21 +66,17 @@ def log_depth_agreement(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, float
     }
 
 
-def read_video(root, num_frames: int) -> torch.Tensor:
-    """The frames (N, 3, H, W) of a rendered sequence folder."""
-    return torch.stack([read_image(root / "images" / frame_name(i)) for i in range(num_frames)])
-
-
 @torch.no_grad()
-def depth_table(model, sequences, every: int) -> list[str]:
-    """Markdown rows of :func:`log_depth_agreement` per scene (medians over images)."""
+def depth_table(model, videos, every: int) -> list[str]:
+    """Markdown rows of :func:`log_depth_agreement` per scene (medians over images) for
+    ``videos``, each a :class:`~endosfm3d.data.synthetic.SyntheticSequence`."""
     by_scene: dict[str, list[dict]] = {}
-    for sequence, root, frames in sequences:
-        for index in range(0, len(frames), every):
-            pred = model.predict_depth(frames[index : index + 1])[1][0][0, 0]
-            gt = read_depth(root / "depth" / frame_name(index)).squeeze()
+    for video in videos:
+        for index in range(0, len(video.images), every):
+            pred = model.predict_depth(video.images[index : index + 1])[1][0][0, 0]
+            gt = video.depths[index, 0]
             valid = gt > 0
-            by_scene.setdefault(scene_label(sequence), []).append(
+            by_scene.setdefault(scene_label(video.config), []).append(
                 log_depth_agreement(pred[valid].double(), gt[valid].double())
             )
     lines = [
@@ -168,21 +155,13 @@ def geometry_errors(
     return rows
 
 
-def geometry_table(model, sequences, gap: int, every: int) -> list[str]:
+def geometry_table(model, videos, gap: int, every: int) -> list[str]:
     """Markdown rows of :func:`geometry_errors` per scene (medians over pairs)."""
     by_scene: dict[str, list[dict]] = {}
-    for sequence, root, frames in sequences:
-        count = len(frames)
-        depths = torch.stack([read_depth(root / "depth" / frame_name(i)) for i in range(count)])
-        by_scene.setdefault(scene_label(sequence), []).extend(
+    for video in videos:
+        by_scene.setdefault(scene_label(video.config), []).extend(
             geometry_errors(
-                model,
-                frames,
-                depths.reshape(count, 1, *frames.shape[-2:]),
-                read_poses(root / POSES_FILE),
-                read_intrinsics(root / INTRINSICS_FILE),
-                gap,
-                every,
+                model, video.images, video.depths, video.poses, video.intrinsics, gap, every
             )
         )
     lines = [
@@ -217,27 +196,29 @@ def main() -> None:
     data = instantiate(config["data"], _convert_="partial")
     data.prepare_data()
     gaps = None if args.gaps is None else [int(g) for g in args.gaps.split(",")]
-    sequences = []
-    for sequence in data.sequence_configs(args.split):
-        root = ensure_sequence(sequence, data.cache_dir)
-        sequences.append((sequence, root, read_video(root, sequence.num_frames)))
+    # each video read once (frames, depth, poses, K) for all three tables
+    videos = [
+        read_sequence(ensure_sequence(sequence, data.cache_dir))
+        for sequence in data.sequence_configs(args.split)
+    ]
 
     print(f"depth per scene ({args.split}, every {args.every}th frame)")
-    print("\n".join(depth_table(model, sequences, args.every)))
+    print("\n".join(depth_table(model, videos, args.every)))
 
     gap = min(abs(int(o)) for o in model.frame_ids[1:])
     print(f"\nphotometric error by geometry ({args.split}, gap {gap}, every {args.every}th pair)")
-    print("\n".join(geometry_table(model, sequences, gap, args.every)))
+    print("\n".join(geometry_table(model, videos, gap, args.every)))
 
     if args.skip_calibration:
         return
     print(f"\ncalibration of the fixed-K {args.split} videos (gaps {gaps or 'of the model'})")
     print("| scene | start | f error | tolerance | pair spread | at edge | determined | time |")
     print("|---|---|---|---|---|---|---|---|")
-    for sequence, root, frames in sequences:
-        if sequence.intrinsics != "fixed":
+    for video in videos:
+        if video.config.intrinsics != "fixed":
             continue
-        true_focal = float(read_intrinsics(root / INTRINSICS_FILE)[0, 0, 0])
+        frames = video.images
+        true_focal = float(video.intrinsics[0, 0, 0])
         width = frames.shape[-1]
         for factor in START_FACTORS:
             start = time.perf_counter()
@@ -251,7 +232,7 @@ def main() -> None:
             report = fit.identifiability
             error = 100 * (float(fit.K[0, 0]) / true_focal - 1)
             print(
-                f"| {scene_label(sequence)} | {factor:.2f}x | {error:+.1f} % | "
+                f"| {scene_label(video.config)} | {factor:.2f}x | {error:+.1f} % | "
                 f"{report.focal_tolerance:.1f} % | {report.pair_spread:.1f} % | "
                 f"{report.pairs_at_edge}/{report.num_fitted_pairs} | {report.determined} | "
                 f"{time.perf_counter() - start:.0f} s |",

@@ -32,7 +32,7 @@ from endosfm3d.geometry import (
     MIN_DEPTH,
     disp_to_depth,
     pose_from_axis_angle,
-    scale_intrinsics,
+    pyramid_level,
     warp_image,
 )
 from endosfm3d.geometry.direct_alignment import MotionRefinement
@@ -75,18 +75,6 @@ def zoom_intrinsics(K: Tensor, log_zoom: Tensor) -> Tensor:
     scale = torch.ones_like(K)
     scale[:, :2, :2] = log_zoom.exp()[:, None, None]
     return K * scale
-
-
-def pyramid_level(
-    image: Tensor, intrinsics: Sequence[Tensor], size: Sequence[int]
-) -> tuple[Tensor, list[Tensor]]:
-    """An image (B, C, H, W) area-downsampled to ``size`` (h, w) and its intrinsics (each
-    (B, 3, 3) at H x W) for that size: with continuous pixel coordinates (see
-    :mod:`endosfm3d.batch`) resizing scales K's rows by exactly w / W and h / H."""
-    height, width = image.shape[-2:]
-    h, w = int(size[0]), int(size[1])
-    small = F.interpolate(image, size=(h, w), mode="area")
-    return small, [scale_intrinsics(K, w / width, h / height) for K in intrinsics]
 
 
 def _under(name: str, path: str) -> bool:

@@ -14,8 +14,8 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from torch import nn
 
 from endosfm3d.batch import Batch
-from endosfm3d.geometry import relative_pose, scale_intrinsics
-from endosfm3d.lit_module import SfMLitModule, pyramid_level
+from endosfm3d.geometry import pyramid_level, relative_pose, scale_intrinsics
+from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.models.pose import PoseIntrinsicsOutput
 

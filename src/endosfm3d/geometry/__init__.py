@@ -27,6 +27,7 @@ from endosfm3d.geometry.pose import (
     transform_points,
 )
 from endosfm3d.geometry.warp import (
+    pyramid_level,
     reproject,
     sample,
     warp_by_flow,
@@ -48,6 +49,7 @@ __all__ = [
     "pixel_grid",
     "pose_from_axis_angle",
     "project",
+    "pyramid_level",
     "relative_pose",
     "reproject",
     "sample",

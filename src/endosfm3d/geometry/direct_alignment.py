@@ -20,9 +20,8 @@ import torch.nn.functional as F
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from torch import Tensor
 
-from endosfm3d.geometry.camera import scale_intrinsics
 from endosfm3d.geometry.pose import pose_from_axis_angle
-from endosfm3d.geometry.warp import warp_image
+from endosfm3d.geometry.warp import pyramid_level, warp_image
 
 # the finite-difference step of each motion parameter, in pixels of flow it causes
 _STEP_PX = 0.1
@@ -89,13 +88,13 @@ class MotionRefinement:
         height, width = target.shape[-2:]
         for level in self.levels:
             size = (max(height // 2**level, 4), max(width // 2**level, 4))
-            sx, sy = size[1] / width, size[0] / height
-            small = [
-                F.interpolate(x.float(), size=size, mode="area") for x in (target, source, depth)
-            ]
-            K_t = scale_intrinsics(K_target.float(), sx, sy)
-            K_s = scale_intrinsics(K_source.float(), sx, sy)
-            params = self._refine_level(params, *small, K_t, K_s)
+            small_target, (K_t, K_s) = pyramid_level(
+                target.float(), (K_target.float(), K_source.float()), size
+            )
+            small_source, small_depth = (
+                F.interpolate(x.float(), size=size, mode="area") for x in (source, depth)
+            )
+            params = self._refine_level(params, small_target, small_source, small_depth, K_t, K_s)
         return pose_from_axis_angle(params[:, :3], params[:, 3:])
 
     def _refine_level(

@@ -10,11 +10,13 @@ identity warp returns the image exactly.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endosfm3d.geometry.camera import backproject, pixel_grid, project
+from endosfm3d.geometry.camera import backproject, pixel_grid, project, scale_intrinsics
 from endosfm3d.geometry.pose import transform_points
 
 
@@ -87,6 +89,25 @@ def warp_image(
         & (pixels[:, 1:2] <= h)
     )
     return warped, (inside & (z > 0)).to(source.dtype)
+
+
+def pyramid_level(
+    image: Tensor, intrinsics: Sequence[Tensor], size: Sequence[int]
+) -> tuple[Tensor, list[Tensor]]:
+    """An image area-downsampled to ``size`` with its intrinsics scaled to match.
+
+    With continuous pixel coordinates (see :mod:`endosfm3d.batch`) resizing scales K's rows
+    by exactly w / W and h / H.
+
+    Args:
+        image: (B, C, H, W).
+        intrinsics: each (B, 3, 3) at H x W.
+        size: (h, w) of the level.
+    """
+    height, width = image.shape[-2:]
+    h, w = int(size[0]), int(size[1])
+    small = F.interpolate(image, size=(h, w), mode="area")
+    return small, [scale_intrinsics(K, w / width, h / height) for K in intrinsics]
 
 
 def warp_by_flow(image: Tensor, flow: Tensor, padding_mode: str = "border") -> Tensor:
