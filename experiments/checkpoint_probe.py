@@ -1,6 +1,7 @@
 """Is a synthetic-data checkpoint's depth good enough to calibrate against?
 
     python experiments/checkpoint_probe.py CKPT [--split val] [--gaps 1,3] [--every 7]
+        [--depth-panels PNG]
 
 Two tables for the checkpoint's own synthetic data (its run config's ``data``):
 
@@ -19,6 +20,11 @@ Two tables for the checkpoint's own synthetic data (its run config's ``data``):
   the focal error reached and the identifiability report (tolerance, pair spread, pairs at
   the search edge, determined or not).
 
+With ``--depth-panels PNG``, one row per scene (its first video's middle frame): the image,
+the true log depth, the median-scaled predicted log depth on the truth's colour range, and
+the log ratio of the two (white: right; red: too far; blue: too near; black: no ground
+truth), for looking at where a depth goes wrong.
+
 A model of any intrinsics row works (the fit replaces its K). Runs on the CPU in minutes.
 """
 
@@ -27,6 +33,8 @@ from __future__ import annotations
 import argparse
 import time
 
+import cv2
+import numpy as np
 import torch
 import torch.nn.functional as F
 from hydra.utils import instantiate
@@ -41,6 +49,8 @@ from endosfm3d.losses import photometric_error
 from endosfm3d.metrics import align_depth, depth_errors
 
 START_FACTORS = (0.65, 1.25)
+# the log ratio pred / gt at which depth_panel's ratio column saturates (a factor of e)
+PANEL_RATIO_LIMIT = 1.0
 
 
 def log_depth_agreement(pred: torch.Tensor, gt: torch.Tensor) -> dict[str, float]:
@@ -91,6 +101,57 @@ def depth_table(model, videos, every: int) -> list[str]:
             f"{median['range_gt']:.1f} |"
         )
     return lines
+
+
+def _colour(values: np.ndarray, lo: float, hi: float, colormap: int) -> np.ndarray:
+    unit = np.clip((values - lo) / max(hi - lo, 1e-12), 0.0, 1.0)
+    return cv2.applyColorMap((unit * 255).round().astype(np.uint8), colormap)
+
+
+def depth_panel(image: Tensor, pred: Tensor, gt: Tensor) -> np.ndarray:
+    """One row of ``--depth-panels`` (H, 4 W, 3) uint8 BGR: the image (3, H, W) in [0, 1],
+    the true log depth, the predicted log depth scaled by median(gt) / median(pred) on the
+    truth's colour range, and log(pred / gt) on a diverging scale (white 0, red pred too far,
+    blue too near, saturating at +-:data:`PANEL_RATIO_LIMIT`). Pixels without ground truth
+    (gt <= 0) are black in the last three."""
+    valid = (gt > 0).numpy()
+    scaled = pred * (gt[gt > 0].median() / pred[gt > 0].median())
+    log_gt = gt.clamp_min(1e-12).log().numpy()
+    log_pred = scaled.clamp_min(1e-12).log().numpy()
+    lo, hi = float(log_gt[valid].min()), float(log_gt[valid].max())
+    ratio = np.clip((log_pred - log_gt) / PANEL_RATIO_LIMIT, -1.0, 1.0)
+    # diverging blue-white-red in BGR: |ratio| takes the other two channels down to 0
+    diverging = np.full(ratio.shape + (3,), 255.0)
+    diverging[..., 1] *= 1 - np.abs(ratio)
+    diverging[..., 0] *= 1 - np.clip(ratio, 0, 1)
+    diverging[..., 2] *= 1 - np.clip(-ratio, 0, 1)
+    columns = [
+        _colour(log_gt, lo, hi, cv2.COLORMAP_VIRIDIS),
+        _colour(log_pred, lo, hi, cv2.COLORMAP_VIRIDIS),
+        diverging.round().astype(np.uint8),
+    ]
+    for column in columns:
+        column[~valid] = 0
+    rgb = (image.permute(1, 2, 0).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
+    return np.concatenate([rgb[..., ::-1], *columns], axis=1)
+
+
+@torch.no_grad()
+def write_depth_panels(model, videos, path: str) -> None:
+    """``--depth-panels``: one :func:`depth_panel` row per scene, its first video's middle
+    frame, written to ``path`` as an image."""
+    rows, seen = [], set()
+    for video in videos:
+        name = scene_label(video.config)
+        if name in seen:
+            continue
+        seen.add(name)
+        index = len(video.images) // 2
+        pred = model.predict_depth(video.images[index : index + 1])[1][0][0, 0]
+        rows.append(depth_panel(video.images[index], pred, video.depths[index, 0]))
+    if not cv2.imwrite(path, np.concatenate(rows, axis=0)):
+        raise OSError(f"could not write the depth panels to {path}")
+    print(f"depth panels ({', '.join(sorted(seen))}): {path}")
 
 
 GEOMETRY_COLUMNS = (
@@ -185,6 +246,9 @@ def main() -> None:
         "--skip-calibration", action="store_true", help="only the depth and geometry tables"
     )
     parser.add_argument(
+        "--depth-panels", metavar="PNG", help="also write image / gt / pred / ratio panels"
+    )
+    parser.add_argument(
         "--refine-motion",
         action="store_true",
         help="start the calibration's pair motions by direct alignment (MOTION_REFINEMENT)",
@@ -204,6 +268,8 @@ def main() -> None:
 
     print(f"depth per scene ({args.split}, every {args.every}th frame)")
     print("\n".join(depth_table(model, videos, args.every)))
+    if args.depth_panels:
+        write_depth_panels(model, videos, args.depth_panels)
 
     gap = min(abs(int(o)) for o in model.frame_ids[1:])
     print(f"\nphotometric error by geometry ({args.split}, gap {gap}, every {args.every}th pair)")

@@ -11,6 +11,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 from calibration_oracles import GroundTruthDepth, NoMotion, ObservedMotion, render_clean  # noqa: E402
 from checkpoint_probe import (  # noqa: E402
     GEOMETRY_COLUMNS,
+    depth_panel,
     geometry_errors,
     log_depth_agreement,
 )
@@ -55,3 +56,31 @@ def test_geometry_errors_tell_a_failed_pose_net_from_a_working_one():
         assert failed["model"] == pytest.approx(failed["no motion"], rel=1e-4)
         assert failed["true depth, model motion"] == pytest.approx(failed["no motion"], rel=1e-4)
         assert failed["model depth, true motion"] == pytest.approx(failed["truth"], rel=1e-4)
+
+
+def test_depth_panel_shows_where_and_which_way_a_depth_is_wrong():
+    """A depth right up to scale gives the truth's colours and a white ratio column; a region
+    twice too far turns red, one twice too near blue, and pixels without ground truth are
+    black in every depth column."""
+    height, width = 8, 10
+    gt = torch.linspace(5, 50, height * width).reshape(height, width)
+    gt[0, 0] = 0.0  # no ground truth
+    image = torch.rand(3, height, width)
+    panel = depth_panel(image, 3.0 * gt, gt)
+    assert panel.shape == (height, 4 * width, 3)
+    true_column, pred_column, ratio_column = (
+        panel[:, width * i : width * (i + 1)] for i in (1, 2, 3)
+    )
+    assert (true_column == pred_column).all()
+    assert (ratio_column[1:] == 255).all() and (ratio_column[0, 1:] == 255).all()
+    for column in (true_column, pred_column, ratio_column):
+        assert (column[0, 0] == 0).all()
+
+    wrong = gt.clone()
+    wrong[4:, :5] *= 2.0
+    wrong[4:, 5:] /= 2.0
+    ratio_column = depth_panel(image, wrong, gt)[:, 3 * width :].astype(int)
+    blue, green, red = (ratio_column[..., c] for c in range(3))
+    too_far, too_near = (slice(4, None), slice(None, 5)), (slice(4, None), slice(5, None))
+    assert (red[too_far] == 255).all() and (blue[too_far] < 255).all()
+    assert (blue[too_near] == 255).all() and (red[too_near] < 255).all()

@@ -8,6 +8,7 @@ from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
 from endosfm3d.geometry import pose_from_axis_angle
+from endosfm3d.lit_module import SfMLitModule
 
 
 def _model(tmp_path, *overrides):
@@ -121,11 +122,12 @@ def test_execution_switches_keep_loss_and_gradients(tmp_path, switch):
 
 def test_normalize_depth_makes_the_loss_blind_to_the_network_s_depth_scale(tmp_path):
     """Scaling model.min_depth and model.max_depth together by 10 scales disp_to_depth's
-    depth by exactly 10. Normalised, the loss and every gradient stay the same (the scale has
-    no gradient to drift along); unnormalised, the same pose then moves the camera a tenth as
-    far relative to the scene, and the loss changes."""
+    depth by exactly 10. Normalised (by the mean depth or the mean disparity), the loss and
+    every gradient stay the same (the scale has no gradient to drift along); unnormalised,
+    the same pose then moves the camera a tenth as far relative to the scene, and the loss
+    changes."""
     results = {}
-    for normalize in (True, False):
+    for normalize in (True, "disparity", False):
         for factor in (1.0, 10.0):
             cfg = compose_train(
                 [
@@ -144,14 +146,41 @@ def test_normalize_depth_makes_the_loss_blind_to_the_network_s_depth_scale(tmp_p
             if normalize and factor == 1.0:
                 depths = model.predict_depth(batch.frames[:, 0])[1]
                 for depth in depths:
-                    torch.testing.assert_close(depth.mean((2, 3)), torch.ones(2, 1))
+                    held = depth if normalize is True else depth.reciprocal()
+                    torch.testing.assert_close(held.mean((2, 3)), torch.ones(2, 1))
             loss = model.losses(batch)[0]["loss"]
             loss.backward()
             grads = {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
             results[normalize, factor] = loss.detach(), grads
-    loss_1, grads_1 = results[True, 1.0]
-    loss_10, grads_10 = results[True, 10.0]
-    torch.testing.assert_close(loss_1, loss_10, rtol=1e-5, atol=1e-6)
-    for name, grad in grads_1.items():
-        torch.testing.assert_close(grad, grads_10[name], rtol=1e-3, atol=1e-6, msg=name)
+    for normalize in (True, "disparity"):
+        loss_1, grads_1 = results[normalize, 1.0]
+        loss_10, grads_10 = results[normalize, 10.0]
+        torch.testing.assert_close(loss_1, loss_10, rtol=1e-5, atol=1e-6)
+        for name, grad in grads_1.items():
+            torch.testing.assert_close(grad, grads_10[name], rtol=1e-3, atol=1e-6, msg=name)
     assert abs(results[False, 1.0][0] - results[False, 10.0][0]) > 1e-4
+
+
+def test_disparity_normalisation_is_not_moved_by_a_far_region():
+    """A tenth of the image (a dark lumen, say) pushed from depth 10 to 1000: divided by the
+    mean depth, every other pixel's depth shrinks about elevenfold; multiplied by the mean
+    inverse depth it moves by a tenth, since a far pixel's inverse depth is near 0."""
+    min_depth, max_depth = 0.1, 1e4
+    model = SfMLitModule(
+        depth=None, pose=None, min_depth=min_depth, max_depth=max_depth, normalize_depth=True
+    )
+
+    def sigmoid_of(depth: float) -> float:  # disp_to_depth inverted
+        return (1 / depth - 1 / max_depth) / (1 / min_depth - 1 / max_depth)
+
+    near = torch.full((1, 1, 10, 10), sigmoid_of(10.0))
+    far = near.clone()
+    far[..., :1, :] = sigmoid_of(1000.0)
+    for normalizer, bound in (("depth", (0.05, 0.2)), ("disparity", (0.85, 1.0))):
+        model.normalize_depth = normalizer
+        ratio = model.depth_of(far)[..., 1:, :] / model.depth_of(near)[..., 1:, :]
+        assert bound[0] < float(ratio.mean()) < bound[1], (normalizer, float(ratio.mean()))
+        # the unit a motion's translation is counted in is the scale the normaliser holds
+        torch.testing.assert_close(model.depth_unit(model.depth_of(far)), torch.ones(1))
+    with pytest.raises(ValueError, match="normalize_depth must be"):
+        SfMLitModule(depth=None, pose=None, normalize_depth="median")

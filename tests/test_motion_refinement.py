@@ -62,6 +62,9 @@ def test_training_warps_with_the_refined_motion_and_the_pose_net_learns_only_fro
     refined = output.poses[1]
     torch.testing.assert_close(net, torch.eye(4)[None])  # the pose net starts at no motion
     assert net.requires_grad and not refined.requires_grad
+    # the distillation's unit of translation: the unnormalised depth's mean
+    depth = output.depths[0]
+    torch.testing.assert_close(output.extras[("depth_unit",)], depth.detach().mean((1, 2, 3)))
     # the refinement moved the motion well away from the net's no motion
     assert float((refined[:, :3, 3] - net[:, :3, 3]).detach().norm()) > 0.5
     values = model.objective(batch, output)
@@ -92,7 +95,9 @@ def test_evaluation_uses_the_pose_net_alone():
 
 def test_motion_distillation_is_zero_at_the_refined_motion_and_counts_translation_in_depth_units():
     T = pose_from_axis_angle(torch.tensor([[0.01, 0.02, 0.0]]), torch.tensor([[0.1, 0.0, 0.2]]))
-    depth = torch.full((1, 1, 4, 4), 2.0)
+    # half the pixels at 1.5, half at 3: harmonic mean 2 (arithmetic mean 2.25)
+    depth = torch.full((1, 1, 4, 4), 1.5)
+    depth[..., 2:, :] = 3.0
     batch = Batch(
         frames=torch.zeros(1, 2, 3, 4, 4),
         frames_aug=torch.zeros(1, 2, 3, 4, 4),
@@ -101,16 +106,20 @@ def test_motion_distillation_is_zero_at_the_refined_motion_and_counts_translatio
         index=torch.arange(1),
     )
 
-    def value(net):
+    def value(net, depth_unit=None):
         output = SfMOutput(disparities=[depth], depths=[depth], poses={1: T})
         output.extras[("net_motion", 1)] = net
+        if depth_unit is not None:
+            output.extras[("depth_unit",)] = torch.tensor([depth_unit])
         return MotionDistillation()(ObjectiveInputs(batch, output, None, None))
 
     assert float(value(T.clone())) == pytest.approx(0.0, abs=1e-7)
     shifted = T.clone()
     shifted[:, 0, 3] += 0.3
-    # 0.3 of translation at a mean depth of 2: 0.15
-    assert float(value(shifted)) == pytest.approx(0.15, rel=1e-6)
+    # 0.3 of translation in the module's unit of 2 (the harmonic mean): 0.15; without the
+    # module's figure, at the mean depth of 2.25: 0.1333
+    assert float(value(shifted, depth_unit=2.0)) == pytest.approx(0.15, rel=1e-6)
+    assert float(value(shifted)) == pytest.approx(0.3 / 2.25, rel=1e-6)
     output = SfMOutput(disparities=[depth], depths=[depth], poses={1: T})
     assert MotionDistillation()(ObjectiveInputs(batch, output, None, None)) is None
 

@@ -12,9 +12,11 @@ frame_ids: ${data.frame_ids}
 # the network's depth range (disp_to_depth); the ground truth's is data.min_depth / max_depth
 min_depth: 0.1
 max_depth: 150.0
-# divide each predicted depth map by its mean before the warp and everything downstream, so
-# the loss does not push the monocular scale into min_depth / max_depth (each frame is then in
-# units of its own mean depth: see SfMLitModule for what that costs a fused reconstruction)
+# hold each predicted depth map's scale at 1 before the warp and everything downstream, so
+# the loss does not push the monocular scale into min_depth / max_depth: true (or depth)
+# divides it by its mean depth, disparity multiplies it by its mean inverse depth, which a few
+# far pixels do not move (each frame is then in units of its own scale: see SfMLitModule for
+# what that costs a fused reconstruction)
 normalize_depth: false
 # warp and compare each scale at its own resolution (an image pyramid, SfMLearner's and
 # Monodepth's loss) instead of every scale at full resolution (Monodepth2's): the coarse levels

@@ -77,6 +77,24 @@ def zoom_intrinsics(K: Tensor, log_zoom: Tensor) -> Tensor:
     return K * scale
 
 
+DEPTH_NORMALIZERS = ("depth", "disparity")
+
+
+def _depth_normalizer(normalize_depth: bool | str) -> str | None:
+    """``model.normalize_depth`` as the quantity whose per-image mean is held at 1: None,
+    ``"depth"`` (``true``) or ``"disparity"``."""
+    if normalize_depth is False or normalize_depth is None:
+        return None
+    if normalize_depth is True:
+        return "depth"
+    if normalize_depth not in DEPTH_NORMALIZERS:
+        raise ValueError(
+            f"model.normalize_depth must be false, true, 'depth' or 'disparity', "
+            f"got {normalize_depth!r}"
+        )
+    return normalize_depth
+
+
 def _under(name: str, path: str) -> bool:
     """Whether parameter ``name`` is ``path`` or lies under the module ``path``."""
     return name == path or name.startswith(path + ".")
@@ -108,10 +126,16 @@ class SfMLitModule(L.LightningModule):
         frame_ids: frame offsets of a sample, target first.
         min_depth, max_depth: range of ``disp_to_depth`` (the network's depth range; the
             ground truth's, which evaluation masks with, is the data config's).
-        normalize_depth: divide every predicted depth map by its per-image mean, so that the
-            warp, the poses and every consumer of :meth:`predict_depth` see depth in units of
-            the image's mean depth (Wang et al. 2018, "Learning Depth from Monocular Videos
-            using Direct Methods"). Monocular depth has no scale; unnormalised, nothing holds
+        normalize_depth: hold each predicted depth map's scale at 1, so that the warp, the
+            poses and every consumer of :meth:`predict_depth` see depth in units of the
+            image's own scale: ``true`` or ``"depth"`` divides it by its mean depth,
+            ``"disparity"`` multiplies it by its mean inverse depth (Wang et al. 2018,
+            "Learning Depth from Monocular Videos using Direct Methods", normalise the
+            inverse depth). The mean depth is ruled by the farthest pixels: on the synthetic
+            benchmark the dark lumen of the colon drifted hundreds of times farther than the
+            walls, and dividing by the mean shrank every other pixel with it; a far pixel's
+            inverse depth is near 0, so the mean disparity barely sees it (README, "The far
+            lumen"). Monocular depth has no scale; unnormalised, nothing holds
             the network's scale, and on the synthetic benchmark it drifted into
             ``min_depth`` where the sigmoid passes no gradient (see ``depth_at_limit``). With
             the mean divided out the loss cannot depend on that scale, so it gets no gradient
@@ -166,7 +190,7 @@ class SfMLitModule(L.LightningModule):
         frame_ids: Sequence[int] = (0, -1, 1),
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
-        normalize_depth: bool = False,
+        normalize_depth: bool | str = False,
         photometric_pyramid: bool = False,
         motion_refinement: MotionRefinement | None = None,
         lr_multipliers: dict[str, float] | None = None,
@@ -204,7 +228,7 @@ class SfMLitModule(L.LightningModule):
         self.accumulate_grad_batches = accumulate_grad_batches
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
-        self.normalize_depth = normalize_depth
+        self.normalize_depth = _depth_normalizer(normalize_depth)
         self.photometric_pyramid = photometric_pyramid
         self.motion_refinement = motion_refinement
         if motion_refinement is not None and not any(
@@ -245,11 +269,22 @@ class SfMLitModule(L.LightningModule):
 
     def depth_of(self, disparity: Tensor) -> Tensor:
         """The depth (B, 1, h, w) of a sigmoid disparity map at its own size: ``disp_to_depth``
-        and, with ``normalize_depth``, divided by its per-image mean."""
+        and, with ``normalize_depth``, divided by its per-image mean depth (``"depth"``) or
+        multiplied by its mean inverse depth (``"disparity"``)."""
         depth = disp_to_depth(disparity, self.min_depth, self.max_depth)[1]
-        if self.normalize_depth:
+        if self.normalize_depth == "depth":
             depth = depth / depth.mean((2, 3), keepdim=True)
+        elif self.normalize_depth == "disparity":
+            depth = depth * depth.reciprocal().mean((2, 3), keepdim=True)
         return depth
+
+    def depth_unit(self, depth: Tensor) -> Tensor:
+        """The scale (B,) of each depth map (B, 1, H, W) that ``normalize_depth`` holds at 1:
+        its mean depth, or with ``"disparity"`` its harmonic mean (also unnormalised, the
+        mean depth). Translation is in these units where a term compares motions."""
+        if self.normalize_depth == "disparity":
+            return depth.reciprocal().mean((1, 2, 3)).reciprocal()
+        return depth.mean((1, 2, 3))
 
     @property
     def depth_range(self) -> tuple[float, float]:
@@ -362,6 +397,7 @@ class SfMLitModule(L.LightningModule):
             T = pair.T_source_from_target
             if refine:
                 out.extras[("net_motion", offset)] = T
+                out.extras[("depth_unit",)] = self.depth_unit(depths[0].detach())
                 # float32 geometry, as for the warp below
                 with torch.autocast(batch.frames.device.type, enabled=False):
                     T = self.motion_refinement(

@@ -225,7 +225,10 @@ class MotionDistillation(LossTerm):
     """The pose net's motion against the one direct alignment refined from it.
 
     With ``model.motion_refinement``: L1 over the rotation matrix's entries plus L1 over the
-    translation in units of the mean depth, mean over pairs and sources.
+    translation in units of the target depth's scale (``extras[("depth_unit",)]``,
+    :meth:`endosfm3d.lit_module.SfMLitModule.depth_unit`: the mean depth, or the harmonic mean under
+    ``model.normalize_depth=disparity``, which a few far pixels do not move), mean over
+    pairs and sources.
 
     It teaches the pose net the motion that explains each pair (the refinement's result
     carries no gradient). None without a refinement (no ``("net_motion", offset)`` extras).
@@ -237,8 +240,12 @@ class MotionDistillation(LossTerm):
         offsets = [o for o in inputs.source_ids if ("net_motion", o) in extras]
         if not offsets:
             return None
-        # translation in units of the depth the warp used (1 with model.normalize_depth)
-        depth_unit = inputs.output.depths[0].detach().mean((1, 2, 3)).clamp_min(1e-6)
+        # translation in units of the depth's scale as model.normalize_depth defines it (1
+        # when normalised); without the module's figure, the mean depth
+        depth_unit = extras.get(("depth_unit",))
+        if depth_unit is None:
+            depth_unit = inputs.output.depths[0].detach().mean((1, 2, 3))
+        depth_unit = depth_unit.clamp_min(1e-6)
         total = 0.0
         for offset in offsets:
             net, refined = extras[("net_motion", offset)], inputs.output.poses[offset].detach()
