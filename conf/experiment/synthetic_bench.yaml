@@ -1,8 +1,9 @@
 # @package _global_
 # The synthetic self-calibration benchmark (bash experiments/synthetic_bench.sh): ResNet-18
 # depth and pose, no flow nets, Monodepth2 loss, frames (0, -1, +1), depth normalised by its
-# mean, motion refined by direct alignment in training, the disparity's mean anchored, 8 epochs
-# of 228 steps at 128x160. Its rows are the intrinsics axis:
+# mean inverse depth, motion refined by direct alignment in training, the disparity's mean
+# anchored, 8 epochs of 228 steps at 128x160 (the learning rate a tenth every 2). Its rows are
+# the intrinsics axis:
 # model/intrinsics=fixed (the reference), predicted (the paper's per-pair head), global (one
 # camera per video by gradient descent), uncalibrated (the shipped self-calibration), each from
 # model.camera.initial_focal (0.533 = 0.65 x and 1.025 = 1.25 x the true 0.82).
@@ -20,10 +21,14 @@ trainer:
   max_epochs: 8
   check_val_every_n_epoch: 4
 model:
-  # the depth's mean divided out before the warp: unnormalised, the monocular scale drifted
+  # each depth map's scale held at 1 before the warp: unnormalised, the monocular scale drifted
   # into model.min_depth (120-step probe, five frames: 60 % of the pixels at the limit, val
-  # AbsRel 0.2538 -> 0.2437); normalised, none at the limit (see data/synthetic_bench.yaml)
-  normalize_depth: true
+  # AbsRel 0.2538 -> 0.2437). Held by its mean inverse depth, not its mean depth: the mean
+  # follows the colon's far, dark lumen, which drifted hundreds of times farther than the
+  # walls and shrank every other pixel with it (seed 0, val AbsRel at steps 228 / 456 / 912:
+  # mean depth 0.1120 / 0.1397 / 0.2407; mean disparity 0.1778 / 0.0974 / 0.1178, and on
+  # seed 1 0.1131 / 0.0811 / 0.1227; README)
+  normalize_depth: disparity
   # each training pair's motion refined by direct alignment and taught to the pose net
   # (loss.terms.motion_distillation): trained by the photometric loss alone, the pose net's
   # motion explained the pairs no better than no motion, even at the true depth (README)
@@ -34,7 +39,10 @@ model:
   optimizer:
     lr: 2.0e-4
   scheduler:
-    step_size: 6
+    # a tenth every 2 epochs: the depth is best near step 456 and then still drifts, slower
+    # with a smaller rate (val AbsRel at step 912, seeds 0 / 1: 0.1006 / 0.0943 against
+    # 0.1178 / 0.1227 at a constant 2e-4; README)
+    step_size: 2
 loss:
   terms:
     # the gauge of the depth's scale: without it the disparity drifted to the sigmoid's limit
