@@ -8,8 +8,8 @@ training pairs (frames 0 and +-1) and learns either
 
 * ``photometric``: from the benchmark's own photometric loss (SSIM + L1, per-pixel minimum
   over the sources with automasking) with the *true* depth (divided by its mean, as
-  ``model.normalize_depth`` does) and the true K: the best case for self-supervision, the
-  depth problem removed; or
+  ``model.normalize_depth=true`` does; the benchmark now uses ``disparity``) and the true
+  K: the best case for self-supervision, the depth problem removed; or
 * ``supervised``: from the true motion itself (L1 on rotation vector and translation, the
   translation in units of the mean depth): whether the net can represent the motion.
 

@@ -182,5 +182,7 @@ def test_disparity_normalisation_is_not_moved_by_a_far_region():
         assert bound[0] < float(ratio.mean()) < bound[1], (normalizer, float(ratio.mean()))
         # the unit a motion's translation is counted in is the scale the normaliser holds
         torch.testing.assert_close(model.depth_unit(model.depth_of(far)), torch.ones(1))
+    model.normalize_depth = True  # an assignment means what the option means
+    assert model.normalize_depth == "depth"
     with pytest.raises(ValueError, match="normalize_depth must be"):
         SfMLitModule(depth=None, pose=None, normalize_depth="median")

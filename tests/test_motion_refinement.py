@@ -82,6 +82,18 @@ def test_training_warps_with_the_refined_motion_and_the_pose_net_learns_only_fro
         assert (moved[:, :3, 3] - refined[:, :3, 3]).abs().sum() < before
 
 
+def test_the_distillation_unit_is_the_scale_the_normalisation_holds_at_1():
+    """Under model.normalize_depth=disparity the depth's harmonic mean is 1, and that is the
+    unit the module hands the distillation (the arithmetic mean is larger)."""
+    model, batch = _setup()
+    model.normalize_depth = "disparity"
+    model.train()
+    output = model(batch)
+    depth = output.depths[0].detach()
+    torch.testing.assert_close(output.extras[("depth_unit",)], torch.ones(1))
+    assert float(depth.mean()) > 1.0 + 1e-3
+
+
 def test_evaluation_uses_the_pose_net_alone():
     model, batch = _setup()
     model.eval()

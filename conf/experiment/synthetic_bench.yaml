@@ -2,7 +2,7 @@
 # The synthetic self-calibration benchmark (bash experiments/synthetic_bench.sh): ResNet-18
 # depth and pose, no flow nets, Monodepth2 loss, frames (0, -1, +1), depth normalised by its
 # mean inverse depth, motion refined by direct alignment in training, the disparity's mean
-# anchored, 8 epochs of 228 steps at 128x160 (the learning rate a tenth every 2). Its rows are
+# anchored, 4 epochs of 228 steps at 128x160 (the learning rate a tenth after 2). Its rows are
 # the intrinsics axis:
 # model/intrinsics=fixed (the reference), predicted (the paper's per-pair head), global (one
 # camera per video by gradient descent), uncalibrated (the shipped self-calibration), each from
@@ -18,8 +18,10 @@ defaults:
 task_name: synthetic_bench
 trainer:
   accelerator: cpu
-  max_epochs: 8
-  check_val_every_n_epoch: 4
+  # 4 epochs, not 8: with the rate a tenth every 2 epochs, later epochs would train at 2e-6
+  # and below; the depth measured at step 912 (README, "The far lumen") is what is scored
+  max_epochs: 4
+  check_val_every_n_epoch: 2
 model:
   # each depth map's scale held at 1 before the warp: unnormalised, the monocular scale drifted
   # into model.min_depth (120-step probe, five frames: 60 % of the pixels at the limit, val

@@ -138,7 +138,7 @@ class SfMLitModule(L.LightningModule):
             lumen"). Monocular depth has no scale; unnormalised, nothing holds
             the network's scale, and on the synthetic benchmark it drifted into
             ``min_depth`` where the sigmoid passes no gradient (see ``depth_at_limit``). With
-            the mean divided out the loss cannot depend on that scale, so it gets no gradient
+            the scale divided out the loss cannot depend on it, so it gets no gradient
             (nor any pull back: the scale can still wander, and the depth's range can still
             grow into the limits). Each map is in units of its own mean, and the pose net's
             translation in units of the target's: where the mean depth changes along a
@@ -228,7 +228,7 @@ class SfMLitModule(L.LightningModule):
         self.accumulate_grad_batches = accumulate_grad_batches
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
-        self.normalize_depth = _depth_normalizer(normalize_depth)
+        self.normalize_depth = normalize_depth
         self.photometric_pyramid = photometric_pyramid
         self.motion_refinement = motion_refinement
         if motion_refinement is not None and not any(
@@ -280,16 +280,27 @@ class SfMLitModule(L.LightningModule):
 
     def depth_unit(self, depth: Tensor) -> Tensor:
         """The scale (B,) of each depth map (B, 1, H, W) that ``normalize_depth`` holds at 1:
-        its mean depth, or with ``"disparity"`` its harmonic mean (also unnormalised, the
+        its mean depth, or with ``"disparity"`` its harmonic mean (without normalisation, the
         mean depth). Translation is in these units where a term compares motions."""
         if self.normalize_depth == "disparity":
             return depth.reciprocal().mean((1, 2, 3)).reciprocal()
         return depth.mean((1, 2, 3))
 
     @property
+    def normalize_depth(self) -> str | None:
+        """``model.normalize_depth`` as the quantity whose per-image mean is held at 1: None,
+        ``"depth"`` or ``"disparity"`` (an assignment is checked as the option is)."""
+        return self._normalize_depth
+
+    @normalize_depth.setter
+    def normalize_depth(self, value: bool | str | None) -> None:
+        self._normalize_depth = _depth_normalizer(value)
+
+    @property
     def depth_range(self) -> tuple[float, float]:
         """The (min, max) depth :meth:`predict_depth` can return: ``disp_to_depth``'s range,
-        or with ``normalize_depth`` the ratios that a mean between the two limits allows."""
+        or with ``normalize_depth`` the ratios that a mean depth (or mean inverse depth)
+        between the two limits allows."""
         if self.normalize_depth:
             return self.min_depth / self.max_depth, self.max_depth / self.min_depth
         return self.min_depth, self.max_depth
@@ -393,11 +404,12 @@ class SfMLitModule(L.LightningModule):
             batch.camera,
         )
         refine = self.motion_refinement is not None and self.training
+        if refine:
+            out.extras[("depth_unit",)] = self.depth_unit(depths[0].detach())
         for i, (offset, pair) in enumerate(zip(offsets, pairs), start=1):
             T = pair.T_source_from_target
             if refine:
                 out.extras[("net_motion", offset)] = T
-                out.extras[("depth_unit",)] = self.depth_unit(depths[0].detach())
                 # float32 geometry, as for the warp below
                 with torch.autocast(batch.frames.device.type, enabled=False):
                     T = self.motion_refinement(

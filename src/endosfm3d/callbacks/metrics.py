@@ -134,7 +134,7 @@ class DepthMetricsCallback(_StageMetricCallback):
         pred = output.depths[0]
         limits = getattr(pl_module, "min_depth", None), getattr(pl_module, "max_depth", None)
         if None not in limits:
-            # the network's own depth, before model.normalize_depth divides out its mean
+            # the network's own depth, before model.normalize_depth divides out its scale
             raw = disp_to_depth(output.disparities[0], *limits)[1] if output.disparities else pred
             at_limit = (raw <= limits[0] * DEPTH_LIMIT_FACTOR) | (
                 raw >= limits[1] / DEPTH_LIMIT_FACTOR

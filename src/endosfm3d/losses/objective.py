@@ -241,7 +241,8 @@ class MotionDistillation(LossTerm):
         if not offsets:
             return None
         # translation in units of the depth's scale as model.normalize_depth defines it (1
-        # when normalised); without the module's figure, the mean depth
+        # when normalised); SfMLitModule always sets it with a refinement, and an output
+        # built by hand without it is counted in the mean depth
         depth_unit = extras.get(("depth_unit",))
         if depth_unit is None:
             depth_unit = inputs.output.depths[0].detach().mean((1, 2, 3))
