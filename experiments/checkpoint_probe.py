@@ -1,7 +1,7 @@
 """Is a synthetic-data checkpoint's depth good enough to calibrate against?
 
-    python experiments/checkpoint_probe.py CKPT [--split val] [--gaps 1,3] [--every 7]
-        [--depth-panels PNG]
+    python experiments/checkpoint_probe.py CKPT [--split val|train|test] [--gaps 1,3] [--every 7]
+        [--depth-panels PNG] [--far-profile]
 
 Two tables for the checkpoint's own synthetic data (its run config's ``data``):
 
@@ -25,6 +25,15 @@ the true log depth, the median-scaled predicted log depth on the truth's colour 
 the log ratio of the two (white: right; red: too far; blue: too near; black: no ground
 truth), for looking at where a depth goes wrong.
 
+With ``--far-profile``, per scene, the region R where the model's median-scaled depth is over
+1.5x the truth: R's photometric error with its depth multiplied by 0.25-1.4 or replaced by the
+truth, under the motion the depth learns from (the pose net's, refined when the model refines)
+and under the true motion; the whole image's error with R changed, as it is and with the
+depth held at the model's scale again (as training holds it); the gradient on R's depth with
+and without the scale's gradient (``model.detach_depth_scale``); how far the model's motion is
+from the truth, and how far R lies from the lumen's hole (the pixels without a surface).
+Whether the objective wants R where the model put it, and why.
+
 A model of any intrinsics row works (the fit replaces its K). Runs on the CPU in minutes.
 """
 
@@ -46,7 +55,10 @@ from endosfm3d.data.synthetic.datamodule import scene_label
 from endosfm3d.data.synthetic.storage import ensure_sequence, read_sequence
 from endosfm3d.geometry import relative_pose, warp_image
 from endosfm3d.losses import photometric_error
+from endosfm3d.losses.objective import DisparitySmoothness
+from endosfm3d.losses.smoothness import edge_aware_smoothness
 from endosfm3d.metrics import align_depth, depth_errors
+from endosfm3d.metrics.pose import rotation_angles
 
 START_FACTORS = (0.65, 1.25)
 # the log ratio pred / gt at which depth_panel's ratio column saturates (a factor of e)
@@ -235,10 +247,248 @@ def geometry_table(model, videos, gap: int, every: int) -> list[str]:
     return lines
 
 
+# the depth factors of --far-profile, and how much too far (after median scaling) a pixel must
+# be to count in the model's too-far region
+FAR_PROFILE_FACTORS = (0.25, 0.5, 0.7, 1.0, 1.4)
+TOO_FAR_RATIO = 1.5
+
+
+def hole_distances(has_depth: Tensor, region: Tensor) -> tuple[float, float] | None:
+    """Median distance (pixels) to the nearest pixel without true depth (the lumen's hole,
+    where no surface lies within the render's range) over ``region`` and over every pixel
+    with true depth, both (1, 1, H, W) bool; None when the frame has no such pixel."""
+    if bool(has_depth.all()):
+        return None
+    # distance of every non-zero pixel to the nearest zero one
+    distance = cv2.distanceTransform(has_depth[0, 0].numpy().astype(np.uint8), cv2.DIST_L2, 5)
+    distance = torch.from_numpy(distance)
+    return (
+        float(distance[region[0, 0]].median()),
+        float(distance[has_depth[0, 0]].median()),
+    )
+
+
+def region_gradient(model, target, depth, pairs, pixels, region, detached: bool) -> float:
+    """d(loss) / d(log depth) of the network's depth summed over ``region`` (positive: a
+    farther region costs), at the motions of ``pairs`` held fixed, as a training step sees
+    it: the loss is the mean over ``pixels`` of the minimum over sources of the photometric
+    error, and the depth is held at the model's scale (:meth:`normalized_depth`) with that
+    scale's gradient (``detached`` False, the default) or without it
+    (``model.detach_depth_scale``)."""
+    saved = model.detach_depth_scale
+    model.detach_depth_scale = detached
+    try:
+        with torch.enable_grad():
+            log_depth = depth.log().detach().requires_grad_(True)
+            held = model.normalized_depth(log_depth.exp())
+            errors = [
+                photometric_error(warp_image(source, held, T, K, K_source)[0], target)
+                for source, T, K, K_source, _ in pairs
+            ]
+            loss = torch.cat(errors, 1).min(1, keepdim=True)[0][pixels].mean()
+            (grad,) = torch.autograd.grad(loss, log_depth)
+    finally:
+        model.detach_depth_scale = saved
+    return float(grad[region].sum())
+
+
+@torch.no_grad()
+def far_profile(model, video, every: int) -> dict[str, list[float]] | None:
+    """Does the objective want the model's too-far region where the model put it?
+
+    For every ``every``-th target frame with sources -1 and +1 (the benchmark's), the region R
+    is the pixels whose median-scaled depth is over :data:`TOO_FAR_RATIO` times the truth. Its
+    depth is multiplied by each :data:`FAR_PROFILE_FACTORS` (and, last, replaced by the truth),
+    the rest kept; the mean over R of the minimum over sources of the photometric error is
+    recorded with the motion the depth learns from in training (the pose net's, refined by
+    direct alignment when the model refines) and with the true motion (the depth median-scaled
+    to the truth); and with the model's motion, the mean over every pixel with true depth, as
+    it is and with the changed depth held at the model's scale again, as training holds it
+    (``... image`` and ``... image, rescaled``), and the weighted smoothness term at scale 0
+    (``smoothness, weighted``, with such a term). Returns per row the mean over frames of each
+    column; ``automask``: the fraction of R that Monodepth2's automask drops at the model's
+    depth and motion; ``region gradient``: :func:`region_gradient` with the scale's gradient
+    and without it, each as its mean over frames and the fraction of frames where it is
+    positive; ``share``: R's fraction of the valid pixels and the number of frames with an R;
+    ``motion error``: the mean angle (degrees) of the model's rotation error, of the true
+    rotation, and between the model's and the true translation; and ``hole distance``:
+    :func:`hole_distances` averaged
+    over the frames with a hole (empty without one); None when no frame has an R."""
+    frames, depths, poses, Ks = video.images, video.depths, video.poses, video.intrinsics
+    columns: dict[str, list[list[float]]] = {
+        name: []
+        for name in (
+            "model motion",
+            "true motion",
+            "model motion, image",
+            "model motion, image, rescaled",
+        )
+    }
+    smoothness_weight = sum(
+        term.weight
+        for term in model.objective.terms.values()
+        if isinstance(term, DisparitySmoothness)
+    )
+    if smoothness_weight:
+        columns["smoothness, weighted"] = []
+    gradients: dict[bool, list[float]] = {False: [], True: []}
+    automasked: list[float] = []
+    shares, rotation_errors, direction_errors, true_rotations = [], [], [], []
+    distances = []
+    for i in range(1, len(frames) - 1, every):
+        target, gt = frames[i : i + 1], depths[i : i + 1]
+        has_depth = gt > 0
+        depth = model.predict_depth(target)[1][0]
+        scale = gt[has_depth].median() / depth[has_depth].median()
+        region = has_depth & (depth * scale > TOO_FAR_RATIO * gt)
+        if region.sum() < 20:
+            continue
+        shares.append(float(region.sum() / has_depth.sum()))
+        distance = hole_distances(has_depth, region)
+        if distance is not None:
+            distances.append(distance)
+        motions = {"model motion": [], "true motion": []}
+        for j in (i - 1, i + 1):
+            source = frames[j : j + 1]
+            T, K = model.predict_motion(target, source, j - i, K=Ks[i : i + 1])
+            if model.motion_refinement is not None:
+                T = model.motion_refinement(target, source, depth, T, K, K)
+            motions["model motion"].append((source, T, K, K, 1.0))
+            T_true = relative_pose(poses[j], poses[i])[None]
+            rotation_errors.append(float(rotation_angles(T_true, T).rad2deg()))
+            direction = F.cosine_similarity(T[:, :3, 3], T_true[:, :3, 3]).clamp(-1, 1)
+            direction_errors.append(float(direction.acos().rad2deg()))
+            true_rotations.append(float(rotation_angles(T_true, torch.eye(4)[None]).rad2deg()))
+            motions["true motion"].append((source, T_true, Ks[i : i + 1], Ks[j : j + 1], scale))
+        # (row, motion, pixels averaged, the trial depth re-held at the model's scale)
+        cases = (
+            ("model motion", "model motion", region, False),
+            ("true motion", "true motion", region, False),
+            ("model motion, image", "model motion", has_depth, False),
+            ("model motion, image, rescaled", "model motion", has_depth, True),
+        )
+        for name, motion, pixels, rescale in cases:
+            row = []
+            for factor in (*FAR_PROFILE_FACTORS, None):
+                errors = []
+                for source, T, K, K_source, unit in motions[motion]:
+                    # the depth in the motion's unit: the model's own, or the truth's
+                    base = depth * unit
+                    changed = gt * (unit / scale) if factor is None else base * factor
+                    trial = torch.where(region, changed, base)
+                    if rescale:
+                        # as training sees it: the network's depth of R changed, then held at
+                        # the model's scale, which moves every other pixel a little
+                        trial = model.normalized_depth(trial)
+                    warped, _ = warp_image(source, trial.clamp_min(1e-6), T, K, K_source)
+                    errors.append(photometric_error(warped, target))
+                row.append(float(torch.cat(errors, 1).min(1, keepdim=True)[0][pixels].mean()))
+            columns[name].append(row)
+        if smoothness_weight:
+            # the smoothness term at scale 0 for each trial depth, as the objective weights it
+            columns["smoothness, weighted"].append(
+                [
+                    smoothness_weight
+                    * float(
+                        edge_aware_smoothness(
+                            torch.where(
+                                region, gt / scale if factor is None else depth * factor, depth
+                            ).reciprocal(),
+                            target,
+                        )
+                    )
+                    for factor in (*FAR_PROFILE_FACTORS, None)
+                ]
+            )
+        # Monodepth2's automask at the model's depth and motion: the unwarped source is closer
+        identity = torch.cat([photometric_error(p[0], target) for p in motions["model motion"]], 1)
+        warped_errors = torch.cat(
+            [
+                photometric_error(warp_image(src, depth, T, K, K_source)[0], target)
+                for src, T, K, K_source, _ in motions["model motion"]
+            ],
+            1,
+        )
+        masked = identity.min(1, keepdim=True)[0] < warped_errors.min(1, keepdim=True)[0]
+        automasked.append(float(masked[region].float().mean()))
+        for detached in (False, True):
+            gradients[detached].append(
+                region_gradient(
+                    model, target, depth, motions["model motion"], has_depth, region, detached
+                )
+            )
+    if not shares:
+        return None
+    profile = {name: torch.tensor(rows).mean(0).tolist() for name, rows in columns.items()}
+    profile["share"] = [sum(shares) / len(shares), len(shares)]
+    profile["motion error"] = [
+        sum(x) / len(x) for x in (rotation_errors, true_rotations, direction_errors)
+    ]
+    profile["hole distance"] = torch.tensor(distances).mean(0).tolist() if distances else []
+    # per scale treatment: the mean gradient and the fraction of frames where it is positive
+    profile["automask"] = [sum(automasked) / len(automasked)]
+    profile["region gradient"] = [
+        value
+        for detached in (False, True)
+        for value in (
+            sum(gradients[detached]) / len(gradients[detached]),
+            sum(g > 0 for g in gradients[detached]) / len(gradients[detached]),
+        )
+    ]
+    return profile
+
+
+def far_profile_table(model, videos, every: int) -> list[str]:
+    """Markdown rows of :func:`far_profile` per scene (the first video of each that has a
+    too-far region)."""
+    head = " | ".join(f"x{f:g}" for f in FAR_PROFILE_FACTORS)
+    lines = [
+        f"| scene | frames | R share | motion | {head} | truth in R |",
+        "|---|---|---|---|" + "---|" * (len(FAR_PROFILE_FACTORS) + 1),
+    ]
+    notes, seen = [], set()
+    for video in videos:
+        name = scene_label(video.config)
+        if name in seen or video.config.intrinsics != "fixed":
+            continue
+        profile = far_profile(model, video, every)
+        if profile is None:
+            continue
+        seen.add(name)
+        share, count = profile.pop("share")
+        rotation, true_rotation, direction = profile.pop("motion error")
+        distance = profile.pop("hole distance")
+        attached, attached_positive, detached, detached_positive = profile.pop("region gradient")
+        (automasked,) = profile.pop("automask")
+        for motion, row in profile.items():
+            lines.append(
+                f"| {name} | {count} | {100 * share:.0f} % | {motion} | "
+                + " | ".join(f"{1e3 * v:.2f}" for v in row)
+                + " |"
+            )
+        notes.append(
+            f"{name}: the model's motion is off by {rotation:.2f} deg of rotation (the true "
+            f"rotation: {true_rotation:.2f} deg) and {direction:.1f} deg of translation direction"
+        )
+        if distance:
+            notes.append(
+                f"{name}: R lies a median {distance[0]:.1f} px from the nearest pixel without a "
+                f"surface (the lumen's hole), the pixels with one {distance[1]:.1f} px"
+            )
+        notes.append(f"{name}: the automask drops {100 * automasked:.1f} % of R")
+        notes.append(
+            f"{name}: d loss / d log depth summed over R x 1e3 (positive: a farther R costs), "
+            f"with the depth scale's gradient (as trained) {1e3 * attached:+.3f} (positive on "
+            f"{100 * attached_positive:.0f} % of the frames), without it (detach_depth_scale) "
+            f"{1e3 * detached:+.3f} ({100 * detached_positive:.0f} %)"
+        )
+    return lines + [""] + notes
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
-    parser.add_argument("--split", default="val", choices=("val", "test"))
+    parser.add_argument("--split", default="val", choices=("train", "val", "test"))
     parser.add_argument("--gaps", default=None, help="calibration frame gaps (default: model's)")
     parser.add_argument("--every", type=int, default=7, help="depth: every this many frames")
     parser.add_argument("--threads", type=int, default=2)
@@ -247,6 +497,11 @@ def main() -> None:
     )
     parser.add_argument(
         "--depth-panels", metavar="PNG", help="also write image / gt / pred / ratio panels"
+    )
+    parser.add_argument(
+        "--far-profile",
+        action="store_true",
+        help="the photometric error of the model's too-far region against its depth factor",
     )
     parser.add_argument(
         "--refine-motion",
@@ -274,6 +529,14 @@ def main() -> None:
     gap = min(abs(int(o)) for o in model.frame_ids[1:])
     print(f"\nphotometric error by geometry ({args.split}, gap {gap}, every {args.every}th pair)")
     print("\n".join(geometry_table(model, videos, gap, args.every)))
+
+    if args.far_profile:
+        print(
+            f"\nphotometric error x 1e3 of the too-far region R (> {TOO_FAR_RATIO}x the truth) "
+            f"against its depth factor ({args.split}, sources -1 and +1, "
+            f"every {args.every}th frame)"
+        )
+        print("\n".join(far_profile_table(model, videos, args.every)))
 
     if args.skip_calibration:
         return

@@ -7,7 +7,7 @@ from hydra.errors import InstantiationException
 from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
-from endosfm3d.geometry import pose_from_axis_angle
+from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle
 from endosfm3d.lit_module import SfMLitModule
 
 
@@ -186,3 +186,38 @@ def test_disparity_normalisation_is_not_moved_by_a_far_region():
     assert model.normalize_depth == "depth"
     with pytest.raises(ValueError, match="normalize_depth must be"):
         SfMLitModule(depth=None, pose=None, normalize_depth="median")
+
+
+@pytest.mark.parametrize("normalizer", ["depth", "disparity"])
+def test_detach_depth_scale_keeps_the_forward_and_drops_the_gradient_through_the_scale(
+    normalizer,
+):
+    """model.detach_depth_scale: the same normalised depth, and the gradient of a weighted sum
+    of it is the hand-computed one with the scale s held constant (w * s per pixel), where the
+    attached scale adds each pixel's share of ds / d(depth) times sum(w * depth)."""
+    torch.manual_seed(0)
+    model = SfMLitModule(depth=None, pose=None, normalize_depth=normalizer)
+    disparity = torch.rand(1, 1, 4, 5).mul(0.8).add(0.1).requires_grad_(True)
+    weights = torch.randn(1, 1, 4, 5)
+    raw = disp_to_depth(disparity, model.min_depth, model.max_depth)[1]
+    (raw_per_disparity,) = torch.autograd.grad(raw.sum(), disparity)
+    raw = raw.detach()
+    n = raw.numel()
+    if normalizer == "depth":
+        scale = 1 / raw.mean()
+        scale_per_raw = torch.full_like(raw, -1 / (n * raw.mean() ** 2))
+    else:
+        scale = raw.reciprocal().mean()
+        scale_per_raw = -1 / (n * raw**2)
+    expected = {
+        True: weights * scale,
+        False: weights * scale + scale_per_raw * (weights * raw).sum(),
+    }
+    depths = {}
+    for detach in (True, False):
+        model.detach_depth_scale = detach
+        depths[detach] = model.depth_of(disparity)
+        (grad,) = torch.autograd.grad((weights * depths[detach]).sum(), disparity)
+        torch.testing.assert_close(grad, expected[detach] * raw_per_disparity)
+    torch.testing.assert_close(depths[True], depths[False])
+    assert not torch.allclose(expected[True], expected[False], atol=1e-4)

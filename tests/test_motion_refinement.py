@@ -3,13 +3,19 @@ warps and teaches the pose net; everywhere else the pose net's motion is used.""
 
 import pytest
 import torch
+import torch.nn.functional as F
 from calibration_oracles import GroundTruthDepth, render_clean
 from torch import nn
 
 from endosfm3d.batch import Batch, SfMOutput
-from endosfm3d.geometry import MotionRefinement, pose_from_axis_angle
-from endosfm3d.lit_module import SfMLitModule
-from endosfm3d.losses import MotionDistillation, Objective, PhotometricReprojection
+from endosfm3d.geometry import MotionRefinement, pose_from_axis_angle, relative_pose, warp_image
+from endosfm3d.lit_module import SfMLitModule, fit_translation_length
+from endosfm3d.losses import (
+    MotionDistillation,
+    Objective,
+    PhotometricReprojection,
+    photometric_error,
+)
 from endosfm3d.losses.objective import ObjectiveInputs
 from endosfm3d.models.pose import PoseIntrinsicsOutput
 
@@ -147,3 +153,84 @@ def test_a_refinement_without_a_distillation_term_is_refused():
             motion_refinement=MotionRefinement(),
             objective=Objective({"photometric": PhotometricReprojection()}),
         )
+
+
+@pytest.mark.parametrize("normalize_depth", [None, "disparity"])
+def test_ground_truth_motion_warps_with_the_true_motion_in_the_depth_s_unit(normalize_depth):
+    """model.ground_truth_motion (a diagnostic): in training the warp uses the batch's true
+    motion, its translation brought to the predicted depth's unit, so at the true depth the
+    warped source matches the target (normalised or not) far better than the pose net's no
+    motion; the pose net's own motion is kept for the distillation."""
+    model, batch = _setup()
+    video = model.depth.sequence
+    batch.pose_gt = video.poses[[2, 3]][None]
+    batch.depth_gt = video.depths[2][None]
+    model.normalize_depth = normalize_depth
+    model.ground_truth_motion = True
+    model.train()
+    output = model(batch)
+    torch.testing.assert_close(output.extras[("net_motion", 1)], torch.eye(4)[None])
+    true = relative_pose(video.poses[3], video.poses[2])[None]
+    # the translation in the depth's unit: unnormalised the network's depth is the truth (in
+    # mm), normalised by its mean disparity it is the truth over the truth's harmonic mean
+    unit = video.depths[2].reciprocal().mean().reciprocal() if normalize_depth else 1.0
+    torch.testing.assert_close(output.poses[1][:, :3, :3], true[:, :3, :3])
+    torch.testing.assert_close(output.poses[1][:, :3, 3], true[:, :3, 3] / unit)
+    valid = output.extras[("valid", 1, 0)] > 0
+    oracle = photometric_error(output.warped[(1, 0)], batch.frames[:, 0])[valid].mean()
+    still = photometric_error(batch.frames[:, 1], batch.frames[:, 0])[valid].mean()
+    assert float(oracle) < 0.3 * float(still)
+    # without true poses the option says what it needs
+    batch.pose_gt = None
+    with pytest.raises(ValueError, match="ground_truth_motion.*pose_gt=False"):
+        model(batch)
+
+
+@pytest.mark.parametrize("wrong", [0.87, 1.15])
+def test_fit_translation_length_brings_a_wrong_length_back_to_the_true_one(wrong):
+    """At the true depth and the true motion with its translation 15 % too long or 13 % too
+    short, the fit returns the true length within 3 % and the same direction and rotation,
+    and the pair's photometric error is lower than before the fit."""
+    video = render_clean("colon", "default", seed=1, frames=4, size=(128, 160))
+    target, source = video.images[1:2], video.images[2:3]
+    depth = video.depths[1:2].clamp_min(1.0)  # no surface: far, as the warp needs a depth
+    depth = torch.where(video.depths[1:2] > 0, depth, video.depths[1].max())
+    K_target, K_source = video.intrinsics[1:2], video.intrinsics[2:3]
+    true = relative_pose(video.poses[2], video.poses[1])[None]
+    off = true.clone()
+    off[:, :3, 3] *= wrong
+    fitted = fit_translation_length(target, source, depth, off, K_target, K_source)
+    torch.testing.assert_close(fitted[:, :3, :3], true[:, :3, :3])
+    ratio = float(fitted[:, :3, 3].norm() / true[:, :3, 3].norm())
+    assert ratio == pytest.approx(1.0, abs=0.03)
+    assert float(F.cosine_similarity(fitted[:, :3, 3], true[:, :3, 3])) > 1 - 1e-6
+
+    def error(T):
+        warped, valid = warp_image(source, depth, T, K_target, K_source)
+        return float(photometric_error(warped, target)[valid > 0].mean())
+
+    assert error(fitted) < error(off)
+
+
+def test_fit_translation_length_needs_the_refinement():
+    with pytest.raises(ValueError, match="fit_translation_length.*motion_refinement"):
+        SfMLitModule(None, None, fit_translation_length=True)
+
+
+def test_training_warps_with_the_length_fitted_refined_motion():
+    """With model.fit_translation_length the warp's motion is the refined one with its
+    translation length fitted (the same rotation and direction), not the refined one."""
+    model, batch = _setup()
+    model.train()
+    refined = model(batch).poses[1]
+    model.fit_translation_length = True
+    fitted = model(batch).poses[1]
+    depth = model.predict_depth(batch.frames[:, 0])[1][0].detach()
+    K = batch.K[:, 0]
+    expected = fit_translation_length(batch.frames[:, 0], batch.frames[:, 1], depth, refined, K, K)
+    torch.testing.assert_close(fitted, expected)
+    torch.testing.assert_close(fitted[:, :3, :3], refined[:, :3, :3])
+    assert not torch.allclose(fitted[:, :3, 3], refined[:, :3, 3])
+    # before model.fit_translation_length_after (step 0 here, no trainer) the refined one
+    model.fit_translation_length_after = 1
+    torch.testing.assert_close(model(batch).poses[1], refined)

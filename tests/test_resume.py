@@ -202,3 +202,31 @@ def test_sigterm_in_the_first_epoch_exits_143_saying_there_is_nothing_to_resume(
     assert status == 143, output[-3000:]
     assert "before the first epoch-end checkpoint" in output and "start the run again" in output
     assert not (run / "metrics.json").exists() and not (run / "checkpoints").exists()
+
+
+def test_the_sigterm_message_resumes_from_a_renamed_last_checkpoint(tmp_path):
+    """With callbacks.last_checkpoint.filename renamed (one file per epoch, no last.ckpt) the
+    message names the newest checkpoint and resumes from its path, not 'nothing saved'."""
+    from types import SimpleNamespace
+
+    from endosfm3d.train import _resume_message
+
+    trainer = SimpleNamespace(current_epoch=2, global_step=500)
+    (tmp_path / "checkpoints").mkdir()
+    for age, name in enumerate(("eepoch=1.ckpt", "eepoch=0.ckpt")):
+        path = tmp_path / "checkpoints" / name
+        path.write_bytes(b"")
+        os.utime(path, (1e9 - age, 1e9 - age))
+    message = _resume_message(trainer, tmp_path, ["seed=0", "hydra.run.dir=x"])
+    newest = tmp_path / "checkpoints" / "eepoch=1.ckpt"
+    assert f"checkpoint {newest} with:" in message
+    args = shlex.split(message.split("with:\n", 1)[1])
+    assert args[-1] == f'ckpt_path="{newest}"' and "seed=0" in args
+    # Hydra parses it back to the path (an unquoted "=" in the name would not parse)
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    (override,) = OverridesParser.create().parse_overrides([args[-1]])
+    assert override.value() == str(newest)
+    assert not any(a.startswith("hydra.run.dir=x") for a in args)
+    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"")
+    assert _resume_message(trainer, tmp_path, []).endswith("ckpt_path=last")

@@ -33,12 +33,70 @@ from endosfm3d.geometry import (
     disp_to_depth,
     pose_from_axis_angle,
     pyramid_level,
+    relative_pose,
     warp_image,
 )
 from endosfm3d.geometry.direct_alignment import MotionRefinement
-from endosfm3d.losses import MotionDistillation, Objective, PhotometricReprojection
+from endosfm3d.losses import (
+    MotionDistillation,
+    Objective,
+    PhotometricReprojection,
+    photometric_error,
+)
 from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
 from endosfm3d.models.flow import AppearanceFlowOutput
+
+# the translation lengths (factors of the refined one) that fit_translation_length tries
+TRANSLATION_LENGTH_FACTORS = (0.8, 0.9, 1.0, 1.1, 1.25)
+
+
+def fit_translation_length(
+    target: Tensor,
+    source: Tensor,
+    depth: Tensor,
+    T: Tensor,
+    K_target: Tensor,
+    K_source: Tensor,
+    alpha: float = 0.85,
+) -> Tensor:
+    """``T`` (B, 4, 4) with its translation scaled, per sample, by the length that minimises
+    the pair's photometric error (SSIM + L1 with ``alpha``) at ``depth``.
+
+    Each :data:`TRANSLATION_LENGTH_FACTORS` is scored by the mean error over the pixels in
+    view at all of them; the best one's neighbours give a parabola in the log factor whose
+    vertex is taken (the best grid factor at the ends of the grid). The depth and the
+    direction of motion stay as they are: only d(error)/d(length), which equals the
+    depth's d(error)/d(scale), is brought to 0.
+    """
+    factors = torch.tensor(TRANSLATION_LENGTH_FACTORS, dtype=T.dtype, device=T.device)
+    errors, in_view = [], torch.ones_like(depth, dtype=torch.bool)
+    with torch.no_grad():
+        for factor in factors:
+            trial = T.clone()
+            trial[:, :3, 3] = trial[:, :3, 3] * factor
+            warped, valid = warp_image(source, depth, trial, K_target, K_source)
+            errors.append(photometric_error(warped, target, alpha))
+            in_view &= valid > 0
+        weight = in_view.float()
+        mean = torch.stack(
+            [(e * weight).sum((1, 2, 3)) / weight.sum((1, 2, 3)).clamp_min(1) for e in errors], 1
+        )  # (B, factors)
+        x = factors.log()
+        best = mean.argmin(1)
+        inner = best.clamp(1, len(factors) - 2)
+        rows = torch.arange(len(best), device=T.device)
+        x0, x1, x2 = x[inner - 1], x[inner], x[inner + 1]
+        e0, e1, e2 = mean[rows, inner - 1], mean[rows, inner], mean[rows, inner + 1]
+        numerator = (x1 - x0) ** 2 * (e1 - e2) - (x1 - x2) ** 2 * (e1 - e0)
+        denominator = (x1 - x0) * (e1 - e2) - (x1 - x2) * (e1 - e0)
+        vertex = x1 - 0.5 * numerator / torch.where(denominator.abs() > 1e-12, denominator, 1.0)
+        # a parabola that opens downwards, or a best factor at an end, keeps the grid's best
+        curved = (denominator.abs() > 1e-12) & (best == inner) & (e0 + e2 > 2 * e1)
+        log_factor = torch.where(curved, vertex.clamp(x0, x2), x[best])
+    fitted = T.clone()
+    fitted[:, :3, 3] = fitted[:, :3, 3] * log_factor.exp()[:, None]
+    return fitted
+
 
 log = logging.getLogger(__name__)
 
@@ -146,6 +204,15 @@ class SfMLitModule(L.LightningModule):
             whole-trajectory Sim(3) fit (``ape_sim3_rmse``) or a fused point cloud is
             distorted by it. Per-image results (median-scaled depth, snippet ATE, the
             calibration, which re-fits the motion per pair) are not.
+        detach_depth_scale: with ``normalize_depth``, each map's scale (its mean depth, or
+            mean inverse depth) is a constant in the backward pass: the forward is the same,
+            but a pixel's gradient no longer includes how moving it moves the scale and so
+            every other pixel. With the motion held fixed in a step, that coupling is
+            d(loss)/d(scale), which is not 0 at a motion refined by another loss; on the
+            benchmark it cancelled the pull of the colon's too-far lumen rim back towards
+            its true depth (README, "The far lumen"). The scale then gets the gradient that
+            the coupling carried, which the forward's normalisation ignores and
+            ``loss.terms.disparity_anchor`` holds.
         photometric_pyramid: warp and compare scale s at that scale's own resolution (the
             source and target area-downsampled, the depth of the disparity at its native size,
             K scaled), as SfMLearner and Monodepth did, instead of Monodepth2's comparison of
@@ -164,6 +231,22 @@ class SfMLitModule(L.LightningModule):
             own motion is stored as ``extras[("net_motion", offset)]``. Validation, test and
             every consumer of :meth:`predict_motion` use the pose net alone. None: the pose
             net's motion warps (Monodepth2).
+        fit_translation_length: with ``motion_refinement``, each refined motion's translation
+            is then lengthened or shortened to the length that minimises the pair's
+            photometric error (:func:`fit_translation_length`). The refinement minimises
+            another loss, so at its motion d(loss)/d(depth scale) is not 0, and under
+            ``normalize_depth`` that derivative couples every pixel to the scale: on the
+            benchmark it held the colon's lumen rim too far (README, "The far lumen").
+        fit_translation_length_after: the training step from which ``fit_translation_length``
+            applies. From random weights the fit kept the depth flat (the coupling it removes
+            is also what first gives the depth its contrast); switched on at step 456 of the
+            benchmark it lowered val AbsRel at step 912 from 0.1045 to 0.0858 (one seed).
+        ground_truth_motion: a diagnostic for data with true poses and depths (the synthetic
+            data): in training, every pair is warped with its true motion, the translation
+            brought to the predicted depth's unit (:meth:`true_motions`), in place of the pose
+            net's or the refinement's; the pose net's own is stored as with a refinement, so
+            ``motion_distillation`` teaches it the true motion. Whether the depth still goes
+            wrong when the motion cannot (README, "The far lumen").
         lr_multipliers: learning-rate factors by module path, e.g.
             ``{"pose.intrinsics_head": 10}`` for every parameter under that module (the
             longest matching path wins, others get 1).
@@ -191,8 +274,12 @@ class SfMLitModule(L.LightningModule):
         min_depth: float = MIN_DEPTH,
         max_depth: float = MAX_DEPTH,
         normalize_depth: bool | str = False,
+        detach_depth_scale: bool = False,
         photometric_pyramid: bool = False,
         motion_refinement: MotionRefinement | None = None,
+        fit_translation_length: bool = False,
+        fit_translation_length_after: int = 0,
+        ground_truth_motion: bool = False,
         lr_multipliers: dict[str, float] | None = None,
         channels_last: bool = True,
     ):
@@ -229,8 +316,17 @@ class SfMLitModule(L.LightningModule):
         self.frame_ids = tuple(frame_ids)
         self.min_depth, self.max_depth = min_depth, max_depth
         self.normalize_depth = normalize_depth
+        self.detach_depth_scale = detach_depth_scale
         self.photometric_pyramid = photometric_pyramid
         self.motion_refinement = motion_refinement
+        self.ground_truth_motion = ground_truth_motion
+        if fit_translation_length and motion_refinement is None:
+            raise ValueError(
+                "model.fit_translation_length fits the length of the refined motion: it needs "
+                "model.motion_refinement"
+            )
+        self.fit_translation_length = fit_translation_length
+        self.fit_translation_length_after = int(fit_translation_length_after)
         if motion_refinement is not None and not any(
             isinstance(term, MotionDistillation) for term in self.objective.terms.values()
         ):
@@ -268,15 +364,21 @@ class SfMLitModule(L.LightningModule):
         return disparities, depths
 
     def depth_of(self, disparity: Tensor) -> Tensor:
-        """The depth (B, 1, h, w) of a sigmoid disparity map at its own size: ``disp_to_depth``
-        and, with ``normalize_depth``, divided by its per-image mean depth (``"depth"``) or
-        multiplied by its mean inverse depth (``"disparity"``)."""
-        depth = disp_to_depth(disparity, self.min_depth, self.max_depth)[1]
+        """The depth (B, 1, h, w) of a sigmoid disparity map at its own size: ``disp_to_depth``,
+        then :meth:`normalized_depth`."""
+        return self.normalized_depth(disp_to_depth(disparity, self.min_depth, self.max_depth)[1])
+
+    def normalized_depth(self, depth: Tensor) -> Tensor:
+        """A depth map (B, 1, h, w) as ``normalize_depth`` holds it: divided by its per-image
+        mean depth (``"depth"``), multiplied by its mean inverse depth (``"disparity"``), or
+        as it is; that scale without a gradient with ``detach_depth_scale``."""
         if self.normalize_depth == "depth":
-            depth = depth / depth.mean((2, 3), keepdim=True)
+            scale = depth.mean((2, 3), keepdim=True).reciprocal()
         elif self.normalize_depth == "disparity":
-            depth = depth * depth.reciprocal().mean((2, 3), keepdim=True)
-        return depth
+            scale = depth.reciprocal().mean((2, 3), keepdim=True)
+        else:
+            return depth
+        return depth * (scale.detach() if self.detach_depth_scale else scale)
 
     def depth_unit(self, depth: Tensor) -> Tensor:
         """The scale (B,) of each depth map (B, 1, H, W) that ``normalize_depth`` holds at 1:
@@ -285,6 +387,36 @@ class SfMLitModule(L.LightningModule):
         if self.normalize_depth == "disparity":
             return depth.reciprocal().mean((1, 2, 3)).reciprocal()
         return depth.mean((1, 2, 3))
+
+    def true_motions(self, batch: Batch, depth: Tensor) -> dict[int, Tensor]:
+        """Each source's true ``T_source_from_target`` (B, 4, 4) from the batch's camera-to-world
+        poses, its translation in units of the predicted ``depth`` (B, 1, H, W): multiplied by
+        :meth:`depth_unit` of ``depth`` over the same unit of the true depth.
+
+        The true unit is taken as ``depth_unit`` takes it, except that pixels without true depth
+        (0: a lumen past the render's range) count as infinitely far (disparity 0) in the
+        harmonic mean and are left out of the mean depth."""
+        if batch.pose_gt is None or batch.depth_gt is None:
+            raise ValueError(
+                "model.ground_truth_motion warps with the true motion: it needs data with true "
+                "poses and depths (the synthetic data); this batch has "
+                f"pose_gt={batch.pose_gt is not None}, depth_gt={batch.depth_gt is not None}"
+            )
+        gt = batch.depth_gt.float()
+        valid = gt > 0
+        if self.normalize_depth == "disparity":
+            inverse = torch.where(valid, gt, 1.0).reciprocal() * valid
+            true_unit = valid[0].numel() / inverse.sum((1, 2, 3))
+        else:
+            true_unit = (gt * valid).sum((1, 2, 3)) / valid.sum((1, 2, 3))
+        scale = (self.depth_unit(depth) / true_unit)[:, None]
+        poses = batch.pose_gt.float()
+        motions = {}
+        for i, offset in enumerate(self.frame_ids[1:], start=1):
+            T = relative_pose(poses[:, i], poses[:, 0]).clone()
+            T[:, :3, 3] = T[:, :3, 3] * scale
+            motions[offset] = T
+        return motions
 
     @property
     def normalize_depth(self) -> str | None:
@@ -403,12 +535,17 @@ class SfMLitModule(L.LightningModule):
             batch.K[:, 0],
             batch.camera,
         )
-        refine = self.motion_refinement is not None and self.training
-        if refine:
+        oracle = self.ground_truth_motion and self.training
+        refine = self.motion_refinement is not None and self.training and not oracle
+        if refine or oracle:
             out.extras[("depth_unit",)] = self.depth_unit(depths[0].detach())
+        true_motions = self.true_motions(batch, depths[0].detach()) if oracle else {}
         for i, (offset, pair) in enumerate(zip(offsets, pairs), start=1):
             T = pair.T_source_from_target
-            if refine:
+            if oracle:
+                out.extras[("net_motion", offset)] = T
+                T = true_motions[offset]
+            elif refine:
                 out.extras[("net_motion", offset)] = T
                 # float32 geometry, as for the warp below
                 with torch.autocast(batch.frames.device.type, enabled=False):
@@ -420,6 +557,19 @@ class SfMLitModule(L.LightningModule):
                         pair.K_target.detach().float(),
                         pair.K_source.detach().float(),
                     )
+                    if (
+                        self.fit_translation_length
+                        and self.global_step >= self.fit_translation_length_after
+                    ):
+                        T = fit_translation_length(
+                            batch.frames[:, 0].float(),
+                            batch.frames[:, i].float(),
+                            depths[0].detach().float(),
+                            T,
+                            pair.K_target.detach().float(),
+                            pair.K_source.detach().float(),
+                            self.objective.ssim_alpha,
+                        )
             out.poses[offset] = T
             if pair.log_zoom is not None:
                 out.extras[("log_zoom", offset)] = pair.log_zoom

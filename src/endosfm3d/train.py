@@ -185,11 +185,21 @@ def _unless_terminated(trainer: L.Trainer, fn: Callable, output_dir: Path, overr
 def _resume_message(trainer: L.Trainer, output_dir: Path, overrides: Sequence[str]) -> str:
     where = f"epoch {trainer.current_epoch}, step {trainer.global_step}"
     last = output_dir / "checkpoints" / "last.ckpt"
+    resume = "ckpt_path=last"
     if not last.is_file():
-        return (
-            f"training interrupted by SIGTERM at {where}, before the first epoch-end checkpoint; "
-            f"no metrics.json written; start the run again (run folder {output_dir})"
+        # callbacks.last_checkpoint.filename renamed (e.g. one file per epoch): the newest
+        saved = sorted(
+            (output_dir / "checkpoints").glob("*.ckpt"), key=lambda path: path.stat().st_mtime
         )
+        if not saved:
+            return (
+                f"training interrupted by SIGTERM at {where}, before the first epoch-end "
+                f"checkpoint; no metrics.json written; start the run again (run folder "
+                f"{output_dir})"
+            )
+        last = saved[-1]
+        # quoted for Hydra too: a name like e{epoch}'s "eepoch=1.ckpt" holds an "="
+        resume = shlex.quote(f'ckpt_path="{last}"')
     kept = [
         o
         for o in overrides
@@ -197,7 +207,7 @@ def _resume_message(trainer: L.Trainer, output_dir: Path, overrides: Sequence[st
     ]
     command = " ".join(
         ["python -m endosfm3d.train", *map(shlex.quote, kept)]
-        + [f"\"hydra.run.dir='{output_dir}'\" ckpt_path=last"]
+        + [f"\"hydra.run.dir='{output_dir}'\" {resume}"]
     )
     return (
         f"training interrupted by SIGTERM at {where}; no metrics.json written. Resume from the "
