@@ -65,8 +65,8 @@ def fit_translation_length(
     Each :data:`TRANSLATION_LENGTH_FACTORS` is scored by the mean error over the pixels in
     view at all of them; the best one's neighbours give a parabola in the log factor whose
     vertex is taken (the best grid factor at the ends of the grid). The depth and the
-    direction of motion stay as they are: only d(error)/d(length), which equals the
-    depth's d(error)/d(scale), is brought to 0.
+    direction of motion stay as they are: only d(error)/d(length) is brought to 0, and with
+    it d(error)/d(depth scale), its negative (a longer translation is a smaller depth).
     """
     factors = torch.tensor(TRANSLATION_LENGTH_FACTORS, dtype=T.dtype, device=T.device)
     errors, in_view = [], torch.ones_like(depth, dtype=torch.bool)
@@ -210,9 +210,11 @@ class SfMLitModule(L.LightningModule):
             every other pixel. With the motion held fixed in a step, that coupling is
             d(loss)/d(scale), which is not 0 at a motion refined by another loss; on the
             benchmark it cancelled the pull of the colon's too-far lumen rim back towards
-            its true depth (README, "The far lumen"). The scale then gets the gradient that
-            the coupling carried, which the forward's normalisation ignores and
-            ``loss.terms.disparity_anchor`` holds.
+            its true depth (README, "The far lumen"). The network's raw scale then gets the
+            gradient that the coupling carried, which the forward's normalisation ignores and
+            only ``loss.terms.disparity_anchor`` resists: on the benchmark from random weights
+            it did not, the disparity ran to the sigmoid's limit and the depth went flat
+            (val AbsRel 0.2609 at step 228). Off by default.
         photometric_pyramid: warp and compare scale s at that scale's own resolution (the
             source and target area-downsampled, the depth of the disparity at its native size,
             K scaled), as SfMLearner and Monodepth did, instead of Monodepth2's comparison of
