@@ -425,8 +425,8 @@ def far_profile(model, video, every: int) -> dict[str, list[float]] | None:
         sum(x) / len(x) for x in (rotation_errors, true_rotations, direction_errors)
     ]
     profile["hole distance"] = torch.tensor(distances).mean(0).tolist() if distances else []
-    # per scale treatment: the mean gradient and the fraction of frames where it is positive
     profile["automask"] = [sum(automasked) / len(automasked)]
+    # per scale treatment: the mean gradient and the fraction of frames where it is positive
     profile["region gradient"] = [
         value
         for detached in (False, True)
