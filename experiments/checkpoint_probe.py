@@ -54,7 +54,7 @@ from endosfm3d.checkpoint import load_model
 from endosfm3d.data.synthetic.datamodule import scene_label
 from endosfm3d.data.synthetic.storage import ensure_sequence, read_sequence
 from endosfm3d.geometry import relative_pose, warp_image
-from endosfm3d.losses import photometric_error
+from endosfm3d.losses import min_reprojection, photometric_error
 from endosfm3d.losses.objective import DisparitySmoothness
 from endosfm3d.losses.smoothness import edge_aware_smoothness
 from endosfm3d.metrics import align_depth, depth_errors
@@ -292,6 +292,17 @@ def region_gradient(model, target, depth, pairs, pixels, region, detached: bool)
     return float(grad[region].sum())
 
 
+def trial_depth(
+    depth: Tensor, gt: Tensor, scale: Tensor, region: Tensor, factor: float | None, unit: float
+) -> Tensor:
+    """The model's ``depth`` in a motion's unit (1: its own; ``scale``, the median ratio of
+    ``gt`` to it: the truth's), with ``region``'s multiplied by ``factor`` (None: replaced by
+    the truth, ``gt``), the rest kept."""
+    base = depth * unit
+    changed = gt * (unit / scale) if factor is None else base * factor
+    return torch.where(region, changed, base)
+
+
 @torch.no_grad()
 def far_profile(model, video, every: int) -> dict[str, list[float]] | None:
     """Does the objective want the model's too-far region where the model put it?
@@ -360,30 +371,41 @@ def far_profile(model, video, every: int) -> dict[str, list[float]] | None:
             direction_errors.append(float(direction.acos().rad2deg()))
             true_rotations.append(float(rotation_angles(T_true, torch.eye(4)[None]).rad2deg()))
             motions["true motion"].append((source, T_true, Ks[i : i + 1], Ks[j : j + 1], scale))
-        # (row, motion, pixels averaged, the trial depth re-held at the model's scale)
-        cases = (
-            ("model motion", "model motion", region, False),
-            ("true motion", "true motion", region, False),
-            ("model motion, image", "model motion", has_depth, False),
-            ("model motion, image, rescaled", "model motion", has_depth, True),
-        )
-        for name, motion, pixels, rescale in cases:
-            row = []
+
+        # per (motion, trial depth re-held at the model's scale) and factor: each source's
+        # error map, one warp per source and trial depth for every row that averages it
+        source_errors: dict[tuple[str, bool], list[list[Tensor]]] = {}
+        for motion, rescale in (
+            ("model motion", False),
+            ("true motion", False),
+            ("model motion", True),
+        ):
+            per_factor = []
             for factor in (*FAR_PROFILE_FACTORS, None):
                 errors = []
                 for source, T, K, K_source, unit in motions[motion]:
-                    # the depth in the motion's unit: the model's own, or the truth's
-                    base = depth * unit
-                    changed = gt * (unit / scale) if factor is None else base * factor
-                    trial = torch.where(region, changed, base)
+                    trial = trial_depth(depth, gt, scale, region, factor, unit)
                     if rescale:
                         # as training sees it: the network's depth of R changed, then held at
                         # the model's scale, which moves every other pixel a little
                         trial = model.normalized_depth(trial)
                     warped, _ = warp_image(source, trial.clamp_min(1e-6), T, K, K_source)
                     errors.append(photometric_error(warped, target))
-                row.append(float(torch.cat(errors, 1).min(1, keepdim=True)[0][pixels].mean()))
-            columns[name].append(row)
+                per_factor.append(errors)
+            source_errors[motion, rescale] = per_factor
+        # (row, motion, the trial depth re-held, pixels averaged)
+        for name, motion, rescale, pixels in (
+            ("model motion", "model motion", False, region),
+            ("true motion", "true motion", False, region),
+            ("model motion, image", "model motion", False, has_depth),
+            ("model motion, image, rescaled", "model motion", True, has_depth),
+        ):
+            columns[name].append(
+                [
+                    float(min_reprojection(errors)[0][pixels].mean())
+                    for errors in source_errors[motion, rescale]
+                ]
+            )
         if smoothness_weight:
             # the smoothness term at scale 0 for each trial depth, as the objective weights it
             columns["smoothness, weighted"].append(
@@ -391,26 +413,18 @@ def far_profile(model, video, every: int) -> dict[str, list[float]] | None:
                     smoothness_weight
                     * float(
                         edge_aware_smoothness(
-                            torch.where(
-                                region, gt / scale if factor is None else depth * factor, depth
-                            ).reciprocal(),
-                            target,
+                            trial_depth(depth, gt, scale, region, factor, 1.0).reciprocal(), target
                         )
                     )
                     for factor in (*FAR_PROFILE_FACTORS, None)
                 ]
             )
-        # Monodepth2's automask at the model's depth and motion: the unwarped source is closer
-        identity = torch.cat([photometric_error(p[0], target) for p in motions["model motion"]], 1)
-        warped_errors = torch.cat(
-            [
-                photometric_error(warp_image(src, depth, T, K, K_source)[0], target)
-                for src, T, K, K_source, _ in motions["model motion"]
-            ],
-            1,
-        )
-        masked = identity.min(1, keepdim=True)[0] < warped_errors.min(1, keepdim=True)[0]
-        automasked.append(float(masked[region].float().mean()))
+        # Monodepth2's automask, as the objective computes it, at the model's depth (the x1
+        # column) and motion: it drops the pixels whose unwarped source is closer
+        at_model_depth = source_errors["model motion", False][FAR_PROFILE_FACTORS.index(1.0)]
+        identity = [photometric_error(source, target) for source, *_ in motions["model motion"]]
+        kept = min_reprojection(at_model_depth, identity)[1] > 0
+        automasked.append(float((~kept)[region].float().mean()))
         for detached in (False, True):
             gradients[detached].append(
                 region_gradient(

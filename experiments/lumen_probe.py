@@ -66,6 +66,7 @@ def frame_errors(images, depths, poses, Ks, t: int, factors, region=far_region, 
         return None
     hole_depth = depth.max() if hole is None else hole
     errors = []
+    true_index = list(factors).index(1.0)
     for factor in factors:
         scaled = torch.where(far, depth * factor, depth)
         # invalid pixels (no surface) keep a depth so the warp is defined; they are not scored
@@ -75,24 +76,14 @@ def frame_errors(images, depths, poses, Ks, t: int, factors, region=far_region, 
             T = relative_pose(poses[s : s + 1], poses[t : t + 1])
             warped, _ = warp_image(images[s : s + 1], scaled, T, Ks[t : t + 1], Ks[s : s + 1])
             per_source.append(photometric_error(warped, target))
-        errors.append(torch.cat(per_source, 1).min(1, keepdim=True)[0][far].mean().item())
+        min_error = torch.cat(per_source, 1).min(1, keepdim=True)[0]
+        if factor == 1.0:
+            # the error at the true depth per pixel, for the automask comparison
+            at_truth = min_error
+        errors.append(min_error[far].mean().item())
     identity = torch.cat(
         [photometric_error(images[s : s + 1], target) for s in (t - 1, t + 1)], 1
     ).min(1, keepdim=True)[0]
-    true_index = list(factors).index(1.0)
-    # recompute the error at the true depth per pixel for the automask comparison
-    per_source = []
-    for s in (t - 1, t + 1):
-        T = relative_pose(poses[s : s + 1], poses[t : t + 1])
-        warped, _ = warp_image(
-            images[s : s + 1],
-            torch.where(depth > 0, depth, hole_depth),
-            T,
-            Ks[t : t + 1],
-            Ks[s : s + 1],
-        )
-        per_source.append(photometric_error(warped, target))
-    at_truth = torch.cat(per_source, 1).min(1, keepdim=True)[0]
     dropped = (identity < at_truth)[far].float().mean().item()
     near_dropped = (identity < at_truth)[(depth > 0) & ~far].float().mean().item()
     return {
