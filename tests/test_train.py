@@ -7,6 +7,8 @@ from pathlib import Path
 import pytest
 import torch
 from config_helpers import CONF_DIR, compose_train
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
 from hydra.utils import instantiate
 
 from endosfm3d.checkpoint import load_model
@@ -96,3 +98,19 @@ def test_fast_dev_run_writes_metrics_and_checkpoint(tmp_path):
     model, config = load_model(tmp_path / "checkpoints" / "last.ckpt")
     assert config["model"]["_target_"] == "endosfm3d.lit_module.SfMLitModule"
     assert isinstance(model.depth, torch.nn.Module)
+
+
+@pytest.mark.parametrize("experiment", ["synthetic_bench", "synthetic_bench_quick"])
+def test_benchmark_fits_the_translation_length_from_half_its_training(experiment):
+    """The benchmark switches the translation-length fit on after 2 of its 4 epochs (README,
+    "What holds the lumen's rim too far"), whatever its number of training videos: 456 steps
+    at 24 videos of 38 targets and batch 4, 228 at the quick variant's 12."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose("train", overrides=[f"+experiment={experiment}"])
+    data = cfg.data
+    targets = data.frames_per_sequence - (max(data.frame_ids) - min(data.frame_ids))
+    steps_per_epoch = data.num_train_sequences * targets // data.batch_size
+    assert cfg.model.fit_translation_length
+    assert cfg.trainer.max_epochs == 4
+    assert cfg.model.fit_translation_length_after == 2 * steps_per_epoch

@@ -38,6 +38,15 @@ model:
     _target_: endosfm3d.geometry.MotionRefinement
     levels: [3, 2, 1]
     iterations: 5
+  # from step 456 (2 of the 4 epochs) each refined translation is lengthened or shortened to
+  # the length that minimises its pair's photometric error: the refinement's own length, held
+  # fixed in the step, kept adding contrast to the depth past the truth (the colon's lumen rim
+  # too far). Val AbsRel at steps 684 / 912, seeds 0 / 1: 0.0823 / 0.0858 and 0.0855 / 0.0809,
+  # against 0.0935 / 0.1045 and 0.1026 / 0.0972 without it. From step 0 the depth stayed flat
+  # (0.2551 at step 228, seed 0): the mismatch is also what first gives the depth its contrast
+  # (README, "What holds the lumen's rim too far")
+  fit_translation_length: true
+  fit_translation_length_after: 456
   optimizer:
     lr: 2.0e-4
   scheduler:

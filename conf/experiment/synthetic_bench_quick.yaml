@@ -16,3 +16,7 @@ data:
 trainer:
   max_epochs: 4
   check_val_every_n_epoch: 4
+model:
+  # the benchmark's translation-length fit from the same point, 2 of the 4 epochs: 114 steps
+  # an epoch here (12 videos), 228 there
+  fit_translation_length_after: 228
