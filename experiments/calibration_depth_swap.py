@@ -58,6 +58,8 @@ def composite_depth(model_depth: Tensor, gt: Tensor, depth: str, border: int) ->
     otherwise, as :class:`GroundTruthDepth` gives them."""
     if depth not in DEPTHS:
         raise ValueError(f"unknown depth {depth!r}: one of {', '.join(DEPTHS)}")
+    if not 1 <= border < min(gt.shape[-2:]) / 2:
+        raise ValueError(f"border {border} px: at least 1 and under half of {tuple(gt.shape[-2:])}")
     valid = gt > 0
     truth = torch.where(valid, gt.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(gt, MAX_DEPTH))
     band = torch.ones_like(valid)

@@ -38,6 +38,10 @@ def test_composite_depth_takes_the_model_in_its_region_and_the_truth_elsewhere()
     assert inner[..., 0, 0] == MAX_DEPTH and (inner[~inside].flatten()[1:] == 10.0).all()
     with pytest.raises(ValueError, match="unknown depth 'model in the lumen'"):
         composite_depth(model, gt, "model in the lumen", border)
+    # a band of 0 px would slice to the whole image; one of half the height leaves no inside
+    for width in (0, 3):
+        with pytest.raises(ValueError, match=f"border {width} px"):
+            composite_depth(model, gt, "model in the border", width)
 
 
 def test_swapped_depth_of_an_exact_model_is_the_truth_in_every_region():
