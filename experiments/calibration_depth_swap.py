@@ -36,6 +36,7 @@ from calibration_oracles import (  # noqa: E402
     GroundTruthDepth,
     ObservedMotion,
 )
+from checkpoint_probe import START_FACTORS, TOO_FAR_RATIO  # noqa: E402
 
 from endosfm3d.calibration import calibrate_video, focal_identifiability  # noqa: E402
 from endosfm3d.checkpoint import load_model  # noqa: E402
@@ -47,8 +48,6 @@ from endosfm3d.losses import Objective, PhotometricReprojection  # noqa: E402
 
 # where the checkpoint's depth is used; the truth elsewhere
 DEPTHS = ("truth", "model", "model in R", "model in the border", "model inside the border")
-TOO_FAR_RATIO = 1.5
-START_FACTORS = (0.65, 1.25)
 
 
 def composite_depth(model_depth: Tensor, gt: Tensor, depth: str, border: int) -> Tensor:
