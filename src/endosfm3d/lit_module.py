@@ -325,7 +325,8 @@ class SfMLitModule(L.LightningModule):
         if fit_translation_length and motion_refinement is None:
             raise ValueError(
                 "model.fit_translation_length fits the length of the refined motion: it needs "
-                "model.motion_refinement"
+                "model.motion_refinement (or set model.fit_translation_length=false, which "
+                "+experiment=synthetic_bench turns on)"
             )
         self.fit_translation_length = fit_translation_length
         self.fit_translation_length_after = int(fit_translation_length_after)
