@@ -12,7 +12,7 @@ counts the result as determined; first, what a 5 % focal error costs each video 
 exact geometry (``focal_identifiability``) at each gap.
 
     python experiments/calibration_depth_swap.py CKPT [--split test] [--scene colon]
-        [--depths truth,model,...] [--border 16] [--gaps 1]   # 35 s a fit, one thread
+        [--depths truth,model,...] [--border 16] [--gaps 1] [--threads 2]   # 14 s a fit at 2
 
 The stand-in motion is the test suite's (``tests/calibration_oracles.py``).
 """
