@@ -9,7 +9,7 @@ checkpoint's only in its too-far region R (over 1.5x the truth, the lumen's rim)
 band along the image's edge, or only inside that band. Prints the focal error reached, the
 report's tolerance and pair spread, the pairs at the search edge and whether the report
 counts the result as determined; first, what a 5 % focal error costs each video with its
-exact geometry (``focal_identifiability``) at each gap.
+exact geometry (``synthetic_bench.exact_identifiability``) at each gap.
 
     python experiments/calibration_depth_swap.py CKPT [--split test] [--scene colon]
         [--depths truth,model,...] [--border 16] [--gaps 1] [--threads 2]   # 14 s a fit at 2
@@ -37,12 +37,12 @@ from calibration_oracles import (  # noqa: E402
     ObservedMotion,
 )
 from checkpoint_probe import START_FACTORS, TOO_FAR_RATIO  # noqa: E402
+from synthetic_bench import exact_identifiability  # noqa: E402
 
-from endosfm3d.calibration import calibrate_video, focal_identifiability  # noqa: E402
+from endosfm3d.calibration import calibrate_video  # noqa: E402
 from endosfm3d.checkpoint import load_model  # noqa: E402
 from endosfm3d.data.synthetic.datamodule import scene_label  # noqa: E402
 from endosfm3d.data.synthetic.storage import ensure_sequence, read_sequence  # noqa: E402
-from endosfm3d.geometry import relative_pose  # noqa: E402
 from endosfm3d.lit_module import SfMLitModule  # noqa: E402
 from endosfm3d.losses import Objective, PhotometricReprojection  # noqa: E402
 
@@ -92,18 +92,6 @@ class SwappedDepth(GroundTruthDepth):
         return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
 
 
-def exact_identifiability(video, gap: int):
-    """:func:`focal_identifiability` of every third frame pair ``gap`` apart at the video's
-    true depth, motion and K (as ``experiments/synthetic_bench.py`` scores each scene)."""
-    poses = video.poses.double()
-    targets = range(0, len(poses) - gap, 3)
-    return focal_identifiability(
-        [video.depths[t][0] for t in targets],
-        [relative_pose(poses[t + gap], poses[t]) for t in targets],
-        [video.intrinsics[t] for t in targets],
-    )
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("ckpt")
@@ -134,7 +122,9 @@ def main() -> None:
     print("|---|---|---|---|---|")
     for video in videos:
         for gap in gaps:
-            report = exact_identifiability(video, gap)
+            report = exact_identifiability(
+                lambda t, video=video: video.depths[t][0], video.poses, video.intrinsics, gap
+            )
             print(
                 f"| {video.config.seed} | {gap} | {report.rotation_deg:.2f} deg "
                 f"| {report.residual_px:.4f} px | {report.focal_tolerance:.1f} % |"

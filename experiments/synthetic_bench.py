@@ -218,6 +218,19 @@ def write_tables(out: Path, experiment: str) -> None:
     print(f"wrote {out}/table_depth.md, table_intrinsics.md, identifiability.md, focal.png")
 
 
+def exact_identifiability(depth_at, poses: torch.Tensor, intrinsics: torch.Tensor, gap: int):
+    """:func:`focal_identifiability` of every third frame pair ``gap`` apart at a sequence's
+    exact geometry, as the benchmark scores each scene: ``depth_at(t)`` the (H, W) true depth
+    of frame t, ``poses`` (N, 4, 4) camera-to-world, ``intrinsics`` (N, 3, 3) per frame."""
+    poses = poses.double()
+    targets = range(0, len(poses) - gap, 3)
+    return focal_identifiability(
+        [depth_at(t) for t in targets],
+        [relative_pose(poses[t + gap], poses[t]) for t in targets],
+        [intrinsics[t] for t in targets],
+    )
+
+
 def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
     """The exact-geometry identifiability of every scene's fixed-K test sequences (at the
     data's resolution and frame gaps), beside the focal errors each row reached there."""
@@ -233,13 +246,11 @@ def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
             if kind != "fixed":
                 continue
             dataset = trajectory.dataset
-            poses, K = dataset.poses[0].double(), dataset.intrinsics[0]
-            depths = [dataset.load_depth(i)[0] for i in range(len(dataset))]
-            targets = range(0, len(poses) - gap, 3)
-            report = focal_identifiability(
-                [depths[t] for t in targets],
-                [relative_pose(poses[t + gap], poses[t]) for t in targets],
-                [K[t] for t in targets],
+            report = exact_identifiability(
+                lambda t, dataset=dataset: dataset.load_depth(t)[0],
+                dataset.poses[0],
+                dataset.intrinsics[0],
+                gap,
             )
             by_scene[scene].append(report.to_dict())
         cache.write_text(json.dumps(by_scene, indent=2) + "\n")

@@ -242,7 +242,8 @@ class SfMLitModule(L.LightningModule):
         fit_translation_length_after: the training step from which ``fit_translation_length``
             applies. From random weights the fit kept the depth flat (the coupling it removes
             is also what first gives the depth its contrast); switched on at step 456 of the
-            benchmark it lowered val AbsRel at step 912 from 0.1045 to 0.0858 (one seed).
+            benchmark it lowered val AbsRel at step 912 from 0.1045 to 0.0858 (seed 0) and from
+            0.0972 to 0.0809 (seed 1).
         ground_truth_motion: a diagnostic for data with true poses and depths (the synthetic
             data): in training, every pair is warped with its true motion, the translation
             brought to the predicted depth's unit (:meth:`true_motions`), in place of the pose
