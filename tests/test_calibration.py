@@ -327,7 +327,7 @@ class _CameraVideos:
         return {0: self.sequence.intrinsics[0]}
 
 
-def _calibration_round(tmp_path, depth_net, sequence, start: float):
+def _calibration_round(tmp_path, depth_net, sequence, start: float, **options):
     from types import SimpleNamespace
 
     from endosfm3d.callbacks.calibration import CameraCalibration
@@ -347,7 +347,7 @@ def _calibration_round(tmp_path, depth_net, sequence, start: float):
         log_dir=str(tmp_path),
         default_root_dir=str(tmp_path),
     )
-    CameraCalibration(start=0.0).on_train_epoch_end(trainer, model)
+    CameraCalibration(start=0.0, **options).on_train_epoch_end(trainer, model)
     rounds = json.loads((tmp_path / "calibration.json").read_text())
     return model, rounds
 
@@ -361,6 +361,7 @@ def test_a_calibration_round_moves_the_camera_to_its_video_s_focal(tmp_path):
     assert entry["before"] == pytest.approx(start, rel=1e-5)
     assert entry["determined"] == [True]
     assert float(model.camera.log_focal[0].exp()) == pytest.approx(entry["after"], rel=1e-6)
+    assert entry["update"] == "measured"
     assert abs(entry["error_percent"]) < 3, entry
     assert entry["true"] == pytest.approx(true)
 
@@ -376,5 +377,143 @@ def test_a_calibration_round_keeps_a_camera_whose_fit_is_not_a_measurement(tmp_p
     # the pairs' own minima scatter, or pile at the edge of the search (0.7x-1.4x)
     spread, at_edge = entry["pair_spread_percent"][0], entry["pairs_at_edge"][0]
     assert spread > 15 or at_edge > 16 / 4, (spread, at_edge)
-    assert entry["after"] == entry["before"]
+    assert entry["after"] == entry["before"] and entry["update"] == "kept"
     assert float(model.camera.log_focal[0].exp()) == pytest.approx(start, rel=1e-6)
+    # told to use every fit whose geometry fixes f, the round moves it, held to max_change,
+    # and still records the fit as not determined
+    model, rounds = _calibration_round(
+        tmp_path / "loose", depth_net, sequence, start, update="identifiable", max_change=1.1
+    )
+    entry = rounds[0]["cameras"]["0"]
+    assert entry["determined"] == [False] and entry["update"] == "measured"
+    ratio = entry["after"] / entry["before"]
+    assert ratio != pytest.approx(1.0, abs=1e-4)
+    assert 1 / 1.1 - 1e-6 <= ratio <= 1.1 + 1e-6
+    assert ratio == pytest.approx(min(1.1, max(1 / 1.1, entry["fits"][0] / start)), rel=1e-5)
+
+
+def test_a_round_moves_only_determined_fits_unless_told_to_use_every_identifiable_one():
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    agreeing = _geometry_report().with_pair_fits([0.7, 0.71, 0.69], pairs_at_edge=0)
+    # the geometry fixes f, but the pairs disagree (a depth net early in training)
+    disagreeing = _geometry_report().with_pair_fits([0.5, 0.7, 1.0], pairs_at_edge=0)
+    assert agreeing.determined and not disagreeing.determined
+    assert disagreeing.geometry_determines_focal
+    current = {0: 0.6, 1: 0.6}
+    fits = {0: [(0.7, agreeing)], 1: [(0.7, disagreeing)]}
+    strict = CameraCalibration().decide(current, fits)
+    assert strict[0] == (pytest.approx(0.7), "measured")
+    assert strict[1] == (0.6, "kept")
+    loose = CameraCalibration(update="identifiable").decide(current, fits)
+    assert loose[1] == (pytest.approx(0.7), "measured")
+
+
+def test_a_round_holds_every_move_to_max_change_and_takes_the_median_of_a_camera_s_fits():
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    report = _geometry_report().with_pair_fits([1.0, 1.01], pairs_at_edge=0)
+    fits = {
+        0: [(2.0, report)],
+        1: [(0.3, report)],
+        2: [(0.7, report), (0.8, report), (5.0, report)],
+    }
+    decided = CameraCalibration(max_change=1.25).decide({0: 0.5, 1: 0.5, 2: 0.75}, fits)
+    assert decided[0][0] == pytest.approx(0.5 * 1.25)
+    assert decided[1][0] == pytest.approx(0.5 / 1.25)
+    assert decided[2][0] == pytest.approx(0.8)
+
+
+def test_pooling_gives_an_undetermined_camera_the_median_of_the_measured_ones():
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    measured = _geometry_report().with_pair_fits([1.0, 1.01], pairs_at_edge=0)
+    forward = IdentifiabilityReport.undetermined("no rotation")
+    assert not forward.geometry_determines_focal
+    current = {0: 0.6, 1: 0.6, 2: 0.6, 3: 0.6}
+    fits = {0: [(0.64, measured)], 1: [(0.66, measured)], 2: [(0.7, measured)], 3: [(1.5, forward)]}
+    kept = CameraCalibration().decide(current, fits)
+    assert kept[3] == (0.6, "kept")
+    pooled = CameraCalibration(undetermined="pool").decide(current, fits)
+    assert pooled[3] == (pytest.approx(0.66), "pooled")
+    assert [pooled[c][1] for c in range(3)] == ["measured"] * 3
+    # the pooled move is held to max_change as well
+    far = CameraCalibration(undetermined="pool", max_change=1.05).decide({**current, 3: 0.5}, fits)
+    assert far[0][0] == pytest.approx(0.63)
+    assert far[3] == (pytest.approx(0.525), "pooled")
+    # nothing measured: nothing to pool from
+    alone = CameraCalibration(undetermined="pool").decide({3: 0.6}, {3: fits[3]})
+    assert alone[3] == (0.6, "kept")
+
+
+def test_camera_calibration_refuses_unknown_update_rules():
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    with pytest.raises(ValueError, match="update"):
+        CameraCalibration(update="always")
+    with pytest.raises(ValueError, match="undetermined"):
+        CameraCalibration(undetermined="guess")
+    with pytest.raises(ValueError, match="max_change"):
+        CameraCalibration(max_change=0.9)
+
+
+def test_a_pooling_round_writes_and_records_every_camera_s_decision(tmp_path, monkeypatch, caplog):
+    from types import SimpleNamespace
+
+    import endosfm3d.callbacks.calibration as rounds_module
+
+    measured = _geometry_report().with_pair_fits([1.0, 1.01], pairs_at_edge=0)
+    disagreeing = _geometry_report().with_pair_fits([0.5, 0.7, 1.0], pairs_at_edge=0)
+    forward = IdentifiabilityReport.undetermined("no rotation")
+    # camera id -> (the fit's f / W, its report); frames carry the camera id
+    outcomes = {0: (0.7, measured), 1: (0.66, measured), 2: (1.5, forward), 3: (0.9, disagreeing)}
+
+    def fake_calibration(model, frames, initial_focal, **options):
+        focal, report = outcomes[int(frames[0, 0, 0, 0])]
+        K = torch.tensor([[focal * 80, 0.0, 40.0], [0.0, focal * 80, 32.0], [0.0, 0.0, 1.0]])
+        return SimpleNamespace(K=K, identifiability=report)
+
+    monkeypatch.setattr(rounds_module, "calibrate_video", fake_calibration)
+
+    class Model(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.camera = PinholeCamera(initial_focal=0.6, num_cameras=4, lr=None)
+            self.logged = {}
+            self.device = torch.device("cpu")
+
+        def log(self, name, value, **kwargs):
+            self.logged[name] = value
+
+    videos = {c: [torch.full((4, 3, 64, 80), float(c))] for c in outcomes}
+    truths = {c: torch.tensor([[0.7 * 80, 0, 40], [0, 0.7 * 80, 32], [0, 0, 1.0]]) for c in videos}
+    trainer = SimpleNamespace(
+        current_epoch=0,
+        max_epochs=1,
+        global_step=3,
+        datamodule=SimpleNamespace(camera_videos=lambda: videos, camera_intrinsics=lambda: truths),
+        log_dir=str(tmp_path),
+        default_root_dir=str(tmp_path),
+    )
+    model = Model()
+    callback = rounds_module.CameraCalibration(start=0.0, undetermined="pool", max_change=1.25)
+    with caplog.at_level("INFO", logger=rounds_module.__name__):
+        callback.on_train_epoch_end(trainer, model)
+    cameras = json.loads((tmp_path / "calibration.json").read_text())[0]["cameras"]
+    assert [cameras[str(c)]["update"] for c in range(4)] == [
+        "measured",
+        "measured",
+        "pooled",
+        "pooled",
+    ]
+    focals = model.camera.log_focal.detach().exp()
+    # the median of two measured focals (0.7, 0.66) is the lower one
+    torch.testing.assert_close(focals, torch.tensor([0.7, 0.66, 0.66, 0.66]))
+    assert [cameras[str(c)]["after"] for c in range(4)] == pytest.approx(focals.tolist())
+    assert cameras["2"]["error_percent"] == pytest.approx(100 * (0.66 / 0.7 - 1), rel=1e-4)
+    assert "the median of the 2 measured cameras" in caplog.text
+    assert "its video does not constrain f" in caplog.text
+    assert "its frame pairs disagree on f" in caplog.text
+    assert model.logged["train/camera_focal_err"] == pytest.approx(
+        100 * 3 * (1 - 0.66 / 0.7) / 4, rel=1e-4
+    )

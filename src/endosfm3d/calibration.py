@@ -144,6 +144,12 @@ class IdentifiabilityReport:
             num_fitted_pairs=len(pair_focals),
         )
 
+    @property
+    def geometry_determines_focal(self) -> bool:
+        """Whether the video's geometry alone fixes f (``focal_tolerance <= max_tolerance``),
+        whatever the frame pairs' agreement."""
+        return self.focal_tolerance <= self.max_tolerance
+
     def to_dict(self) -> dict:
         """JSON-ready: an infinite tolerance (nothing determined at all) becomes None."""
         values = asdict(self)
@@ -659,8 +665,7 @@ def calibrate_video(
             optimizer.step()
         with torch.no_grad():
             error = error_at(log_focal, scale)
-            mask = masks[scale].expand_as(error)
-            per_pair = (error * mask).sum((1, 2, 3)) / mask.sum((1, 2, 3)).clamp_min(1e-7)
+            per_pair = masked_mean(error, masks[scale], dim=(1, 2, 3))
             return float(masked_mean(error, masks[scale])), per_pair.cpu()
 
     def motion_only() -> list:

@@ -41,6 +41,7 @@ from endosfm3d.losses import (
     MotionDistillation,
     Objective,
     PhotometricReprojection,
+    masked_mean,
     photometric_error,
 )
 from endosfm3d.metrics.intrinsics import INTRINSICS_COLUMNS, intrinsics_parameters
@@ -79,7 +80,7 @@ def fit_translation_length(
             in_view &= valid > 0
         weight = in_view.float()
         mean = torch.stack(
-            [(e * weight).sum((1, 2, 3)) / weight.sum((1, 2, 3)).clamp_min(1) for e in errors], 1
+            [masked_mean(e, weight, dim=(1, 2, 3)) for e in errors], 1
         )  # (B, factors)
         x = factors.log()
         best = mean.argmin(1)

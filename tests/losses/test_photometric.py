@@ -80,6 +80,18 @@ def test_masked_mean():
     assert masked_mean(x, m).item() == pytest.approx(2.5)
 
 
+def test_masked_mean_per_sample_gives_each_sample_its_own_mean_and_an_empty_mask_zero():
+    x = torch.tensor([[1.0, 2.0, 3.0, 4.0], [5.0, 6.0, 7.0, 8.0], [1.0, 1.0, 1.0, 1.0]])
+    m = torch.tensor([[1.0, 0.0, 0.0, 1.0], [0.0, 1.0, 1.0, 1.0], [0.0, 0.0, 0.0, 0.0]])
+    x, m = x.view(3, 1, 2, 2), m.view(3, 1, 2, 2)
+    means = masked_mean(x, m, dim=(1, 2, 3))
+    torch.testing.assert_close(means, torch.tensor([2.5, 7.0, 0.0]))
+    # a mask broadcast over channels, and no mask: the plain per-sample mean
+    two = torch.cat([x, 2 * x], 1)
+    torch.testing.assert_close(masked_mean(two, m, dim=(1, 2, 3)), torch.tensor([3.75, 10.5, 0.0]))
+    torch.testing.assert_close(masked_mean(x, None, dim=(1, 2, 3)), x.mean((1, 2, 3)))
+
+
 def test_smoothness_zero_for_constant_disparity_and_hand_value():
     image = torch.rand(1, 3, 6, 6)
     assert edge_aware_smoothness(torch.full((1, 1, 6, 6), 0.3), image) == 0

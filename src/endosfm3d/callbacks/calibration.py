@@ -32,6 +32,9 @@ from endosfm3d.metrics import intrinsics_parameters
 
 log = logging.getLogger(__name__)
 
+UPDATES = ("determined", "identifiable")
+UNDETERMINED = ("keep", "pool")
+
 
 class CameraCalibration(L.Callback):
     """Re-fit every learnable camera at the end of chosen training epochs.
@@ -48,11 +51,19 @@ class CameraCalibration(L.Callback):
             so that one poor fit early in training cannot throw the camera far off.
         dirpath: where ``calibration.json`` goes (None: the trainer's log folder).
 
-    A video whose fit reports the focal length as not determined leaves its camera unchanged:
-    either its geometry does not fix f (see
-    :func:`endosfm3d.calibration.focal_identifiability`), or its frame pairs disagree on f,
-    which is what a depth net that is still wrong gives (see
-    :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`).
+        update: which fits move their camera. ``"determined"``: only a fit reported
+            determined, whose video's geometry fixes f (see
+            :func:`endosfm3d.calibration.focal_identifiability`) *and* whose frame pairs agree
+            on it (see :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`).
+            ``"identifiable"``: every fit whose video's geometry fixes f, even while its pairs
+            still disagree (a depth net early in training), each move held to
+            ``max_change``; the report of the fit is unchanged.
+        undetermined: what a camera that no fit moved becomes. ``"keep"``: it stays where it
+            is. ``"pool"``: it takes the median focal of the cameras moved in this round (a
+            prior for videos filmed with the same kind of endoscope, not a measurement: it is
+            logged and recorded as ``"pooled"``).
+
+    The per-round decisions are :meth:`decide`'s, on the fits alone.
     """
 
     def __init__(
@@ -65,12 +76,20 @@ class CameraCalibration(L.Callback):
         search_steps: int = 6,
         steps: int = 30,
         max_change: float = 1.25,
+        update: str = "determined",
+        undetermined: str = "keep",
         dirpath: str | None = None,
     ):
         if not 0 <= start < 1 or every_n_epochs < 1:
             raise ValueError(
                 f"need 0 <= start < 1 and every_n_epochs >= 1, got {start}, {every_n_epochs}"
             )
+        if update not in UPDATES or undetermined not in UNDETERMINED or max_change < 1:
+            raise ValueError(
+                f"need update in {UPDATES}, undetermined in {UNDETERMINED} and max_change >= 1, "
+                f"got {update!r}, {undetermined!r}, {max_change}"
+            )
+        self.update, self.undetermined = update, undetermined
         self.start, self.every_n_epochs = start, every_n_epochs
         self.options = dict(
             search=tuple(search),
@@ -86,6 +105,51 @@ class CameraCalibration(L.Callback):
         """Whether a round runs after ``epochs_done`` of ``max_epochs`` epochs."""
         first = max(1, math.ceil(self.start * max_epochs))
         return epochs_done >= first and (epochs_done - first) % self.every_n_epochs == 0
+
+    def decide(
+        self, current: dict[int, float], fits: dict[int, list[tuple[float, object]]]
+    ) -> dict[int, tuple[float, str]]:
+        """Every camera's focal after a round, and how it got there.
+
+        Args:
+            current: each camera's f / W before the round.
+            fits: each camera's fits, as (f / W, its
+                :class:`~endosfm3d.calibration.IdentifiabilityReport`).
+
+        Returns:
+            ``{camera id: (f / W, "measured" | "pooled" | "kept")}``: a measured camera moves
+            to the median of its usable fits (see ``update``), a pooled one to the median of
+            the measured cameras' new focals, each move held to ``max_change``.
+        """
+        limit = math.log(self.max_change)
+
+        def moved(before: float, target_log: float) -> float:
+            step = max(-limit, min(limit, target_log - math.log(before)))
+            return math.exp(math.log(before) + step)
+
+        decisions = {}
+        for camera_id, camera_fits in fits.items():
+            usable = [
+                focal
+                for focal, report in camera_fits
+                if (
+                    report.determined
+                    if self.update == "determined"
+                    else report.geometry_determines_focal
+                )
+            ]
+            if usable:
+                target = float(torch.tensor([math.log(f) for f in usable]).median())
+                decisions[camera_id] = (moved(current[camera_id], target), "measured")
+            else:
+                decisions[camera_id] = (current[camera_id], "kept")
+        measured = [f for f, how in decisions.values() if how == "measured"]
+        if self.undetermined == "pool" and measured:
+            pooled = float(torch.tensor([math.log(f) for f in measured]).median())
+            for camera_id, (focal, how) in decisions.items():
+                if how == "kept":
+                    decisions[camera_id] = (moved(focal, pooled), "pooled")
+        return decisions
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         camera = getattr(pl_module, "camera", None)
@@ -104,49 +168,73 @@ class CameraCalibration(L.Callback):
         was_training = pl_module.training
         pl_module.eval()
         width = next(iter(videos.values()))[0].shape[-1]
-        entries = {}
+        current = {c: float(camera.log_focal[c].exp()) for c in videos}
+        # f / W of each fit, with its report
+        fits = {}
         for camera_id, clips in videos.items():
-            current = float(camera.log_focal[camera_id].exp())
-            fits = [
-                calibrate_video(pl_module, clip.to(pl_module.device), current, **self.options)
-                for clip in clips
-            ]
-            # f / W of each fit
-            fitted = [float(intrinsics_parameters(fit.K)[0]) / width for fit in fits]
-            determined = [f for f, fit in zip(fitted, fits) if fit.identifiability.determined]
-            if determined:
-                log_focals = torch.tensor([math.log(f) for f in determined])
-                step = float(log_focals.median()) - math.log(current)
-                limit = math.log(self.max_change)
+            fits[camera_id] = []
+            for clip in clips:
+                fit = calibrate_video(
+                    pl_module, clip.to(pl_module.device), current[camera_id], **self.options
+                )
+                focal = float(intrinsics_parameters(fit.K)[0]) / width
+                fits[camera_id].append((focal, fit.identifiability))
+        decisions = self.decide(current, fits)
+        measured = sum(how == "measured" for _, how in decisions.values())
+        entries = {}
+        for camera_id, (target, how) in decisions.items():
+            if how != "kept":
                 with torch.no_grad():
-                    camera.log_focal[camera_id] = math.log(current) + max(-limit, min(limit, step))
-            tolerances = [f.identifiability.focal_tolerance for f in fits]
+                    camera.log_focal[camera_id] = math.log(target)
+            after = float(camera.log_focal[camera_id].exp())
+            reports = [report for _, report in fits[camera_id]]
+            tolerances = [r.focal_tolerance for r in reports]
             entry = {
-                "before": current,
-                "after": float(camera.log_focal[camera_id].exp()),
-                "fits": fitted,
+                "before": current[camera_id],
+                "after": after,
+                # "measured" (moved by its own fits), "pooled" (the median of the measured
+                # cameras) or "kept"
+                "update": how,
+                "fits": [focal for focal, _ in fits[camera_id]],
                 # None: the video does not constrain f at all (no rotation)
                 "tolerance_percent": [t if math.isfinite(t) else None for t in tolerances],
                 # how far the video's frame pairs disagree on f (%); over the limit the fit
                 # is not a measurement (a depth net that is still wrong), see with_pair_fits
-                "pair_spread_percent": [f.identifiability.pair_spread for f in fits],
-                "pairs_at_edge": [f.identifiability.pairs_at_edge for f in fits],
-                "determined": [f.identifiability.determined for f in fits],
+                "pair_spread_percent": [r.pair_spread for r in reports],
+                "pairs_at_edge": [r.pairs_at_edge for r in reports],
+                "determined": [r.determined for r in reports],
             }
-            if determined:
+            if how == "measured":
                 log.info(
-                    "camera %s: f / W %.4f -> %.4f (its video determines f to about +-%.1f %%)",
+                    "camera %s: f / W %.4f -> %.4f (its video determines f to about +-%.1f %%%s)",
                     camera_id,
-                    current,
-                    entry["after"],
+                    current[camera_id],
+                    after,
                     min(tolerances),
+                    "" if any(entry["determined"]) else ", its frame pairs still disagree",
+                )
+            elif how == "pooled":
+                if any(r.geometry_determines_focal for r in reports):
+                    reason = "its frame pairs disagree on f"
+                elif math.isfinite(min(tolerances)):
+                    reason = f"its video does not see a focal error under {min(tolerances):.0f} %"
+                else:
+                    reason = "its video does not constrain f"
+                log.warning(
+                    "camera %s: f / W %.4f -> %.4f, the median of the %d measured cameras: a "
+                    "prior, not a measurement (%s)",
+                    camera_id,
+                    current[camera_id],
+                    after,
+                    measured,
+                    reason,
                 )
             else:
                 log.warning(
-                    "camera %s: kept at f / W %.4f, the prior, not a measurement (%s)",
+                    "camera %s: kept at f / W %.4f, not measured in this round (%s)",
                     camera_id,
-                    current,
-                    fits[0].identifiability.message,
+                    current[camera_id],
+                    reports[0].message,
                 )
             if camera_id in truths:
                 true = float(intrinsics_parameters(truths[camera_id])[0]) / width

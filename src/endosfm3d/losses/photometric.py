@@ -93,9 +93,20 @@ def min_reprojection(
     return value, (idx >= identity.shape[1]).to(value.dtype)
 
 
-def masked_mean(x: Tensor, mask: Tensor | None = None, eps: float = 1e-7) -> Tensor:
-    """Mean of ``x`` over the pixels where ``mask`` is 1 (all pixels if None)."""
+def masked_mean(
+    x: Tensor,
+    mask: Tensor | None = None,
+    eps: float = 1e-7,
+    dim: tuple[int, ...] | None = None,
+) -> Tensor:
+    """Mean of ``x`` over the pixels where ``mask`` is 1 (all pixels if None).
+
+    With ``dim``, one mean per sample over those dimensions (e.g. ``(1, 2, 3)`` of a
+    (B, C, H, W) map: one per pair); a sample with no pixel in its mask gives 0.
+    """
     if mask is None:
-        return x.mean()
+        return x.mean() if dim is None else x.mean(dim)
     mask = mask.expand_as(x)
-    return (x * mask).sum() / (mask.sum() + eps)
+    if dim is None:
+        return (x * mask).sum() / (mask.sum() + eps)
+    return (x * mask).sum(dim) / mask.sum(dim).clamp_min(eps)
