@@ -114,3 +114,19 @@ def test_benchmark_fits_the_translation_length_from_half_its_training(experiment
     assert cfg.model.fit_translation_length
     assert cfg.trainer.max_epochs == 4
     assert cfg.model.fit_translation_length_after == 2 * steps_per_epoch
+
+
+@pytest.mark.parametrize("experiment", ["synthetic_bench", "synthetic_bench_quick"])
+def test_the_benchmark_s_uncalibrated_row_calibrates_after_every_epoch_from_the_first(experiment):
+    """The shipped self-calibration runs a round after each of the benchmark's 4 epochs, every
+    identifiable fit moving its camera and the others pooled (README, "Self-calibration
+    rounds: early and often")."""
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(
+            "train", overrides=[f"+experiment={experiment}", "model/intrinsics=uncalibrated"]
+        )
+    rounds = instantiate(cfg.model.calibration)
+    epochs = cfg.trainer.max_epochs
+    assert [e for e in range(1, epochs + 1) if rounds.due(e, epochs)] == [1, 2, 3, 4]
+    assert (rounds.update, rounds.undetermined, rounds.max_change) == ("identifiable", "pool", 1.25)

@@ -20,10 +20,10 @@ calibration:
   # fit whose video's geometry fixes f moves its camera (at most 1.25x a round), even while
   # its frame pairs still disagree (update: determined waits for them to agree); a camera no
   # fit moved takes the median of the measured cameras (undetermined: keep leaves it).
-  # Synthetic benchmark, seed 0, from 0.533 W (0.65x): val AbsRel at step 912 0.0833 against
-  # 0.1486 with the earlier schedule (after 40 %, every 2 epochs, determined, keep) and 0.0858
-  # with the true K; the training cameras 5.9 % off at the end against 28.6 % (README,
-  # "Self-calibration rounds: early and often")
+  # Synthetic benchmark from 0.533 W (0.65x), seeds 0 / 1: val AbsRel at step 912 0.0833 /
+  # 0.0865, against 0.0858 / 0.0809 with the true K and 0.1486 (seed 0) with the earlier
+  # schedule (after 40 %, every 2 epochs, determined, keep); the training cameras 5.9 / 7.2 %
+  # off at the end against 28.6 % (README, "Self-calibration rounds: early and often")
   start: 0.25
   every_n_epochs: 1
   update: identifiable

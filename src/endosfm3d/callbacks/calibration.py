@@ -27,7 +27,7 @@ from pathlib import Path
 import lightning as L
 import torch
 
-from endosfm3d.calibration import calibrate_video
+from endosfm3d.calibration import IdentifiabilityReport, calibrate_video
 from endosfm3d.metrics import intrinsics_parameters
 
 log = logging.getLogger(__name__)
@@ -107,7 +107,7 @@ class CameraCalibration(L.Callback):
         return epochs_done >= first and (epochs_done - first) % self.every_n_epochs == 0
 
     def decide(
-        self, current: dict[int, float], fits: dict[int, list[tuple[float, object]]]
+        self, current: dict[int, float], fits: dict[int, list[tuple[float, IdentifiabilityReport]]]
     ) -> dict[int, tuple[float, str]]:
         """Every camera's focal after a round, and how it got there.
 
