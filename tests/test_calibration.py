@@ -407,6 +407,11 @@ def test_a_round_moves_only_determined_fits_unless_told_to_use_every_identifiabl
     assert strict[1] == (0.6, "kept")
     loose = CameraCalibration(update="identifiable").decide(current, fits)
     assert loose[1] == (pytest.approx(0.7), "measured")
+    # a diverged fit moves nothing, however confident its report
+    diverged = CameraCalibration(update="identifiable").decide(
+        current, {0: [(math.nan, agreeing)], 1: [(math.inf, agreeing), (0.66, agreeing)]}
+    )
+    assert diverged[0] == (0.6, "kept") and diverged[1] == (pytest.approx(0.66), "measured")
 
 
 def test_a_round_holds_every_move_to_max_change_and_takes_the_median_of_a_camera_s_fits():

@@ -129,10 +129,13 @@ class CameraCalibration(L.Callback):
 
         decisions = {}
         for camera_id, camera_fits in fits.items():
+            # a fit that diverged (a non-finite focal) never moves a camera
             usable = [
                 focal
                 for focal, report in camera_fits
-                if (
+                if math.isfinite(focal)
+                and focal > 0
+                and (
                     report.determined
                     if self.update == "determined"
                     else report.geometry_determines_focal
