@@ -35,6 +35,8 @@ from calibration_oracles import (  # noqa: E402
     MIN_DEPTH,
     GroundTruthDepth,
     ObservedMotion,
+    as_disparity,
+    frame_index,
 )
 from checkpoint_probe import START_FACTORS, TOO_FAR_RATIO  # noqa: E402
 from synthetic_bench import exact_identifiability  # noqa: E402
@@ -83,13 +85,12 @@ class SwappedDepth(GroundTruthDepth):
 
     @torch.no_grad()
     def forward(self, images):
-        index = (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
-        gt = self.sequence.depths[index]
+        gt = self.sequence.depths[frame_index(self.sequence, images)]
         depth = self.trained.predict_depth(images)[1][0]
         valid = gt > 0
         scale = torch.stack([g[m].median() / d[m].median() for g, d, m in zip(gt, depth, valid)])
         depth = composite_depth(depth * scale[:, None, None, None], gt, self.depth, self.border)
-        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+        return [as_disparity(depth)]
 
 
 def main() -> None:

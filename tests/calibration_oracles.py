@@ -30,6 +30,16 @@ def render_clean(scene: str, motion: str, seed: int, frames: int = 16, size=(64,
     )
 
 
+def frame_index(sequence, images):
+    """The index in ``sequence`` of each of ``images`` (B, 3, H, W): its closest frame."""
+    return (images[:, None] - sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
+
+
+def as_disparity(depth):
+    """The sigmoid disparity whose ``disp_to_depth`` (MIN_DEPTH, MAX_DEPTH) is ``depth``."""
+    return (1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)
+
+
 class GroundTruthDepth(nn.Module):
     """Disparity whose ``disp_to_depth`` is the frame's GT depth (misses: the far limit)."""
 
@@ -38,12 +48,11 @@ class GroundTruthDepth(nn.Module):
         self.sequence = sequence
 
     def forward(self, images):
-        index = (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
-        depth = self.sequence.depths[index]
+        depth = self.sequence.depths[frame_index(self.sequence, images)]
         depth = torch.where(
             depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
         )
-        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+        return [as_disparity(depth)]
 
 
 class DistortedDepth(GroundTruthDepth):
@@ -59,7 +68,7 @@ class DistortedDepth(GroundTruthDepth):
         depth = 1 / (disparity * (1 / MIN_DEPTH - 1 / MAX_DEPTH) + 1 / MAX_DEPTH)
         median = depth.median()
         depth = (depth / median) ** self.exponent * median
-        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+        return [as_disparity(depth)]
 
 
 class ObservedMotion(nn.Module):
@@ -71,16 +80,13 @@ class ObservedMotion(nn.Module):
         self.sequence, self.reference_focal = sequence, reference_focal
         self.motion_in_image_units = True
 
-    def _frame(self, images):
-        return (images[:, None] - self.sequence.images[None]).abs().mean((2, 3, 4)).argmin(1)
-
     def metric_motion(self, axis_angle, translation, K, width):
         reference = torch.full_like(K[:, 0, 0], self.reference_focal * width)
         rotation, lateral = image_unit_factors(K, reference)
         return axis_angle * rotation, translation * lateral
 
     def forward(self, a, b):
-        i, j = self._frame(a), self._frame(b)
+        i, j = frame_index(self.sequence, a), frame_index(self.sequence, b)
         T = relative_pose(self.sequence.poses[j], self.sequence.poses[i])
         K = self.sequence.intrinsics[i]
         reference = self.reference_focal * a.shape[-1]

@@ -183,7 +183,7 @@ class CameraCalibration(L.Callback):
                 focal = float(intrinsics_parameters(fit.K)[0]) / width
                 fits[camera_id].append((focal, fit.identifiability))
         decisions = self.decide(current, fits)
-        measured = sum(how == "measured" for _, how in decisions.values())
+        num_measured = sum(how == "measured" for _, how in decisions.values())
         entries = {}
         for camera_id, (target, how) in decisions.items():
             if how != "kept":
@@ -229,7 +229,7 @@ class CameraCalibration(L.Callback):
                     camera_id,
                     current[camera_id],
                     after,
-                    measured,
+                    num_measured,
                     reason,
                 )
             else:
