@@ -14,6 +14,7 @@ from calibration_oracles import (  # noqa: E402
     GroundTruthDepth,
     NoMotion,
     ObservedMotion,
+    as_disparity,
     render_clean,
 )
 from checkpoint_probe import (  # noqa: E402
@@ -27,6 +28,7 @@ from checkpoint_probe import (  # noqa: E402
 )
 from lumen_probe import far_region, frame_errors  # noqa: E402
 
+from endosfm3d.geometry import disp_to_depth  # noqa: E402
 from endosfm3d.lit_module import SfMLitModule  # noqa: E402
 
 
@@ -104,12 +106,12 @@ class BandTwiceTooFar(GroundTruthDepth):
 
     def forward(self, images):
         disparity = super().forward(images)[0]
-        depth = 1 / (disparity * (1 / MIN_DEPTH - 1 / MAX_DEPTH) + 1 / MAX_DEPTH)
+        depth = disp_to_depth(disparity, MIN_DEPTH, MAX_DEPTH)[1]
         for frame in depth:
             low, high = torch.quantile(frame[frame < MAX_DEPTH], torch.tensor([0.55, 0.70]))
             band = (frame > low) & (frame <= high)
             frame[band] *= 2.0
-        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+        return [as_disparity(depth)]
 
 
 def test_far_profile_finds_the_depth_that_puts_a_too_far_band_back():

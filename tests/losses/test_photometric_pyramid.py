@@ -7,7 +7,7 @@ Monodepth2's full-resolution comparison and reaches the true motion with the pyr
 
 import torch
 import torch.nn.functional as F
-from calibration_oracles import MAX_DEPTH, MIN_DEPTH, render_clean
+from calibration_oracles import MAX_DEPTH, MIN_DEPTH, as_disparity, render_clean
 from config_helpers import compose_train
 from hydra.utils import instantiate
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -31,7 +31,7 @@ class TrueDepth(nn.Module):
         self.depth = depth
 
     def forward(self, images):
-        disp = (1 / self.depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)
+        disp = as_disparity(self.depth)
         return [F.interpolate(disp, scale_factor=0.5**s, mode="area") for s in range(NUM_SCALES)]
 
 

@@ -10,6 +10,7 @@ import json
 
 import pytest
 import torch
+from calibration_oracles import MAX_DEPTH, MIN_DEPTH, as_disparity
 from conftest import FrameLookup, write_video
 from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from torch import nn
@@ -21,8 +22,6 @@ from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.models.pose.pose_intrinsics import PoseIntrinsicsOutput
 from endosfm3d.recon import FrameSource, NetworkPredictor, ReconstructOptions, reconstruct
 from endosfm3d.recon.refine import sample_pool
-
-MIN_DEPTH, MAX_DEPTH = 0.1, 150.0
 
 
 class GroundTruthDepthNet(nn.Module):
@@ -37,7 +36,7 @@ class GroundTruthDepthNet(nn.Module):
         depth = torch.where(
             depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
         )
-        return [(1 / depth - 1 / MAX_DEPTH) / (1 / MIN_DEPTH - 1 / MAX_DEPTH)]
+        return [as_disparity(depth)]
 
 
 class GroundTruthMotionLearnableK(nn.Module):
