@@ -30,3 +30,11 @@ eval:
   # or a number)
   calibration:
     initial_focal: learned
+  # which K turns the pose net's motion into the scored trajectory (a pose net in image units
+  # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
+  # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",
+  # the test-time calibration's above, per frame, determined by the video or not
+  # (model.intrinsics=global; endosfm3d.reconstruct takes it only where determined);
+  # "truth", the dataset's K, a diagnostic that separates the pose net's error from the focal
+  # length's
+  trajectory_intrinsics: model

@@ -256,3 +256,138 @@ def test_a_fixed_K_model_is_scored_with_the_datasets_K(checkpoint, tmp_path):
     ((name, pose),) = results["pose"].items()
     assert set(pose) == POSE_METRICS and all(np.isfinite(v) for v in pose.values())
     assert results["intrinsics"] == {}
+
+
+def _global_model_and_trajectory(tmp_path):
+    from hydra.utils import instantiate
+
+    cfg = compose_train(["model/intrinsics=global"], tmp_path)
+    torch.manual_seed(0)
+    model = instantiate(cfg.model, _convert_="partial").eval()
+    datamodule = instantiate(cfg.data)
+    datamodule.setup("test")
+    return model, next(iter(datamodule.trajectories()))
+
+
+def test_the_trajectory_s_intrinsics_turn_image_unit_motion_into_metric_motion(tmp_path):
+    """eval.trajectory_intrinsics: the model's own K for an unseen video is its camera's
+    prior; given that K for every frame the trajectory is the same, and given twice the focal
+    the pitch, yaw, t_x and t_y of every pair halve while roll and t_z stay."""
+    from kornia.geometry.conversions import rotation_matrix_to_axis_angle
+
+    from endosfm3d.eval import predict_trajectory
+    from endosfm3d.geometry import invert_pose
+
+    model, trajectory = _global_model_and_trajectory(tmp_path)
+    assert model.pose.motion_in_image_units
+    count = len(trajectory.dataset)
+    height, width = trajectory.dataset.height, trajectory.dataset.width
+    with torch.no_grad():
+        prior = model.camera(height, width).expand(count, 3, 3).clone()
+        own, _ = predict_trajectory(model, trajectory)
+        given, K_used = predict_trajectory(model, trajectory, K_frames=prior)
+        longer = prior.clone()
+        longer[:, :2, :2] *= 2
+        halved, _ = predict_trajectory(model, trajectory, K_frames=longer)
+    assert torch.allclose(given, own, atol=1e-6) and torch.allclose(K_used, prior)
+    assert model.intrinsics == "global"
+    T_own, T_halved = invert_pose(own), invert_pose(halved)
+    rotation_own = rotation_matrix_to_axis_angle(T_own[:, :3, :3])
+    rotation_halved = rotation_matrix_to_axis_angle(T_halved[:, :3, :3])
+    half = torch.tensor([0.5, 0.5, 1.0])
+    assert float(rotation_own[:, :2].abs().min()) > 0
+    assert torch.allclose(rotation_halved, rotation_own * half, rtol=1e-3, atol=1e-7)
+    assert torch.allclose(T_halved[:, :3, 3], T_own[:, :3, 3] * half, rtol=1e-4, atol=1e-7)
+
+
+def test_a_trajectory_with_too_few_intrinsics_is_refused(tmp_path):
+    from endosfm3d.eval import predict_trajectory
+
+    model, trajectory = _global_model_and_trajectory(tmp_path)
+    K = model.camera(64, 80).detach().expand(2, 3, 3)
+    with pytest.raises(ValueError, match=rf"trajectory {trajectory.name}: 2 intrinsics for 5"):
+        predict_trajectory(model, trajectory, K_frames=K)
+
+
+def test_trajectory_intrinsics_truth_keeps_a_plain_pose_net_s_motion_and_scores_its_head(
+    checkpoint, tmp_path
+):
+    """The checkpoint's pose net is not in image units: its motion does not depend on K, so
+    the truth changes no pose, and the head is still scored on its own K, not the truth."""
+    ckpt, _ = checkpoint
+    own = evaluate(_external_cfg(checkpoint, tmp_path / "own", [f"ckpt_path={ckpt}"]))
+    truth = evaluate(
+        _external_cfg(
+            checkpoint,
+            tmp_path / "truth",
+            [f"ckpt_path={ckpt}", "eval.trajectory_intrinsics=truth"],
+        )
+    )
+    assert truth["details"]["pose_intrinsics"] == "truth"
+    assert own["details"]["pose_intrinsics"] == "model"
+    assert truth["pose"] == own["pose"]
+    assert truth["intrinsics"] == own["intrinsics"]
+    ((name, intrinsics),) = truth["intrinsics"].items()
+    assert intrinsics["fx_err"] > 1.0
+
+
+@pytest.mark.parametrize(
+    ("choice", "message"),
+    [
+        ("oracle", r"eval.trajectory_intrinsics='oracle'; expected one of"),
+        ("calibrated", r"trajectory_intrinsics=calibrated needs a learnable camera.*'predicted'"),
+    ],
+)
+def test_an_unusable_trajectory_intrinsics_is_refused_before_any_scoring(
+    checkpoint, tmp_path, choice, message
+):
+    ckpt, _ = checkpoint
+    cfg = _external_cfg(
+        checkpoint, tmp_path, [f"ckpt_path={ckpt}", f"eval.trajectory_intrinsics={choice}"]
+    )
+    with pytest.raises(ValueError, match=message):
+        evaluate(cfg)
+    assert not (tmp_path / "metrics.json").exists()
+
+
+def test_trajectory_intrinsics_calibrated_scores_the_trajectory_at_the_reported_focal(
+    checkpoint, tmp_path
+):
+    """With a learnable camera, the trajectory is predicted at the per-frame focal length that
+    metrics.json reports for the test-time calibration, not at the camera's prior."""
+    from hydra.utils import instantiate
+
+    from endosfm3d.eval import predict_trajectory
+    from endosfm3d.lit_module import CONFIG_KEY
+    from endosfm3d.metrics import PoseMetrics
+
+    train_cfg = compose_train(["model/intrinsics=global"], tmp_path / "train")
+    torch.manual_seed(0)
+    model = instantiate(train_cfg.model, _convert_="partial")
+    config = {k: OmegaConf.to_container(train_cfg[k], resolve=True) for k in ("model", "data")}
+    torch.save({"state_dict": model.state_dict(), CONFIG_KEY: config}, tmp_path / "global.ckpt")
+    overrides = [f"ckpt_path={tmp_path / 'global.ckpt'}", "eval.calibration.initial_focal=0.6"]
+    own = evaluate(_external_cfg(checkpoint, tmp_path / "own", overrides))
+    calibrated = evaluate(
+        _external_cfg(
+            checkpoint, tmp_path / "cal", [*overrides, "eval.trajectory_intrinsics=calibrated"]
+        )
+    )
+    ((name, info),) = calibrated["details"]["intrinsics"].items()
+    assert calibrated["intrinsics"] == own["intrinsics"]
+    focal = torch.tensor(info["calibration"]["focal_per_frame"])
+    prior = float(model.camera(64, 80)[0, 0, 0])
+    assert float((focal / prior - 1).abs().max()) > 0.01
+    # the trajectory again, at the reported focal length
+    model.eval()
+    datamodule = instantiate(_external_cfg(checkpoint, tmp_path, []).data)
+    datamodule.setup("test")
+    (trajectory,) = datamodule.trajectories()
+    K = model.camera(64, 80).detach().expand(len(focal), 3, 3).clone()
+    K[:, 0, 0] = K[:, 1, 1] = focal
+    rel, _ = predict_trajectory(model, trajectory, K_frames=K)
+    metric = PoseMetrics(snippet_length=5)
+    metric.update(rel, trajectory.gt_relative)
+    expected = float(metric.compute()["snippet_ate"])
+    assert calibrated["pose"][name]["snippet_ate"] == pytest.approx(expected, rel=1e-5)
+    assert own["pose"][name]["snippet_ate"] != pytest.approx(expected, rel=1e-5)

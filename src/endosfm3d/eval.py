@@ -29,7 +29,10 @@ disparities with ``ext_depth_kind=disp``; every value finite and > 0) and
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import hydra
 import numpy as np
@@ -59,6 +62,9 @@ from endosfm3d.metrics import (
 )
 from endosfm3d.progress import progress_bar
 from endosfm3d.train import CONFIG_DIR, write_metrics
+
+if TYPE_CHECKING:
+    from endosfm3d.calibration import VideoCalibration
 
 log = logging.getLogger(__name__)
 
@@ -178,24 +184,59 @@ def evaluate_depth(
     return {k: float(v) for k, v in metric.compute().items()}
 
 
+@contextmanager
+def warping_with(model: SfMLitModule, K_frames: torch.Tensor | None) -> Iterator[None]:
+    """Inside, the model takes the K it is given (``predict_motion(K=...)``), not its camera's
+    or its head's, when ``K_frames`` is not None."""
+    intrinsics = model.intrinsics
+    if K_frames is not None:
+        model.intrinsics = "fixed"
+    try:
+        yield
+    finally:
+        model.intrinsics = intrinsics
+
+
 @torch.no_grad()
 def predict_trajectory(
-    model: SfMLitModule, trajectory: Trajectory, batch_size: int = 8, device="cpu"
+    model: SfMLitModule,
+    trajectory: Trajectory,
+    batch_size: int = 8,
+    device="cpu",
+    K_frames: torch.Tensor | None = None,
 ):
     """Relative poses ``rel[k]`` (pose of frame k + 1 in frame k) and per-pair K predictions.
 
     The net sees each pair in temporal order (frame k, frame k + 1), as in training, with the
     dataset's K of frame k where the model does not predict K (as in training).
+
+    Args:
+        K_frames: (N, 3, 3) the K of every frame to turn the pose net's motion into metric
+            motion with (``eval.trajectory_intrinsics``: the test-time calibration's, or the
+            truth), instead of the model's own (its camera for an unseen video, or its head).
     """
+    count = len(trajectory.dataset)
+    if K_frames is not None and len(K_frames) < count:
+        raise ValueError(
+            f"trajectory {trajectory.name}: {len(K_frames)} intrinsics for {count} frame pairs"
+        )
     rels, Ks = [], []
     loader = DataLoader(trajectory.dataset, batch_size=batch_size)
-    for sample in progress_bar(loader, desc=f"pose {trajectory.name}", unit="batch", leave=False):
-        frames = sample[keys.FRAMES].to(device)
-        T_next_from_this, K = model.predict_motion(
-            frames[:, 0], frames[:, 1], offset=1, K=sample[keys.K][:, 0].to(device)
-        )
-        rels.append(invert_pose(T_next_from_this).cpu())
-        Ks.append(K.cpu())
+    first = 0
+    with warping_with(model, K_frames):
+        for sample in progress_bar(
+            loader, desc=f"pose {trajectory.name}", unit="batch", leave=False
+        ):
+            frames = sample[keys.FRAMES].to(device)
+            K = sample[keys.K][:, 0]
+            if K_frames is not None:
+                K = K_frames[first : first + len(frames)]
+            first += len(frames)
+            T_next_from_this, K = model.predict_motion(
+                frames[:, 0], frames[:, 1], offset=1, K=K.to(device)
+            )
+            rels.append(invert_pose(T_next_from_this).cpu())
+            Ks.append(K.cpu())
     return torch.cat(rels), torch.cat(Ks)
 
 
@@ -219,8 +260,36 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     return frames.to(device), torch.cat([K, last[None]])
 
 
+def calibrate_trajectory(
+    model: SfMLitModule, trajectory: Trajectory, ev: DictConfig, device="cpu"
+) -> tuple[VideoCalibration, float]:
+    """The test-time calibration of a learnable camera on one trajectory, networks frozen
+    (:func:`endosfm3d.calibration.calibrate_video`), and where it started (f / W,
+    ``eval.calibration.initial_focal``)."""
+    from endosfm3d.calibration import calibrate_video, starting_focal
+
+    start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
+    frames = trajectory_frames(trajectory, device)[0]
+    return calibrate_video(model, frames, start), start
+
+
+def calibrated_intrinsics(fit: VideoCalibration) -> torch.Tensor:
+    """(N, 3, 3) the K of every frame of a calibrated video: the fitted K with its per-frame
+    focal length (the zoom head's relative zoom integrated along the video), aspect kept."""
+    K_frames = fit.K.expand(len(fit.focal_per_frame), 3, 3).clone()
+    fx, fy = intrinsics_parameters(fit.K)[:2]
+    K_frames[:, 0, 0] = fit.focal_per_frame
+    K_frames[:, 1, 1] = fit.focal_per_frame * (fy / fx)
+    return K_frames
+
+
 def evaluate_intrinsics(
-    model: SfMLitModule, trajectory: Trajectory, K_pred: torch.Tensor, ev: DictConfig, device="cpu"
+    model: SfMLitModule,
+    trajectory: Trajectory,
+    K_pred: torch.Tensor,
+    ev: DictConfig,
+    device="cpu",
+    calibration: tuple[VideoCalibration, float] | None = None,
 ) -> tuple[dict[str, float], dict]:
     """The intrinsics metrics of one test trajectory, for a model that estimates K.
 
@@ -240,22 +309,18 @@ def evaluate_intrinsics(
         how far the frame pairs' own focal lengths disagree, see
         :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`).
         details: the estimate, the truth and the calibration's report.
-    """
-    from endosfm3d.calibration import calibrate_video, starting_focal
 
+    Args:
+        calibration: the trajectory's :func:`calibrate_trajectory`, where it was already run
+            (else it runs here).
+    """
     frames, K_true = trajectory_frames(trajectory, device)
     height, width = frames.shape[-2:]
     info: dict = {"units": "K in pixels of the network input; errors in %"}
     if model.intrinsics == "global":
-        start = starting_focal(
-            model, ev.calibration.initial_focal, "eval.calibration.initial_focal"
-        )
-        fit = calibrate_video(model, frames, start)
+        fit, start = calibration or calibrate_trajectory(model, trajectory, ev, device)
         info["calibration"] = fit.to_dict()
-        K_frames = fit.K.expand(len(frames), 3, 3).clone()
-        fx, fy = intrinsics_parameters(fit.K)[:2]
-        K_frames[:, 0, 0] = fit.focal_per_frame
-        K_frames[:, 1, 1] = fit.focal_per_frame * (fy / fx)
+        K_frames = calibrated_intrinsics(fit)
         K_estimate = fit.K
         K_start = make_intrinsics(
             *(torch.tensor(v) for v in (start * width, start * width, width / 2, height / 2))
@@ -332,6 +397,8 @@ def evaluate(cfg: DictConfig) -> dict:
         raise ValueError(
             "give ckpt_path=... or external predictions (ext_depth=..., ext_poses.NAME=...)"
         )
+    trajectory_intrinsics = cfg.eval.get("trajectory_intrinsics", "model")
+    check_trajectory_intrinsics(trajectory_intrinsics, model)
     device = "cuda" if torch.cuda.is_available() and cfg.get("device", "auto") != "cpu" else "cpu"
     if model is not None:
         model.to(device)
@@ -371,12 +438,24 @@ def evaluate(cfg: DictConfig) -> dict:
         details["depth"] = {k: v for k, v in values.items() if k not in DEPTH_COLUMNS}
 
     results["pose"], results["intrinsics"] = {}, {}
+    details["pose_intrinsics"] = trajectory_intrinsics
     for trajectory in trajectories:
         pose_metric = PoseMetrics(snippet_length=ev.snippet_length)
+        calibration = None
         if trajectory.name in ext_poses:
             rel, K_pred = ext_poses[trajectory.name], None
         elif model is not None:
-            rel, K_pred = predict_trajectory(model, trajectory, ev.batch_size, device)
+            if model.intrinsics == "global":
+                calibration = calibrate_trajectory(model, trajectory, ev, device)
+            K_frames = None
+            if trajectory_intrinsics == "calibrated":
+                K_frames = calibrated_intrinsics(calibration[0])
+            elif trajectory_intrinsics == "truth":
+                K_frames = trajectory_frames(trajectory)[1]
+            rel, K_pred = predict_trajectory(model, trajectory, ev.batch_size, device, K_frames)
+            if K_frames is not None and model.intrinsics == "predicted":
+                # the head's own K is what its intrinsics are scored on
+                K_pred = predict_trajectory(model, trajectory, ev.batch_size, device)[1]
         else:
             continue
         pose_metric.update(rel, trajectory.gt_relative)
@@ -384,7 +463,7 @@ def evaluate(cfg: DictConfig) -> dict:
         results["pose"][trajectory.name] = {name: float(values[name]) for name in POSE_COLUMNS}
         details["pose"][trajectory.name] = {"num_pairs": int(values["num_pairs"])}
         if model is not None and model.intrinsics != "fixed" and trajectory.name not in ext_poses:
-            metrics, info = evaluate_intrinsics(model, trajectory, K_pred, ev, device)
+            metrics, info = evaluate_intrinsics(model, trajectory, K_pred, ev, device, calibration)
             results["intrinsics"][trajectory.name] = metrics
             details["intrinsics"][trajectory.name] = info
     results["details"] = details
@@ -395,6 +474,28 @@ def evaluate(cfg: DictConfig) -> dict:
     print(format_table(results))
     print(f"metrics written to {output_dir / 'metrics.json'}")
     return results
+
+
+TRAJECTORY_INTRINSICS = ("model", "calibrated", "truth")
+
+
+def check_trajectory_intrinsics(choice: str, model: SfMLitModule | None) -> None:
+    """``eval.trajectory_intrinsics``: which K turns the pose net's motion into the scored
+    trajectory (see conf/eval.yaml).
+
+    Raises:
+        ValueError: an unknown choice, or ``calibrated`` for a model without a learnable
+            camera.
+    """
+    if choice not in TRAJECTORY_INTRINSICS:
+        raise ValueError(
+            f"eval.trajectory_intrinsics={choice!r}; expected one of {TRAJECTORY_INTRINSICS}"
+        )
+    if choice == "calibrated" and model is not None and model.intrinsics != "global":
+        raise ValueError(
+            "eval.trajectory_intrinsics=calibrated needs a learnable camera "
+            f"(model.intrinsics=global); this checkpoint's is {model.intrinsics!r}"
+        )
 
 
 def format_table(results: dict) -> str:

@@ -85,3 +85,62 @@ def test_reconstruct_says_when_the_video_does_not_determine_the_focal_length(
     assert not summary["identifiability"]["determined"]
     assert "NOT determined" in summary["identifiability"]["message"]
     assert "NOT determined" in caplog.text and "prior" in caplog.text
+
+
+@pytest.fixture(scope="module")
+def forward_video(tmp_path_factory):
+    return _video(tmp_path_factory, "forward")
+
+
+@pytest.mark.parametrize("undetermined", ["keep", "use"])
+def test_an_undetermined_fit_is_recorded_and_used_only_when_asked(
+    forward_video, tmp_path, caplog, undetermined
+):
+    """On pure forward motion the fit is no measurement: by default the reconstruction keeps
+    the model's camera (its focal 10 % off here, the fit wherever it went) and says so;
+    calibration_undetermined=use takes the fit."""
+    sequence, path = forward_video
+    learned = 1.1 * float(sequence.intrinsics[0, 0, 0]) / 80
+    predictor = NetworkPredictor(_model(sequence, learned))
+    options = _options(calibration_undetermined=undetermined)
+    with caplog.at_level(logging.WARNING, logger="endosfm3d.recon.pipeline"):
+        summary = reconstruct(FrameSource(path), predictor, tmp_path / "out", options)
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    assert not intrinsics["identifiability"]["determined"]
+    fit = intrinsics["calibration"]["K"]["fx"]
+    assert fit != pytest.approx(learned * 80, rel=1e-3)
+    if undetermined == "keep":
+        assert intrinsics["source"] == "model camera (calibration not determined)"
+        assert intrinsics["K"]["fx"] == pytest.approx(learned * 80, rel=1e-5)
+        assert not summary["calibration"]["used"]
+        assert "keeps the model's camera" in caplog.text
+    else:
+        assert intrinsics["source"] == "calibrated"
+        assert intrinsics["K"]["fx"] == pytest.approx(fit, rel=1e-5)
+        assert summary["calibration"]["used"]
+
+
+def test_without_calibration_the_model_s_own_camera_is_the_reconstruction_s(
+    forward_video, tmp_path
+):
+    sequence, path = forward_video
+    learned = 0.9 * float(sequence.intrinsics[0, 0, 0]) / 80
+    predictor = NetworkPredictor(_model(sequence, learned))
+    reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(calibrate=False))
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    assert intrinsics["source"] == "model camera"
+    assert intrinsics["K"]["fx"] == pytest.approx(learned * 80, rel=1e-5)
+    assert intrinsics["K"]["cx"] == pytest.approx(40.0)
+
+
+def test_an_unknown_calibration_undetermined_is_refused(forward_video, tmp_path):
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    with pytest.raises(ValueError, match=r"calibration_undetermined='always'; expected one of"):
+        reconstruct(
+            FrameSource(path),
+            predictor,
+            tmp_path / "out",
+            _options(calibration_undetermined="always"),
+        )
+    assert not (tmp_path / "out").exists()

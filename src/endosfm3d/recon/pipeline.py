@@ -67,7 +67,7 @@ from endosfm3d.calibration import IdentifiabilityReport, focal_identifiability
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH, invert_pose, scale_intrinsics
-from endosfm3d.metrics import accumulate_trajectory, intrinsics_dict
+from endosfm3d.metrics import accumulate_trajectory, intrinsics_dict, intrinsics_parameters
 from endosfm3d.models.pose.intrinsics_estimate import aggregate_intrinsics
 from endosfm3d.progress import progress_bar
 from endosfm3d.recon import io
@@ -138,6 +138,9 @@ class ReconstructOptions:
             their mean), "prior" (the training's initial focal) or f / W.
         calibration_frames: the fit uses at most this many consecutive selected frames (the
             middle of the selection).
+        calibration_undetermined: where the identifiability report says the video does not
+            determine the focal length: "keep" the model's camera (its prior for an unseen
+            video; the fit is recorded, not used) or "use" the fit anyway.
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -178,6 +181,7 @@ class ReconstructOptions:
     calibrate: bool = True
     calibration_initial_focal: str = "learned"
     calibration_frames: int = 60
+    calibration_undetermined: str = "keep"
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -257,6 +261,9 @@ def with_depth_range(options: ReconstructOptions, predictor) -> ReconstructOptio
     )
 
 
+CALIBRATION_UNDETERMINED = ("keep", "use")
+
+
 def check_options(
     options: ReconstructOptions, native_size: tuple[int, int], predictor=None
 ) -> None:
@@ -285,6 +292,11 @@ def check_options(
         raise TypeError(
             f"refine_steps > 0 needs a predictor with refining() / refinement_loss(); "
             f"{type(predictor).__name__} has none"
+        )
+    if options.calibration_undetermined not in CALIBRATION_UNDETERMINED:
+        raise ValueError(
+            f"calibration_undetermined={options.calibration_undetermined!r}; expected one of "
+            f"{CALIBRATION_UNDETERMINED}"
         )
     if options.mesh:
         require_open3d()
@@ -350,16 +362,40 @@ def reconstruct(
             )
             summary["refinement"] = report.to_dict() | {"seconds": time.perf_counter() - started}
         calibration = None
-        if options.K is None and options.calibrate and getattr(predictor, "learns_camera", False):
+        learns_camera = getattr(predictor, "learns_camera", False)
+        if options.K is None and learns_camera:
+            # the camera the model's motion is metric in, also for the point cloud
+            camera_K = predictor.camera_intrinsics(height, width)
+            K_native, K_origin = scale_intrinsics(camera_K, 1 / sx, 1 / sy), "model camera"
+        if options.K is None and options.calibrate and learns_camera:
             started = time.perf_counter()
             count = min(len(indices), options.calibration_frames)
             first = (len(indices) - count) // 2
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
-            calibration = predictor.calibrate(frames, options.calibration_initial_focal)
-            K_native, K_origin = scale_intrinsics(calibration.K, 1 / sx, 1 / sy), "calibrated"
+            calibration = predictor.calibrate(frames, options.calibration_initial_focal, use=False)
+            used = (
+                calibration.identifiability.determined or options.calibration_undetermined == "use"
+            )
+            if used:
+                predictor.use_calibration(calibration, width)
+                K_native = scale_intrinsics(calibration.K, 1 / sx, 1 / sy)
+                K_origin = "calibrated"
+            else:
+                log.warning(
+                    "%s: the video does not determine the focal length, so the reconstruction "
+                    "keeps the model's camera (fx %.2f px at %dx%d) and not the fit (%.2f px, "
+                    "in intrinsics.json); calibration_undetermined=use takes the fit",
+                    source.path,
+                    float(camera_K[0, 0]),
+                    width,
+                    height,
+                    float(intrinsics_parameters(calibration.K)[0]),
+                )
+                K_origin = "model camera (calibration not determined)"
             summary["calibration"] = {
                 "frames": [indices[first], indices[first + count - 1]],
                 "seconds": time.perf_counter() - started,
+                "used": used,
             }
         K_guess = scale_intrinsics(K_native, sx, sy).to(device)
         inference = _infer(predictor, read, indices, mask, stage, options, device, K_guess)

@@ -92,15 +92,22 @@ class NetworkPredictor:
             T, K = self.model.predict_motion(first, second, offset=1, K=K)
         return T.float(), K.float()
 
-    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned"):
+    def camera_intrinsics(self, height: int, width: int) -> Tensor:
+        """(3, 3) the K the model's camera gives an unseen video of H x W pixels (the mean of
+        its cameras, or the calibration :meth:`use_calibration` set)."""
+        with torch.no_grad():
+            return self.model.camera(height, width)[0].float().cpu()
+
+    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned", use: bool = True):
         """Fit this video's camera with the networks frozen
-        (:func:`endosfm3d.calibration.calibrate_video`) and use it from then on (every camera
-        of the model is set to the fit, in memory only).
+        (:func:`endosfm3d.calibration.calibrate_video`) and, with ``use``, use it from then on
+        (:meth:`use_calibration`).
 
         Args:
             frames: (N, 3, H, W) consecutive frames at the network's input size.
             initial_focal: "learned" (the mean of the model's cameras), "prior" (the
                 training's initial focal) or f / W.
+            use: set the model's camera to the fit.
 
         Returns:
             the :class:`~endosfm3d.calibration.VideoCalibration`.
@@ -109,11 +116,16 @@ class NetworkPredictor:
 
         start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
         fit = calibrate_video(self.model, frames.to(self.device), start)
+        if use:
+            self.use_calibration(fit, frames.shape[-1])
+        return fit
+
+    def use_calibration(self, fit, width: int) -> None:
+        """Every camera of the model is set to the fit's focal length (in memory only)."""
         with torch.no_grad():
             self.model.camera.log_focal.fill_(
-                math.log(float(intrinsics_parameters(fit.K)[0]) / frames.shape[-1])
+                math.log(float(intrinsics_parameters(fit.K)[0]) / width)
             )
-        return fit
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """What test-time refinement optimises: the pose(-intrinsics) net, and the depth
