@@ -114,6 +114,9 @@ def test_an_undetermined_fit_is_recorded_and_used_only_when_asked(
         assert intrinsics["K"]["fx"] == pytest.approx(learned * 80, rel=1e-5)
         assert not summary["calibration"]["used"]
         assert "keeps the model's camera" in caplog.text
+        # the motion was made metric with that camera too
+        camera_focal = float(predictor.model.camera.log_focal.exp()) * 80
+        assert camera_focal == pytest.approx(learned * 80, rel=1e-6)
     else:
         assert intrinsics["source"] == "calibrated"
         assert intrinsics["K"]["fx"] == pytest.approx(fit, rel=1e-5)
