@@ -24,8 +24,8 @@ calibration:
   # 0.0865, against 0.0858 / 0.0809 with the true K and 0.1486 (seed 0) with the earlier
   # schedule (after 40 %, every 2 epochs, determined, keep); the training cameras 5.9 / 7.2 %
   # off at the end against 28.6 % (README, "Self-calibration rounds: early and often"). With
-  # undetermined: keep (seed 0) the abdomen's 9 cameras stayed 32.5 % off: val AbsRel 0.0861
-  # at step 912, test AbsRel 0.0819 against 0.0797 pooled
+  # undetermined: keep (seed 0) the 9 cameras no fit moved (8 abdomen) stayed 32.5 % off:
+  # val AbsRel 0.0861 at step 912, test AbsRel 0.0819 against 0.0797 pooled
   start: 0.25
   every_n_epochs: 1
   update: identifiable
