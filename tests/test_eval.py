@@ -240,18 +240,25 @@ def test_readme_external_prediction_command_composes_as_documented():
         _eval_cfg(["ext_depht=x.npy"], "/tmp/unused")
 
 
-def test_a_fixed_K_model_is_scored_with_the_datasets_K(checkpoint, tmp_path):
-    """No intrinsics section: the model predicts none, its motion uses the dataset's K."""
+def _untrained_checkpoint(intrinsics: str, tmp_path: Path):
+    """An untrained model of ``model/intrinsics=INTRINSICS`` saved as a checkpoint eval loads:
+    (the model, the checkpoint's path)."""
     from hydra.utils import instantiate
 
     from endosfm3d.lit_module import CONFIG_KEY
 
-    _, cache = checkpoint
-    train_cfg = compose_train(["model/intrinsics=fixed"], tmp_path / "train")
+    train_cfg = compose_train([f"model/intrinsics={intrinsics}"], tmp_path / "train")
     model = instantiate(train_cfg.model, _convert_="partial")
     config = {k: OmegaConf.to_container(train_cfg[k], resolve=True) for k in ("model", "data")}
-    torch.save({"state_dict": model.state_dict(), CONFIG_KEY: config}, tmp_path / "fixed.ckpt")
-    cfg = _external_cfg(checkpoint, tmp_path, [f"ckpt_path={tmp_path / 'fixed.ckpt'}"])
+    path = tmp_path / f"{intrinsics}.ckpt"
+    torch.save({"state_dict": model.state_dict(), CONFIG_KEY: config}, path)
+    return model, path
+
+
+def test_a_fixed_K_model_is_scored_with_the_datasets_K(checkpoint, tmp_path):
+    """No intrinsics section: the model predicts none, its motion uses the dataset's K."""
+    _, path = _untrained_checkpoint("fixed", tmp_path)
+    cfg = _external_cfg(checkpoint, tmp_path, [f"ckpt_path={path}"])
     results = evaluate(cfg)
     ((name, pose),) = results["pose"].items()
     assert set(pose) == POSE_METRICS and all(np.isfinite(v) for v in pose.values())
@@ -358,15 +365,11 @@ def test_trajectory_intrinsics_calibrated_scores_the_trajectory_at_the_reported_
     from hydra.utils import instantiate
 
     from endosfm3d.eval import predict_trajectory
-    from endosfm3d.lit_module import CONFIG_KEY
     from endosfm3d.metrics import PoseMetrics
 
-    train_cfg = compose_train(["model/intrinsics=global"], tmp_path / "train")
     torch.manual_seed(0)
-    model = instantiate(train_cfg.model, _convert_="partial")
-    config = {k: OmegaConf.to_container(train_cfg[k], resolve=True) for k in ("model", "data")}
-    torch.save({"state_dict": model.state_dict(), CONFIG_KEY: config}, tmp_path / "global.ckpt")
-    overrides = [f"ckpt_path={tmp_path / 'global.ckpt'}", "eval.calibration.initial_focal=0.6"]
+    model, path = _untrained_checkpoint("global", tmp_path)
+    overrides = [f"ckpt_path={path}", "eval.calibration.initial_focal=0.6"]
     own = evaluate(_external_cfg(checkpoint, tmp_path / "own", overrides))
     calibrated = evaluate(
         _external_cfg(

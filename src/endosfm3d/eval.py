@@ -205,7 +205,9 @@ def predict_trajectory(
     device="cpu",
     K_frames: torch.Tensor | None = None,
 ):
-    """Relative poses ``rel[k]`` (pose of frame k + 1 in frame k) and per-pair K predictions.
+    """Relative poses ``rel[k]`` (pose of frame k + 1 in frame k) and per-pair K: the
+    intrinsics head's prediction with ``intrinsics=predicted``, else the K the motion was made
+    metric with.
 
     The net sees each pair in temporal order (frame k, frame k + 1), as in training, with the
     dataset's K of frame k where the model does not predict K (as in training).
@@ -223,6 +225,7 @@ def predict_trajectory(
     rels, Ks = [], []
     loader = DataLoader(trajectory.dataset, batch_size=batch_size)
     first = 0
+    predicts_K = model.intrinsics == "predicted"
     with warping_with(model, K_frames):
         for sample in progress_bar(
             loader, desc=f"pose {trajectory.name}", unit="batch", leave=False
@@ -232,11 +235,9 @@ def predict_trajectory(
             if K_frames is not None:
                 K = K_frames[first : first + len(frames)]
             first += len(frames)
-            T_next_from_this, K = model.predict_motion(
-                frames[:, 0], frames[:, 1], offset=1, K=K.to(device)
-            )
-            rels.append(invert_pose(T_next_from_this).cpu())
-            Ks.append(K.cpu())
+            (pair,) = model.predict_motions(frames[:, 0], [frames[:, 1]], [1], K.to(device))
+            rels.append(invert_pose(pair.T_source_from_target).cpu())
+            Ks.append((pair.K_head if predicts_K else pair.K_target).cpu())
     return torch.cat(rels), torch.cat(Ks)
 
 
@@ -261,15 +262,14 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
 
 
 def calibrate_trajectory(
-    model: SfMLitModule, trajectory: Trajectory, ev: DictConfig, device="cpu"
+    model: SfMLitModule, frames: torch.Tensor, ev: DictConfig
 ) -> tuple[VideoCalibration, float]:
-    """The test-time calibration of a learnable camera on one trajectory, networks frozen
-    (:func:`endosfm3d.calibration.calibrate_video`), and where it started (f / W,
-    ``eval.calibration.initial_focal``)."""
+    """The test-time calibration of a learnable camera on one trajectory's frames
+    (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`),
+    and where it started (f / W, ``eval.calibration.initial_focal``)."""
     from endosfm3d.calibration import calibrate_video, starting_focal
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
-    frames = trajectory_frames(trajectory, device)[0]
     return calibrate_video(model, frames, start), start
 
 
@@ -288,7 +288,7 @@ def evaluate_intrinsics(
     trajectory: Trajectory,
     K_pred: torch.Tensor,
     ev: DictConfig,
-    device="cpu",
+    views: tuple[torch.Tensor, torch.Tensor],
     calibration: tuple[VideoCalibration, float] | None = None,
 ) -> tuple[dict[str, float], dict]:
     """The intrinsics metrics of one test trajectory, for a model that estimates K.
@@ -311,14 +311,15 @@ def evaluate_intrinsics(
         details: the estimate, the truth and the calibration's report.
 
     Args:
-        calibration: the trajectory's :func:`calibrate_trajectory`, where it was already run
+        views: the trajectory's :func:`trajectory_frames` (its frames and true K).
+        calibration: with a learnable camera, the trajectory's :func:`calibrate_trajectory`
             (else it runs here).
     """
-    frames, K_true = trajectory_frames(trajectory, device)
+    frames, K_true = views
     height, width = frames.shape[-2:]
     info: dict = {"units": "K in pixels of the network input; errors in %"}
     if model.intrinsics == "global":
-        fit, start = calibration or calibrate_trajectory(model, trajectory, ev, device)
+        fit, start = calibration or calibrate_trajectory(model, frames, ev)
         info["calibration"] = fit.to_dict()
         K_frames = calibrated_intrinsics(fit)
         K_estimate = fit.K
@@ -441,21 +442,20 @@ def evaluate(cfg: DictConfig) -> dict:
     details["pose_intrinsics"] = trajectory_intrinsics
     for trajectory in trajectories:
         pose_metric = PoseMetrics(snippet_length=ev.snippet_length)
-        calibration = None
+        calibration = views = None
         if trajectory.name in ext_poses:
             rel, K_pred = ext_poses[trajectory.name], None
         elif model is not None:
+            if model.intrinsics != "fixed" or trajectory_intrinsics == "truth":
+                views = trajectory_frames(trajectory, device)
             if model.intrinsics == "global":
-                calibration = calibrate_trajectory(model, trajectory, ev, device)
+                calibration = calibrate_trajectory(model, views[0], ev)
             K_frames = None
             if trajectory_intrinsics == "calibrated":
                 K_frames = calibrated_intrinsics(calibration[0])
             elif trajectory_intrinsics == "truth":
-                K_frames = trajectory_frames(trajectory)[1]
+                K_frames = views[1]
             rel, K_pred = predict_trajectory(model, trajectory, ev.batch_size, device, K_frames)
-            if K_frames is not None and model.intrinsics == "predicted":
-                # the head's own K is what its intrinsics are scored on
-                K_pred = predict_trajectory(model, trajectory, ev.batch_size, device)[1]
         else:
             continue
         pose_metric.update(rel, trajectory.gt_relative)
@@ -463,7 +463,7 @@ def evaluate(cfg: DictConfig) -> dict:
         results["pose"][trajectory.name] = {name: float(values[name]) for name in POSE_COLUMNS}
         details["pose"][trajectory.name] = {"num_pairs": int(values["num_pairs"])}
         if model is not None and model.intrinsics != "fixed" and trajectory.name not in ext_poses:
-            metrics, info = evaluate_intrinsics(model, trajectory, K_pred, ev, device, calibration)
+            metrics, info = evaluate_intrinsics(model, trajectory, K_pred, ev, views, calibration)
             results["intrinsics"][trajectory.name] = metrics
             details["intrinsics"][trajectory.name] = info
     results["details"] = details

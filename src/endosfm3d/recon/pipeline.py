@@ -372,7 +372,7 @@ def reconstruct(
             count = min(len(indices), options.calibration_frames)
             first = (len(indices) - count) // 2
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
-            calibration = predictor.calibrate(frames, options.calibration_initial_focal, use=False)
+            calibration = predictor.calibrate(frames, options.calibration_initial_focal)
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"
             )

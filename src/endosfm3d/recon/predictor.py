@@ -98,16 +98,15 @@ class NetworkPredictor:
         with torch.no_grad():
             return self.model.camera(height, width)[0].float().cpu()
 
-    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned", use: bool = True):
+    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned"):
         """Fit this video's camera with the networks frozen
-        (:func:`endosfm3d.calibration.calibrate_video`) and, with ``use``, use it from then on
-        (:meth:`use_calibration`).
+        (:func:`endosfm3d.calibration.calibrate_video`); :meth:`use_calibration` makes the model
+        use it.
 
         Args:
             frames: (N, 3, H, W) consecutive frames at the network's input size.
             initial_focal: "learned" (the mean of the model's cameras), "prior" (the
                 training's initial focal) or f / W.
-            use: set the model's camera to the fit.
 
         Returns:
             the :class:`~endosfm3d.calibration.VideoCalibration`.
@@ -115,10 +114,7 @@ class NetworkPredictor:
         from endosfm3d.calibration import calibrate_video, starting_focal
 
         start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
-        fit = calibrate_video(self.model, frames.to(self.device), start)
-        if use:
-            self.use_calibration(fit, frames.shape[-1])
-        return fit
+        return calibrate_video(self.model, frames.to(self.device), start)
 
     def use_calibration(self, fit, width: int) -> None:
         """Every camera of the model is set to the fit's focal length (in memory only)."""
