@@ -316,6 +316,18 @@ def test_a_trajectory_with_too_few_intrinsics_is_refused(tmp_path):
         predict_trajectory(model, trajectory, K_frames=K)
 
 
+def test_a_learnable_camera_is_not_scored_without_its_test_time_calibration(tmp_path):
+    """The intrinsics of a learnable camera are its calibration on the trajectory, the same
+    fit its poses were scored at: without one, scoring refuses instead of fitting again."""
+    from endosfm3d.eval import evaluate_intrinsics, trajectory_frames
+
+    model, trajectory = _global_model_and_trajectory(tmp_path)
+    views = trajectory_frames(trajectory, torch.device("cpu"))
+    ev = OmegaConf.create({"rescale_focal": False})
+    with pytest.raises(ValueError, match=rf"trajectory '{trajectory.name}'.*calibration"):
+        evaluate_intrinsics(model, trajectory, None, ev, views, None)
+
+
 def test_trajectory_intrinsics_truth_keeps_a_plain_pose_net_s_motion_and_scores_its_head(
     checkpoint, tmp_path
 ):

@@ -313,13 +313,18 @@ def evaluate_intrinsics(
     Args:
         views: the trajectory's :func:`trajectory_frames` (its frames and true K).
         calibration: with a learnable camera, the trajectory's :func:`calibrate_trajectory`
-            (else it runs here).
+            (required: the trajectory's poses are scored at the same fit).
     """
     frames, K_true = views
     height, width = frames.shape[-2:]
     info: dict = {"units": "K in pixels of the network input; errors in %"}
     if model.intrinsics == "global":
-        fit, start = calibration or calibrate_trajectory(model, frames, ev)
+        if calibration is None:
+            raise ValueError(
+                f"trajectory {trajectory.name!r}: a learnable camera is scored on its test-time "
+                "calibration; pass calibrate_trajectory's result"
+            )
+        fit, start = calibration
         info["calibration"] = fit.to_dict()
         K_frames = calibrated_intrinsics(fit)
         K_estimate = fit.K
