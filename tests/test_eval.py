@@ -316,6 +316,29 @@ def test_a_trajectory_with_too_few_intrinsics_is_refused(tmp_path):
         predict_trajectory(model, trajectory, K_frames=K)
 
 
+def test_trajectory_frames_give_every_frame_of_a_zooming_video_its_own_K(tmp_path):
+    """Also the last frame, which is no pair's target: its K is its own, not its
+    predecessor's (a zooming camera's focal changes every frame)."""
+    from endosfm3d.data.synthetic import SyntheticDataModule
+    from endosfm3d.data.synthetic.storage import INTRINSICS_FILE, ensure_sequence, read_intrinsics
+    from endosfm3d.eval import trajectory_frames
+    from endosfm3d.geometry import scale_intrinsics
+
+    module = SyntheticDataModule(
+        scenes=["colon"], num_train_sequences=1, num_val_sequences=1, num_test_sequences=1,
+        frames_per_sequence=6, height=16, width=20, intrinsics="zoom", cache_dir=str(tmp_path),
+    )  # fmt: skip
+    module.setup("test")
+    (trajectory,) = module.trajectories()
+    frames, K = trajectory_frames(trajectory)
+    (config,) = module.sequence_configs("test")
+    native = read_intrinsics(ensure_sequence(config, str(tmp_path)) / INTRINSICS_FILE).float()
+    expected = scale_intrinsics(native, 20 / config.width, 16 / config.height)
+    assert frames.shape == (6, 3, 16, 20) and K.shape == (6, 3, 3)
+    torch.testing.assert_close(K, expected)
+    assert float((K[-1, 0, 0] / K[-2, 0, 0]).log().abs()) > 1e-4
+
+
 def test_a_learnable_camera_is_not_scored_without_its_test_time_calibration(tmp_path):
     """The intrinsics of a learnable camera are its calibration on the trajectory, the same
     fit its poses were scored at: without one, scoring refuses instead of fitting again."""

@@ -251,10 +251,11 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     frames = [dataset.load_color(i, 0) for i in range(count)] + [dataset.load_color(count - 1, 1)]
     frames = torch.stack([resize_image(f, dataset.height, dataset.width) for f in frames])
     K = torch.stack([dataset[i][keys.K][0] for i in range(count)])
-    # the last frame is no pair's first: its K is the native one, scaled like the others
+    # the last frame is no pair's first: its own K (the last pair's source), scaled like the
+    # others
     native_h, native_w = dataset.load_color(count - 1, 1).shape[-2:]
     last = scale_intrinsics(
-        dataset.native_intrinsics(count - 1).float(),
+        dataset.frame_intrinsics(count - 1, 1).float(),
         dataset.width / native_w,
         dataset.height / native_h,
     )

@@ -140,6 +140,13 @@ class FrameSequenceDataset(Dataset, ABC):
     def native_intrinsics(self, index: int) -> Tensor:
         """K (3, 3) of sample ``index`` in pixels of the native frame size."""
 
+    def frame_intrinsics(self, index: int, offset: int) -> Tensor:
+        """K (3, 3) of the frame ``offset`` away from sample ``index``'s target, native size.
+
+        One K per sequence by default; a dataset whose K changes between frames (a zooming
+        camera) returns that frame's own."""
+        return self.native_intrinsics(index)
+
     def load_depth(self, index: int) -> Tensor | None:
         """GT depth of the target, (1, h, w) in mm with 0 for invalid; None if unknown."""
         return None

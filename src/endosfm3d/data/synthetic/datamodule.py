@@ -119,6 +119,10 @@ class SyntheticDataset(FrameSequenceDataset):
         sequence, frame = self.samples[index]
         return self.intrinsics[sequence][frame]
 
+    def frame_intrinsics(self, index: int, offset: int) -> Tensor:
+        sequence, frame = self._frame(index, offset)
+        return self.intrinsics[sequence][frame]
+
     def load_depth(self, index: int) -> Tensor:
         sequence, frame = self.samples[index]
         return read_depth(self.roots[sequence] / "depth" / frame_name(frame))
