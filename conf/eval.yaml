@@ -30,6 +30,10 @@ eval:
   # or a number)
   calibration:
     initial_focal: learned
+    # a zooming video's per-frame focal: 0 takes the zoom head's relative zoom as it is; K >= 2
+    # also fits a correction of that profile, piecewise linear between K knots
+    # (endosfm3d.calibration.calibrate_video)
+    zoom_knots: 0
   # which K turns the pose net's motion into the scored trajectory (a pose net in image units
   # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
   # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",

@@ -26,6 +26,7 @@ from endosfm3d.calibration import (
     focal_identifiability,
     frame_zoom,
     profile_minima,
+    zoom_profile_basis,
 )
 from endosfm3d.data.synthetic import SequenceConfig, render_sequence
 from endosfm3d.geometry import relative_pose, warp_image
@@ -250,6 +251,70 @@ def test_direct_alignment_rescues_the_calibration_from_a_pose_net_that_learned_n
     # and the frame pairs agree far better about the focal
     spread = {key: fit.identifiability.pair_spread for key, fit in fits.items()}
     assert spread[True] < 0.5 * spread[False], spread
+
+
+def test_zoom_profile_basis_interpolates_between_evenly_spaced_knots():
+    basis = zoom_profile_basis(7, 3)
+    assert basis.shape == (7, 3)
+    torch.testing.assert_close(basis.sum(1), torch.ones(7))
+    # knots at frames 0, 3 and 6: a linear profile is reproduced exactly, a knot is its frame
+    torch.testing.assert_close(basis @ torch.tensor([0.0, 3.0, 6.0]), torch.arange(7.0))
+    torch.testing.assert_close(basis[[0, 3, 6]], torch.eye(3))
+    assert zoom_profile_basis(5, 0).shape == (5, 0)
+
+
+def _zooming_fit(motion: str, zoom_knots: int):
+    """A zooming colon video, exact depth and motion, and no zoom from the networks:
+    its per-frame focal as calibrated with ``zoom_knots``, and the truth."""
+    sequence = render_sequence(
+        SequenceConfig(
+            scene="colon",
+            motion=motion,
+            num_frames=16,
+            height=64,
+            width=80,
+            intrinsics="zoom",
+            specular=False,
+            vignetting=False,
+            supersampling=3,
+            seed=3,
+        )
+    )
+    focal = sequence.intrinsics[:, 0, 0]
+    start = 0.8 * float(focal.mean()) / 80
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        ObservedMotion(sequence, start),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    fit = calibrate_video(
+        model, sequence.images, start, gaps=[1, 3], max_pairs=16, zoom_knots=zoom_knots
+    )
+    return fit.focal_per_frame, focal
+
+
+@pytest.mark.parametrize("motion", ["default", "rotating"])
+def test_a_fitted_zoom_profile_tracks_the_zoom_the_networks_do_not_give(motion):
+    """Without a zoom head the calibrated focal is one number for every frame; with a
+    4-knot profile fitted it follows the true per-frame focal (measured r 0.999 / 0.947,
+    mean error 1.2 / 1.3 %)."""
+    flat, true = _zooming_fit(motion, 0)
+    assert bool((flat == flat[0]).all())
+    tracked, _ = _zooming_fit(motion, 4)
+    r = float(torch.corrcoef(torch.stack([tracked, true.float()]))[0, 1])
+    assert r > 0.9, r
+    assert float((tracked / true - 1).abs().mean()) < 0.03
+
+
+def test_a_zoom_profile_of_one_knot_is_refused():
+    sequence = render_clean("colon", "rotating", seed=5, frames=4)
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        ObservedMotion(sequence, 0.8),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    with pytest.raises(ValueError, match="zoom_knots=1"):
+        calibrate_video(model, sequence.images, 0.8, zoom_knots=1)
 
 
 def test_a_wrong_depth_map_makes_the_calibration_not_determined():

@@ -374,7 +374,8 @@ class VideoCalibration:
     Attributes:
         K: (3, 3) the fitted intrinsics of a frame without zoom (pixels of the frames given).
         focal_per_frame: (N,) fitted focal length fx of every frame (the zoom head's
-            relative zoom integrated along the video, times the fitted focal), pixels.
+            relative zoom integrated along the video, with ``zoom_knots`` corrected, times
+            the fitted focal), pixels.
         initial_focal: fx at the start of the fit, pixels.
         loss_first, loss_last: photometric loss before and after the fit.
         steps: Adam steps taken.
@@ -454,6 +455,21 @@ def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) 
     return profile - profile.mean()
 
 
+def zoom_profile_basis(num_frames: int, num_knots: int) -> Tensor:
+    """(N, K) piecewise-linear interpolation from K evenly spaced knots (the first at frame
+    0, the last at frame N - 1) to every frame: each row sums to 1. K = 0: (N, 0)."""
+    basis = torch.zeros(num_frames, num_knots)
+    if num_knots == 0:
+        return basis
+    position = torch.arange(num_frames, dtype=torch.float64) * (num_knots - 1) / (num_frames - 1)
+    left = position.floor().long().clamp(max=num_knots - 2)
+    weight = (position - left).float()
+    rows = torch.arange(num_frames)
+    basis[rows, left] = 1 - weight
+    basis[rows, left + 1] = weight
+    return basis
+
+
 def profile_minima(log_focals: Tensor, losses: Tensor) -> tuple[Tensor, Tensor]:
     """Where each profile of a focal search has its minimum.
 
@@ -518,6 +534,7 @@ def calibrate_video(
     max_spread: float = DEFAULT_MAX_SPREAD,
     max_edge_fraction: float = DEFAULT_MAX_EDGE_FRACTION,
     refinement: MotionRefinement | None = None,
+    zoom_knots: int = 0,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -536,9 +553,16 @@ def calibrate_video(
     2. a profile search at half resolution: for each focal in ``initial_focal * search``
        the motion is re-fitted for ``search_steps`` steps and the photometric loss recorded;
        the best focal is kept;
-    3. ``steps`` joint Adam steps on the log focal and the motion at full resolution.
+    3. ``steps`` joint Adam steps on the log focal and the motion at full resolution (with
+       ``zoom_knots``, and on a correction of the zoom profile).
 
-    Square pixels and the image centre as principal point are assumed.
+    Square pixels and the image centre as principal point are assumed. A zooming video's
+    per-frame focal is the fitted one times the relative zoom integrated along the video
+    (:func:`frame_zoom`): the pose net's zoom head's, or none without one. With
+    ``zoom_knots`` = K >= 2 a correction of that profile is fitted in stage 3 as well:
+    piecewise linear in the frame index between K evenly spaced knots, its mean over the
+    frames held at 0 (the mean is the fitted focal's), for a zoom head that did not learn
+    the zoom.
 
     Args:
         model: a trained :class:`~endosfm3d.lit_module.SfMLitModule` (eval mode).
@@ -554,6 +578,8 @@ def calibrate_video(
             the profile search gives every pair's own best focal as well.
         refinement: the direct alignment of stage 0 (e.g. :data:`MOTION_REFINEMENT`); None
             (default) starts from the pose net's motion.
+        zoom_knots: 0 (default: the zoom profile as the networks give it) or the number of
+            knots of the fitted profile correction.
     """
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -568,6 +594,10 @@ def calibrate_video(
     fitted = [(a, a + g) for g in gaps for a in range(n - g)]
     if not fitted:
         raise ValueError(f"the video has {n} frames: too few for frame pairs at gaps {gaps}")
+    if zoom_knots == 1 or zoom_knots < 0 or zoom_knots > n:
+        raise ValueError(
+            f"zoom_knots={zoom_knots}: expected 0 (no profile fit) or 2 to the video's {n} frames"
+        )
     if len(fitted) > max_pairs:
         picks = torch.linspace(0, len(fitted) - 1, max_pairs).round().long().unique().tolist()
         fitted = [fitted[k] for k in picks]
@@ -588,12 +618,22 @@ def calibrate_video(
     depths, axis_angle, translation, log_zoom = _frozen_predictions(
         model, frames, consecutive + fitted, K_start, batch_size
     )
-    zoom = frame_zoom(n, consecutive, log_zoom[: len(consecutive)].cpu()).to(device)
+    head_zoom = frame_zoom(n, consecutive, log_zoom[: len(consecutive)].cpu()).to(device)
+    knots = torch.zeros(zoom_knots, device=device, requires_grad=True)
+    hats = zoom_profile_basis(n, zoom_knots).to(device)
+
+    def frame_log_zoom() -> Tensor:
+        """(N,) the per-frame log zoom about the fitted focal: the head's, corrected."""
+        if zoom_knots == 0:
+            return head_zoom
+        correction = hats @ knots
+        return head_zoom + correction - correction.mean()
+
     axis_angle, translation = axis_angle[len(consecutive) :], translation[len(consecutive) :]
     first = torch.tensor([a for a, _ in fitted], device=device)
     second = torch.tensor([b for _, b in fitted], device=device)
     # every pair warps its later frame into the earlier one (the earlier is the target)
-    target_zoom, source_zoom = zoom[first], zoom[second]
+    target_zoom, source_zoom = head_zoom[first], head_zoom[second]
     if refinement is not None:
         K_pairs = K_start.expand(len(fitted), 3, 3)
         T = refinement(
@@ -624,7 +664,8 @@ def calibrate_video(
 
     def geometry(log_focal: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
         K = K_of(log_focal, scale).expand(len(fitted), 3, 3)
-        K_t, K_s = zoom_intrinsics(K, target_zoom), zoom_intrinsics(K, source_zoom)
+        zoom = frame_log_zoom()
+        K_t, K_s = zoom_intrinsics(K, zoom[first]), zoom_intrinsics(K, zoom[second])
         r_scale, t_scale = image_unit_factors(K_t, start_focal * scale)
         return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
 
@@ -696,7 +737,7 @@ def calibrate_video(
         trans.copy_(best_trans)
     log_focal = torch.tensor(best, device=device, requires_grad=True)
     loss_last, _ = descend(
-        [{"params": [log_focal], "lr": lr}, *motion_only()], log_focal, steps, 1.0
+        [{"params": [log_focal, knots], "lr": lr}, *motion_only()], log_focal, steps, 1.0
     )
     with torch.no_grad():
         T, K_t, K_s = geometry(log_focal, 1.0)
@@ -721,7 +762,7 @@ def calibrate_video(
     )
     return VideoCalibration(
         K=K.cpu(),
-        focal_per_frame=(intrinsics_parameters(K)[0] * zoom.exp()).cpu(),
+        focal_per_frame=(intrinsics_parameters(K)[0] * frame_log_zoom().detach().exp()).cpu(),
         initial_focal=initial_focal * width,
         loss_first=loss_first,
         loss_last=loss_last,

@@ -271,7 +271,8 @@ def calibrate_trajectory(
     from endosfm3d.calibration import calibrate_video, starting_focal
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
-    return calibrate_video(model, frames, start), start
+    zoom_knots = ev.calibration.get("zoom_knots", 0)
+    return calibrate_video(model, frames, start, zoom_knots=zoom_knots), start
 
 
 def calibrated_intrinsics(fit: VideoCalibration) -> torch.Tensor:
