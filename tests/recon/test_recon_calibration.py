@@ -147,3 +147,40 @@ def test_an_unknown_calibration_undetermined_is_refused(forward_video, tmp_path)
             _options(calibration_undetermined="always"),
         )
     assert not (tmp_path / "out").exists()
+
+
+def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(
+    tmp_path_factory, tmp_path
+):
+    """The stand-in pose net has no zoom head: without a fitted profile every frame gets the
+    same focal; with ``calibration_zoom_knots`` the recorded per-frame focal follows the
+    zoom."""
+    from endosfm3d.data.synthetic import SequenceConfig, render_sequence
+
+    sequence = render_sequence(
+        SequenceConfig(
+            scene="colon",
+            num_frames=16,
+            height=64,
+            width=80,
+            intrinsics="zoom",
+            specular=False,
+            vignetting=False,
+            supersampling=3,
+            seed=3,
+        )
+    )
+    path = write_video(tmp_path_factory.mktemp("zoom") / "zoom.mp4", sequence.images)
+    source = FrameSource(path)
+    sequence.images = torch.stack([source[i] for i in range(len(source))])
+    true = sequence.intrinsics[:, 0, 0].double()
+    per_frame = {}
+    for knots in (0, 4):
+        predictor = NetworkPredictor(_model(sequence, 0.8 * float(true.mean()) / 80))
+        out = tmp_path / f"knots{knots}"
+        reconstruct(source, predictor, out, _options(calibration_zoom_knots=knots))
+        calibration = json.loads((out / "intrinsics.json").read_text())["calibration"]
+        per_frame[knots] = torch.tensor(calibration["focal_per_frame_input_px"]).double()
+    assert bool((per_frame[0] == per_frame[0][0]).all())
+    r = float(torch.corrcoef(torch.stack([per_frame[4], true]))[0, 1])
+    assert r > 0.9, r

@@ -141,6 +141,9 @@ class ReconstructOptions:
         calibration_undetermined: where the identifiability report says the video does not
             determine the focal length: "keep" the model's camera (its prior for an unseen
             video; the fit is recorded, not used) or "use" the fit anyway.
+        calibration_zoom_knots: a zooming video's per-frame focal (``intrinsics.json``): 0
+            takes the zoom head's relative zoom (none without one), K >= 2 also fits a
+            piecewise-linear correction between K knots (``calibrate_video(zoom_knots=)``).
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -182,6 +185,7 @@ class ReconstructOptions:
     calibration_initial_focal: str = "learned"
     calibration_frames: int = 60
     calibration_undetermined: str = "keep"
+    calibration_zoom_knots: int = 0
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -372,7 +376,9 @@ def reconstruct(
             count = min(len(indices), options.calibration_frames)
             first = (len(indices) - count) // 2
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
-            calibration = predictor.calibrate(frames, options.calibration_initial_focal)
+            calibration = predictor.calibrate(
+                frames, options.calibration_initial_focal, options.calibration_zoom_knots
+            )
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"
             )

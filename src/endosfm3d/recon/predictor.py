@@ -98,7 +98,9 @@ class NetworkPredictor:
         with torch.no_grad():
             return self.model.camera(height, width)[0].float().cpu()
 
-    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned"):
+    def calibrate(
+        self, frames: Tensor, initial_focal: str | float = "learned", zoom_knots: int = 0
+    ):
         """Fit this video's camera with the networks frozen
         (:func:`endosfm3d.calibration.calibrate_video`); :meth:`use_calibration` makes the model
         use it.
@@ -107,6 +109,7 @@ class NetworkPredictor:
             frames: (N, 3, H, W) consecutive frames at the network's input size.
             initial_focal: "learned" (the mean of the model's cameras), "prior" (the
                 training's initial focal) or f / W.
+            zoom_knots: see :func:`~endosfm3d.calibration.calibrate_video`.
 
         Returns:
             the :class:`~endosfm3d.calibration.VideoCalibration`.
@@ -114,7 +117,7 @@ class NetworkPredictor:
         from endosfm3d.calibration import calibrate_video, starting_focal
 
         start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
-        return calibrate_video(self.model, frames.to(self.device), start)
+        return calibrate_video(self.model, frames.to(self.device), start, zoom_knots=zoom_knots)
 
     def use_calibration(self, fit, width: int) -> None:
         """Every camera of the model is set to the fit's focal length (in memory only)."""
