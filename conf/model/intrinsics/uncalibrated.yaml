@@ -3,7 +3,7 @@
 # gradient descent but in calibration rounds (endosfm3d.callbacks.calibration): the nets train
 # with the cameras held, and every few epochs each camera is re-fitted on its own video with
 # the nets frozen and every frame pair's motion re-fitted. The pose net predicts motion in image
-# units and the relative zoom between frames.
+# units.
 defaults:
   - global
   - _self_
@@ -12,7 +12,14 @@ camera:
   # not by gradient: only the calibration rounds change it
   lr: null
 pose:
-  predict_zoom: true
+  # no relative-zoom head: it learned no zoom on the benchmark (consecutive pairs' log zoom
+  # against the truth: r 0.10 on the test videos, 0.36 on the training ones; seed 0) and cost
+  # the motion. Synthetic benchmark from 0.533 W, seeds 0 / 1, test snippet ATE with the head
+  # 1.158 / 1.24, without it 0.994 / 1.061, fixed K 1.058 / 1.05; test AbsRel 0.0797 /
+  # 0.0876, 0.0758 / 0.0812, fixed K 0.0810 / 0.0786 (README, "The relative-zoom head").
+  # A zooming video's per-frame focal then comes from the test-time calibration's
+  # zoom_knots
+  predict_zoom: false
 calibration:
   _target_: endosfm3d.callbacks.calibration.CameraCalibration
   # Early and often, so that the cameras are near the truth before the depth learns under a
