@@ -22,17 +22,17 @@ pose:
   predict_zoom: false
 calibration:
   _target_: endosfm3d.callbacks.calibration.CameraCalibration
-  # Early and often, so that the cameras are near the truth before the depth learns under a
-  # wrong focal: the first round after a quarter of the epochs, then one every epoch; every
-  # fit whose video's geometry fixes f moves its camera (at most 1.25x a round), even while
-  # its frame pairs still disagree (update: determined waits for them to agree); a camera no
-  # fit moved takes the median of the measured cameras (undetermined: keep leaves it).
-  # Synthetic benchmark from 0.533 W (0.65x), seeds 0 / 1: val AbsRel at step 912 0.0833 /
-  # 0.0865, against 0.0858 / 0.0809 with the true K and 0.1486 (seed 0) with the earlier
-  # schedule (after 40 %, every 2 epochs, determined, keep); the training cameras 5.9 / 7.2 %
-  # off at the end against 28.6 % (README, "Self-calibration rounds: early and often"). With
-  # undetermined: keep (seed 0) the 9 cameras no fit moved (8 abdomen) stayed 32.5 % off:
-  # val AbsRel 0.0861 at step 912, test AbsRel 0.0819 against 0.0797 pooled
+  # Early and often, so that the cameras are near the truth before the depth learns under a wrong
+  # focal: the first round after a quarter of the epochs, then one every epoch; every fit whose
+  # video's geometry fixes f moves its camera (at most 1.25x a round), even while its frame pairs
+  # still disagree (update: determined waits for them to agree); a camera no fit moved takes the
+  # median of the measured cameras (undetermined: keep leaves it). Synthetic benchmark from 0.533
+  # W (0.65x), with the zoom head then, seeds 0 / 1: val AbsRel at step 912 0.0833 / 0.0865,
+  # against 0.0858 / 0.0809 with the true K and 0.1486 (seed 0) with the earlier schedule (after
+  # 40 %, every 2 epochs, determined, keep); the training cameras 5.9 / 7.2 % off at the end
+  # against 28.6 % (README, "Self-calibration rounds: early and often"). With undetermined: keep
+  # (seed 0) the 9 cameras no fit moved (8 abdomen) stayed 32.5 % off: val AbsRel 0.0861 at step
+  # 912, test AbsRel 0.0819 against 0.0797 pooled
   start: 0.25
   every_n_epochs: 1
   update: identifiable
