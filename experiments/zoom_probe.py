@@ -10,8 +10,8 @@ One row per video, then one per split over all its pairs.
 
 The per-frame focal that ``endosfm3d.eval`` scores on a zooming video is this head's relative
 zoom integrated along the video (:func:`endosfm3d.calibration.frame_zoom`) about the
-calibrated focal, so a head that has not learned the zoom cannot track it, whatever the
-calibration. Runs on the CPU in a minute.
+calibrated focal, so with ``eval.calibration.zoom_knots=0`` (the default) a head that has not
+learned the zoom cannot track it, whatever the calibration. Runs on the CPU in a minute.
 """
 
 from __future__ import annotations

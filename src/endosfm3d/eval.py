@@ -277,7 +277,8 @@ def calibrate_trajectory(
 
 def calibrated_intrinsics(fit: VideoCalibration) -> torch.Tensor:
     """(N, 3, 3) the K of every frame of a calibrated video: the fitted K with its per-frame
-    focal length (the zoom head's relative zoom integrated along the video), aspect kept."""
+    focal length (the zoom head's relative zoom integrated along the video, with
+    ``eval.calibration.zoom_knots`` the fitted profile), aspect kept."""
     K_frames = fit.K.expand(len(fit.focal_per_frame), 3, 3).clone()
     fx, fy = intrinsics_parameters(fit.K)[:2]
     K_frames[:, 0, 0] = fit.focal_per_frame
@@ -296,8 +297,9 @@ def evaluate_intrinsics(
     """The intrinsics metrics of one test trajectory, for a model that estimates K.
 
     A per-pair head (``intrinsics=predicted``) is scored on its predictions for the
-    trajectory's pairs; a learnable camera (``intrinsics=global``) is calibrated on the
-    trajectory itself with the networks frozen (:func:`endosfm3d.calibration.calibrate_video`,
+    trajectory's pairs; a learnable camera (``intrinsics=global``) is scored on its
+    calibration on the trajectory itself with the networks frozen (``calibration``, from
+    :func:`calibrate_trajectory`: :func:`endosfm3d.calibration.calibrate_video`,
     from ``eval.calibration.initial_focal``), as a new video would be.
 
     Returns:

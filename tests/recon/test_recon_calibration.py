@@ -149,6 +149,16 @@ def test_an_unknown_calibration_undetermined_is_refused(forward_video, tmp_path)
     assert not (tmp_path / "out").exists()
 
 
+def test_a_zoom_profile_of_one_knot_is_refused_before_any_work(forward_video, tmp_path):
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    with pytest.raises(ValueError, match=r"calibration_zoom_knots=1; expected 0"):
+        reconstruct(
+            FrameSource(path), predictor, tmp_path / "out", _options(calibration_zoom_knots=1)
+        )
+    assert not (tmp_path / "out").exists()
+
+
 def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(
     tmp_path_factory, tmp_path
 ):

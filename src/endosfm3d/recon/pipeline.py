@@ -302,6 +302,11 @@ def check_options(
             f"calibration_undetermined={options.calibration_undetermined!r}; expected one of "
             f"{CALIBRATION_UNDETERMINED}"
         )
+    if options.calibration_zoom_knots == 1 or options.calibration_zoom_knots < 0:
+        raise ValueError(
+            f"calibration_zoom_knots={options.calibration_zoom_knots}; expected 0 (no profile "
+            "fit) or at least 2 knots"
+        )
     if options.mesh:
         require_open3d()
 
