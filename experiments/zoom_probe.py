@@ -25,14 +25,8 @@ from omegaconf import OmegaConf
 from torch import Tensor
 
 from endosfm3d.checkpoint import load_model
-from endosfm3d.data.base import read_image
 from endosfm3d.data.synthetic.datamodule import scene_label
-from endosfm3d.data.synthetic.storage import (
-    INTRINSICS_FILE,
-    ensure_sequence,
-    frame_name,
-    read_intrinsics,
-)
+from endosfm3d.data.synthetic.storage import ensure_sequence, read_sequence
 
 
 def zoom_agreement(predicted: Tensor, true: Tensor) -> dict[str, float]:
@@ -91,12 +85,9 @@ def main() -> None:
         for index, config in enumerate(datamodule.sequence_configs(split)):
             if config.intrinsics != "zoom":
                 continue
-            root = ensure_sequence(config, datamodule.cache_dir)
-            frames = torch.stack(
-                [read_image(root / "images" / frame_name(i)) for i in range(config.num_frames)]
-            )
-            focal = read_intrinsics(root / INTRINSICS_FILE)[:, 0, 0].double()
-            predicted.append(consecutive_log_zoom(model, frames))
+            sequence = read_sequence(ensure_sequence(config, datamodule.cache_dir))
+            focal = sequence.intrinsics[:, 0, 0].double()
+            predicted.append(consecutive_log_zoom(model, sequence.images))
             true.append((focal[1:] / focal[:-1]).log())
             name = f"{split}{index} {scene_label(config)}"
             print(_row(name, zoom_agreement(predicted[-1], true[-1])), flush=True)

@@ -13,7 +13,15 @@ from endosfm3d.models.pose import PoseIntrinsicsOutput, image_unit_factors
 MIN_DEPTH, MAX_DEPTH = 0.1, 150.0
 
 
-def render_clean(scene: str, motion: str, seed: int, frames: int = 16, size=(64, 80)):
+def render_clean(
+    scene: str,
+    motion: str,
+    seed: int,
+    frames: int = 16,
+    size=(64, 80),
+    intrinsics: str = "fixed",
+    supersampling: int = 1,
+):
     """A synthetic video without specular highlights or vignetting, whose photometric error
     at the true geometry is at the renderer's floor."""
     return render_sequence(
@@ -23,8 +31,10 @@ def render_clean(scene: str, motion: str, seed: int, frames: int = 16, size=(64,
             num_frames=frames,
             height=size[0],
             width=size[1],
+            intrinsics=intrinsics,
             specular=False,
             vignetting=False,
+            supersampling=supersampling,
             seed=seed,
         )
     )

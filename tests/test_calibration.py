@@ -28,7 +28,6 @@ from endosfm3d.calibration import (
     profile_minima,
     zoom_profile_basis,
 )
-from endosfm3d.data.synthetic import SequenceConfig, render_sequence
 from endosfm3d.geometry import relative_pose, warp_image
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection, masked_mean, photometric_error
@@ -136,18 +135,8 @@ def test_a_frozen_camera_is_bit_identical_for_its_frozen_steps_then_moves(tmp_pa
 
 
 def test_the_zoom_warp_reproduces_a_zooming_pair_and_one_K_does_not():
-    sequence = render_sequence(
-        SequenceConfig(
-            scene="colon",
-            num_frames=24,
-            height=64,
-            width=80,
-            intrinsics="zoom",
-            specular=False,
-            vignetting=False,
-            supersampling=3,
-            seed=3,
-        )
+    sequence = render_clean(
+        "colon", "default", seed=3, frames=24, intrinsics="zoom", supersampling=3
     )
     focal = sequence.intrinsics[:, 0, 0]
     # the pair (t, t + 3) with the largest relative zoom
@@ -266,20 +255,7 @@ def test_zoom_profile_basis_interpolates_between_evenly_spaced_knots():
 def _zooming_fit(motion: str, zoom_knots: int):
     """A zooming colon video, exact depth and motion, and no zoom from the networks:
     its per-frame focal as calibrated with ``zoom_knots``, and the truth."""
-    sequence = render_sequence(
-        SequenceConfig(
-            scene="colon",
-            motion=motion,
-            num_frames=16,
-            height=64,
-            width=80,
-            intrinsics="zoom",
-            specular=False,
-            vignetting=False,
-            supersampling=3,
-            seed=3,
-        )
-    )
+    sequence = render_clean("colon", motion, seed=3, intrinsics="zoom", supersampling=3)
     focal = sequence.intrinsics[:, 0, 0]
     start = 0.8 * float(focal.mean()) / 80
     model = SfMLitModule(

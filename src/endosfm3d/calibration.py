@@ -455,6 +455,21 @@ def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) 
     return profile - profile.mean()
 
 
+def check_zoom_knots(zoom_knots: int, key: str, num_frames: int | None = None) -> None:
+    """``zoom_knots`` of :func:`calibrate_video`: 0 or at least 2 (and, where the video is
+    known, at most its ``num_frames``).
+
+    Raises:
+        ValueError: naming ``key``, the option the value came from.
+    """
+    too_many = num_frames is not None and zoom_knots > num_frames
+    if zoom_knots == 1 or zoom_knots < 0 or too_many:
+        video = "" if num_frames is None else f" and at most the video's {num_frames} frames"
+        raise ValueError(
+            f"{key}={zoom_knots}; expected 0 (no profile fit) or at least 2 knots{video}"
+        )
+
+
 def zoom_profile_basis(num_frames: int, num_knots: int) -> Tensor:
     """(N, K) piecewise-linear interpolation from K evenly spaced knots (the first at frame
     0, the last at frame N - 1) to every frame: each row sums to 1. K = 0: (N, 0)."""
@@ -594,10 +609,7 @@ def calibrate_video(
     fitted = [(a, a + g) for g in gaps for a in range(n - g)]
     if not fitted:
         raise ValueError(f"the video has {n} frames: too few for frame pairs at gaps {gaps}")
-    if zoom_knots == 1 or zoom_knots < 0 or zoom_knots > n:
-        raise ValueError(
-            f"zoom_knots={zoom_knots}: expected 0 (no profile fit) or 2 to the video's {n} frames"
-        )
+    check_zoom_knots(zoom_knots, "zoom_knots", n)
     if len(fitted) > max_pairs:
         picks = torch.linspace(0, len(fitted) - 1, max_pairs).round().long().unique().tolist()
         fitted = [fitted[k] for k in picks]

@@ -165,21 +165,7 @@ def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(
     """The stand-in pose net has no zoom head: without a fitted profile every frame gets the
     same focal; with ``calibration_zoom_knots`` the recorded per-frame focal follows the
     zoom."""
-    from endosfm3d.data.synthetic import SequenceConfig, render_sequence
-
-    sequence = render_sequence(
-        SequenceConfig(
-            scene="colon",
-            num_frames=16,
-            height=64,
-            width=80,
-            intrinsics="zoom",
-            specular=False,
-            vignetting=False,
-            supersampling=3,
-            seed=3,
-        )
-    )
+    sequence = render_clean("colon", "default", seed=3, intrinsics="zoom", supersampling=3)
     path = write_video(tmp_path_factory.mktemp("zoom") / "zoom.mp4", sequence.images)
     source = FrameSource(path)
     sequence.images = torch.stack([source[i] for i in range(len(source))])

@@ -63,7 +63,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endosfm3d.calibration import IdentifiabilityReport, focal_identifiability
+from endosfm3d.calibration import IdentifiabilityReport, check_zoom_knots, focal_identifiability
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH, invert_pose, scale_intrinsics
@@ -302,11 +302,7 @@ def check_options(
             f"calibration_undetermined={options.calibration_undetermined!r}; expected one of "
             f"{CALIBRATION_UNDETERMINED}"
         )
-    if options.calibration_zoom_knots == 1 or options.calibration_zoom_knots < 0:
-        raise ValueError(
-            f"calibration_zoom_knots={options.calibration_zoom_knots}; expected 0 (no profile "
-            "fit) or at least 2 knots"
-        )
+    check_zoom_knots(options.calibration_zoom_knots, "calibration_zoom_knots")
     if options.mesh:
         require_open3d()
 
