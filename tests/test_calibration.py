@@ -189,6 +189,55 @@ def test_identifiability_is_larger_with_rotation_than_for_pure_forward_motion():
     assert zero.residual_px < 1e-5
 
 
+def test_the_fixed_row_warps_a_zooming_pair_with_each_frame_s_own_K():
+    """With the dataset's K, a batch that carries every frame's K (``K_frames``) warps the
+    source with its own: at the true depth and motion the warped source matches the target
+    at the renderer's floor; the same batch without ``K_frames`` (one K per pair, what the
+    fixed row did before) warps measurably worse."""
+    sequence = render_clean(
+        "abdomen", "default", seed=3, frames=24, intrinsics="zoom", supersampling=3
+    )
+    focal = sequence.intrinsics[:, 0, 0]
+    change = (focal[3:] / focal[:-3]).log().abs()
+    t = int(change.argmax())
+    assert float(change[t]) > 0.01
+    frames = sequence.images[[t, t + 3]][None]
+    K = sequence.intrinsics[t][None]
+    batch = Batch(
+        frames=frames,
+        frames_aug=frames,
+        K=K[:, None],
+        inv_K=torch.linalg.inv(K)[:, None],
+        index=torch.arange(1),
+        K_frames=sequence.intrinsics[[t, t + 3]][None],
+        depth_gt=sequence.depths[t][None],
+        pose_gt=sequence.poses[[t, t + 3]][None],
+    )
+    assert bool((batch.depth_gt > 0).all())  # the true unit of the oracle is exact
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        NoMotion(),
+        frame_ids=(0, 3),
+        min_depth=MIN_DEPTH,
+        max_depth=MAX_DEPTH,
+        channels_last=False,
+        ground_truth_motion=True,
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    )
+    model.train()
+
+    def error():
+        out = model(batch)
+        valid = out.extras[("valid", 3, 0)]
+        return float(masked_mean(photometric_error(out.warped[(3, 0)], frames[:, 0]), valid))
+
+    own_K = error()
+    batch.K_frames = None
+    one_K = error()
+    assert own_K < 0.03
+    assert one_K > 1.5 * own_K, (own_K, one_K)
+
+
 def test_frame_zoom_integrates_consecutive_pairs_about_a_zero_mean():
     pairs = [(0, 1), (1, 2), (2, 3), (0, 3)]
     profile = frame_zoom(4, pairs, torch.tensor([0.1, 0.1, -0.2, 5.0]))

@@ -28,6 +28,10 @@ frames     (F, 3, H, W)           frames in ``frame_ids`` order (target first), 
 frames_aug (F, 3, H, W)           the same with colour augmentation, network input
 K          (S, 3, 3)              intrinsics at each scale (scale s = resolution / 2**s)
 inv_K      (S, 3, 3)              their inverses
+K_frames   (F, 3, 3)              optional: every frame's own K at scale 0, in
+                                  ``frame_ids`` order (row 0 = ``K[0]``); it differs
+                                  from ``K[0]`` only for a camera that zooms, where the
+                                  dataset's K warps each source with its own K
 depth_gt   (1, H, W)              optional: GT depth of the target frame (0 = invalid)
 pose_gt    (F, 4, 4)              optional: GT camera-to-world pose of every frame
 index      ()                     position of the sample in its split
@@ -46,6 +50,7 @@ FRAMES = "frames"
 FRAMES_AUG = "frames_aug"
 K = "K"
 INV_K = "inv_K"
+K_FRAMES = "K_frames"
 DEPTH_GT = "depth_gt"
 POSE_GT = "pose_gt"
 INDEX = "index"
@@ -63,6 +68,7 @@ class Batch:
     K: Tensor
     inv_K: Tensor
     index: Tensor
+    K_frames: Tensor | None = None
     depth_gt: Tensor | None = None
     pose_gt: Tensor | None = None
     camera: Tensor | None = None
@@ -78,6 +84,7 @@ class Batch:
             K=sample[K],
             inv_K=sample[INV_K],
             index=sample[INDEX],
+            K_frames=sample.get(K_FRAMES),
             depth_gt=sample.get(DEPTH_GT),
             pose_gt=sample.get(POSE_GT),
             camera=sample.get(CAMERA),

@@ -114,8 +114,9 @@ class PairMotion:
     Attributes:
         T_source_from_target: (B, 4, 4) rigid motion from the target to the source camera.
         K_target: (B, 3, 3) intrinsics the target is backprojected with.
-        K_source: (B, 3, 3) intrinsics the source is projected with (K_target zoomed by the
-            relative zoom, else K_target).
+        K_source: (B, 3, 3) intrinsics the source is projected with: with the dataset's K
+            (``intrinsics="fixed"``) the source frame's own when the batch has it, else
+            K_target zoomed by the relative zoom, else K_target.
         K_head: (B, 3, 3) the pose net's intrinsics head's prediction (logged, and used as
             K_target with ``intrinsics="predicted"``).
         log_zoom: (B,) ``log(f_source / f_target)``, or None without a zoom head.
@@ -491,9 +492,14 @@ class SfMLitModule(L.LightningModule):
         offsets: Sequence[int],
         K: Tensor | None = None,
         camera: Tensor | None = None,
+        K_sources: Sequence[Tensor] | None = None,
     ) -> list[PairMotion]:
         """The motion and intrinsics of every (target, source) pair in one batched pose-net
         call (see :meth:`predict_motion`).
+
+        ``K_sources``: per source, the dataset's K (B, 3, 3) of that frame (a zooming camera's
+        differs from the target's). With the dataset's K (``intrinsics="fixed"``) each source
+        is projected with its own; a model that estimates K ignores them.
 
         One call of batch ``len(sources) * B`` instead of one per source: fewer, larger
         convolutions; in training mode the pose net's batch-norm statistics are then taken over
@@ -524,6 +530,8 @@ class SfMLitModule(L.LightningModule):
                 # the head gives log(f_second / f_first); the source comes first for offset < 0
                 log_zoom = out.log_zoom[rows] * (1 if offset > 0 else -1)
                 K_s = zoom_intrinsics(K_t, log_zoom)
+            if self.intrinsics == "fixed" and K_sources is not None:
+                K_s = K_sources[i].to(K_t)
             T = pose_from_axis_angle(axis_angle[rows], translation[rows], invert=offset < 0)
             pairs.append(PairMotion(T, K_t, K_s, out.K[rows], log_zoom))
         return pairs
@@ -539,6 +547,7 @@ class SfMLitModule(L.LightningModule):
             offsets,
             batch.K[:, 0],
             batch.camera,
+            None if batch.K_frames is None else batch.K_frames[:, 1:].unbind(1),
         )
         oracle = self.ground_truth_motion and self.training
         refine = self.motion_refinement is not None and self.training and not oracle

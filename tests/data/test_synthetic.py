@@ -202,6 +202,29 @@ def test_intrinsics_modes(tmp_path):
     assert torch.equal(loaded.intrinsics, zoom_small.intrinsics)
 
 
+def test_a_zooming_sample_carries_every_frame_s_own_K(tmp_path):
+    """K_frames holds each frame's own K at the sample's size (row 0 = K[0]); a flip mirrors
+    every row's principal point; a fixed camera repeats one K."""
+    zoom = render_sequence(
+        _config(intrinsics="zoom", num_frames=12, height=12, width=16, scene="abdomen")
+    )
+    root = write_sequence(zoom, tmp_path / "zoom")
+    dataset = SyntheticDataset([root], height=6, width=8, frame_ids=(0, -2, 1), num_scales=2)
+    sample = dataset[3]  # target frame 5: sources 3 and 6
+    expected = torch.stack([scale_intrinsics(zoom.intrinsics[f], 0.5, 0.5) for f in (5, 3, 6)])
+    torch.testing.assert_close(sample[keys.K_FRAMES], expected)
+    torch.testing.assert_close(sample[keys.K_FRAMES][0], sample[keys.K][0])
+    assert float(expected[1, 0, 0] / expected[2, 0, 0]) != pytest.approx(1.0, abs=1e-4)
+    flipped = SyntheticDataset(
+        [root], 6, 8, (0, -2, 1), 2, augment=True, flip_prob=1.0, jitter=(0, 0, 0, 0)
+    )[3][keys.K_FRAMES]
+    torch.testing.assert_close(flipped[:, 0, 2], 8 - expected[:, 0, 2])
+    torch.testing.assert_close(flipped[:, :2, :2], expected[:, :2, :2])
+    fixed = render_sequence(_config(num_frames=4, height=12, width=16))
+    still = SyntheticDataset([write_sequence(fixed, tmp_path / "fixed")], 6, 8, (0, -1, 1), 2)
+    torch.testing.assert_close(still[1][keys.K_FRAMES], still[1][keys.K][0].expand(3, 3, 3))
+
+
 def test_disk_round_trip(tmp_path):
     seq = render_sequence(_config(scene="abdomen", num_frames=2, height=12, width=16))
     loaded = read_sequence(write_sequence(seq, tmp_path / "seq"))

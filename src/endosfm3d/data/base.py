@@ -158,10 +158,22 @@ class FrameSequenceDataset(Dataset, ABC):
     def __getitem__(self, index: int) -> dict:
         frames = [self.load_color(index, offset) for offset in self.frame_ids]
         native_h, native_w = frames[0].shape[-2:]
-        frames = torch.stack([resize_image(f, self.height, self.width) for f in frames])
         K = scale_intrinsics(
             self.native_intrinsics(index).float(), self.width / native_w, self.height / native_h
         )
+        # every frame's own K, each scaled by its own native size (row 0 is K)
+        K_frames = torch.stack(
+            [K]
+            + [
+                scale_intrinsics(
+                    self.frame_intrinsics(index, offset).float(),
+                    self.width / frame.shape[-1],
+                    self.height / frame.shape[-2],
+                )
+                for offset, frame in zip(self.frame_ids[1:], frames[1:])
+            ]
+        )
+        frames = torch.stack([resize_image(f, self.height, self.width) for f in frames])
         depth = self.load_depth(index)
         if depth is not None:
             # resize before any flip: nearest resampling does not commute with mirroring
@@ -174,6 +186,8 @@ class FrameSequenceDataset(Dataset, ABC):
                 frames = frames.flip(-1)
                 K = K.clone()
                 K[0, 2] = self.width - K[0, 2]
+                K_frames = K_frames.clone()
+                K_frames[:, 0, 2] = self.width - K_frames[:, 0, 2]
                 depth = None if depth is None else depth.flip(-1)
                 poses = [None if p is None else _FLIP @ p @ _FLIP for p in poses]
             frames_aug = self._jitter(frames)
@@ -184,6 +198,7 @@ class FrameSequenceDataset(Dataset, ABC):
             keys.FRAMES_AUG: frames_aug,
             keys.K: Ks,
             keys.INV_K: inv_Ks,
+            keys.K_FRAMES: K_frames,
             keys.INDEX: torch.tensor(index),
         }
         if depth is not None:
