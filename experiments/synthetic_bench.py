@@ -19,7 +19,9 @@ groups the test trajectories by scene (``colon``, ``abdomen``, ``colon-rotating`
 * ``OUT/table_intrinsics.{md,json}``: per row and scene, on fixed-K test sequences the focal
   error where the estimate started and where it ended (%), the fraction of the initial error
   removed, the principal point error (% of W and H), and on zooming test sequences the
-  per-frame correlation r with the true focal and the mean per-frame focal error;
+  per-frame correlation r with the true focal and the mean per-frame focal error (for a
+  learnable row from its ``eval_zoom``, the calibration with a fitted zoom profile, where the
+  run has one);
 * ``OUT/identifiability.{md,json}``: what a 5 % focal error costs on each scene's test
   sequences with the exact geometry (:func:`endosfm3d.calibration.focal_identifiability`),
   beside the errors the rows reached;
@@ -152,11 +154,46 @@ def summarise_run(results: dict) -> dict:
     return flat
 
 
-def write_tables(out: Path, experiment: str) -> None:
+def zoom_eval_knots(eval_dir: Path) -> int | None:
+    """``eval.calibration.zoom_knots`` of the eval written to ``eval_dir`` (its Hydra
+    overrides), or None when it has none."""
+    from omegaconf import OmegaConf
+
+    overrides_file = eval_dir / ".hydra" / "overrides.yaml"
+    if not overrides_file.is_file():
+        return None
+    overrides = parse_overrides(list(OmegaConf.load(overrides_file)))
+    knots = overrides.get("eval.calibration.zoom_knots")
+    return None if knots is None else int(knots)
+
+
+def run_summaries(out: Path) -> dict[str, list[dict]]:
+    """Per row label, every run's :func:`summarise_run` of its ``eval/metrics.json``.
+
+    Where the run also has ``eval_zoom/metrics.json`` (a learnable row scored again with a
+    fitted zoom profile, ``eval.calibration.zoom_knots``), the zooming sequences' per-frame
+    columns (``*/zoom/fx_corr``, ``*/zoom/fx_err``) come from it, and ``zoom_knots`` says how
+    many knots; without a profile a learnable camera's focal is one number per video, whose
+    correlation with the truth is undefined."""
     runs: dict[str, list[dict]] = defaultdict(list)
     for path in sorted(out.glob("**/eval/metrics.json")):
         label, _ = row_label(path)
-        runs[label].append(summarise_run(json.loads(path.read_text())))
+        flat = summarise_run(json.loads(path.read_text()))
+        zoom_dir = path.parent.parent / "eval_zoom"
+        if (zoom_dir / "metrics.json").is_file():
+            profiled = summarise_run(json.loads((zoom_dir / "metrics.json").read_text()))
+            for key in [k for k in flat if k.endswith(("/zoom/fx_corr", "/zoom/fx_err"))]:
+                del flat[key]
+            flat |= {
+                k: v for k, v in profiled.items() if k.endswith(("/zoom/fx_corr", "/zoom/fx_err"))
+            }
+            flat["zoom_knots"] = zoom_eval_knots(zoom_dir)
+        runs[label].append(flat)
+    return runs
+
+
+def write_tables(out: Path, experiment: str) -> None:
+    runs = run_summaries(out)
     if not runs:
         sys.exit(
             f"error: no eval/metrics.json under {out}; run experiments/synthetic_bench.sh first"
@@ -208,6 +245,14 @@ def write_tables(out: Path, experiment: str) -> None:
                 "zoom_fx_corr": column("fx_corr", "zoom"),
                 "zoom_fx_err": column("fx_err", "zoom"),
             }
+    knots = sorted({r["zoom_knots"] for rs in runs.values() for r in rs if r.get("zoom_knots")})
+    if knots:
+        lines.append("")
+        lines.append(
+            "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
+            f"profile (`eval.calibration.zoom_knots={','.join(map(str, knots))}`, each run's "
+            "`eval_zoom`)."
+        )
     (out / "table_intrinsics.md").write_text("\n".join(lines) + "\n")
     (out / "table_intrinsics.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "table_depth.json").write_text(json.dumps(runs, indent=2) + "\n")

@@ -7,7 +7,8 @@
 # Environment: OUT (runs/synthetic_bench, or runs/synthetic_bench_quick with QUICK=1), SEEDS
 # (0,1,2), INITS (initial f / W of the learnable rows: 0.533,1.025 = 0.65x and 1.25x the true
 # 0.82), QUICK (1: the 64x80 quick variant), JOBS (2 trainings side by side, one thread each),
-# ROWS (uncalibrated,global,fixed,predicted: which intrinsics rows to train), PYTHON (python).
+# ROWS (uncalibrated,global,fixed,predicted: which intrinsics rows to train), ZOOM_KNOTS (4:
+# the learnable rows' second eval, with a fitted zoom profile; 0 for none), PYTHON (python).
 # A re-launch trains only what is missing (skip_finished=true) and resumes unfinished runs
 # (ckpt_path=auto); runs already evaluated are not evaluated again.
 set -euo pipefail
@@ -19,6 +20,7 @@ SEEDS=${SEEDS:-0,1,2}
 INITS=${INITS:-0.533,1.025}
 JOBS=${JOBS:-2}
 ROWS=${ROWS:-uncalibrated,global,fixed,predicted}
+ZOOM_KNOTS=${ZOOM_KNOTS:-4}
 PYTHON=${PYTHON:-python}
 # spinning OpenMP threads slow every step badly on shared cores
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
@@ -66,12 +68,22 @@ if [ "$status" != 0 ]; then
 fi
 
 # the test protocol for every run: test-time calibration of a learnable camera starts from
-# the training's own (wrong) initial focal
+# the training's own (wrong) initial focal; a learnable row is scored again with a fitted
+# zoom profile of ZOOM_KNOTS knots (0: not), whose per-frame focal the table's zoom columns
+# report (one focal per video has no correlation with the truth to report)
 while IFS= read -r run; do
-  [ -f "$run/eval/metrics.json" ] && continue
-  "$PYTHON" -m endosfm3d.eval "ckpt_path='$run/checkpoints/last.ckpt'" \
-    eval.calibration.initial_focal=prior "hydra.run.dir='$run/eval'"
-done < <(find "$OUT" -name metrics.json -not -path "*/eval/*" -not -path "*/colmap/*" -exec dirname {} \; | sort)
+  if [ ! -f "$run/eval/metrics.json" ]; then
+    "$PYTHON" -m endosfm3d.eval "ckpt_path='$run/checkpoints/last.ckpt'" \
+      eval.calibration.initial_focal=prior "hydra.run.dir='$run/eval'"
+  fi
+  if [ "$ZOOM_KNOTS" != 0 ] && [ ! -f "$run/eval_zoom/metrics.json" ] \
+    && grep -Eq 'model/intrinsics=(uncalibrated|global)' "$run/metrics.json"; then
+    "$PYTHON" -m endosfm3d.eval "ckpt_path='$run/checkpoints/last.ckpt'" \
+      eval.calibration.initial_focal=prior eval.calibration.zoom_knots="$ZOOM_KNOTS" \
+      "hydra.run.dir='$run/eval_zoom'"
+  fi
+done < <(find "$OUT" -name metrics.json -not -path "*/eval/*" -not -path "*/eval_zoom/*" \
+  -not -path "*/colmap/*" -exec dirname {} \; | sort)
 
 "$PYTHON" experiments/synthetic_bench.py colmap "$OUT" --experiment "$EXPERIMENT" --inits "$INITS"
 "$PYTHON" experiments/synthetic_bench.py table "$OUT" --experiment "$EXPERIMENT"

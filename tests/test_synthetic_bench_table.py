@@ -1,5 +1,6 @@
-"""The benchmark's identifiability table (experiments/synthetic_bench.py): one column per row
-label beside the exact-geometry figures, and no empty column when no row learned a camera."""
+"""The benchmark's tables (experiments/synthetic_bench.py): the identifiability table has one
+column per row label beside the exact-geometry figures, and no empty column when no row
+learned a camera; a learnable row's zoom columns come from its eval with a zoom profile."""
 
 import json
 import sys
@@ -7,7 +8,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
-from synthetic_bench import write_identifiability  # noqa: E402
+from synthetic_bench import run_summaries, write_identifiability  # noqa: E402
 
 REPORT = {"residual_px": 0.02, "focal_tolerance": 12.0, "rotation_deg": 4.0}
 
@@ -32,3 +33,37 @@ def test_each_row_label_is_a_column_with_its_scene_error(tmp_path):
 def test_without_learned_rows_the_table_has_only_the_geometry_columns(tmp_path):
     header, rule, colon = _table(tmp_path, {})
     assert len(header) == len(rule) == len(colon) == 4 and all(header)
+
+
+def _eval(directory: Path, intrinsics: dict, overrides: list[str] | None = None) -> None:
+    directory.mkdir(parents=True)
+    (directory / "metrics.json").write_text(json.dumps({"intrinsics": intrinsics}))
+    if overrides is not None:
+        (directory / ".hydra").mkdir()
+        (directory / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+
+
+def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path):
+    fixed_video = {"fx_err": 2.0, "fx_err_init": 35.0}
+    flat_zoom = {"fx_corr": float("nan"), "fx_err": 9.0}
+    for seed, profiled in ((0, {"fx_corr": 0.8, "fx_err": 4.0}), (1, None)):
+        run = tmp_path / "uncal" / str(seed)
+        run.mkdir(parents=True)
+        overrides = ["model/intrinsics=uncalibrated", "model.camera.initial_focal=0.533"]
+        (run / "metrics.json").write_text(
+            json.dumps({"config": {"overrides": [*overrides, f"seed={seed}"]}})
+        )
+        both = {"test0_colon_fixed": fixed_video, "test3_colon_zoom": flat_zoom}
+        _eval(run / "eval", both)
+        if profiled is not None:
+            knots = ["eval.calibration.zoom_knots=4"]
+            _eval(
+                run / "eval_zoom",
+                {"test0_colon_fixed": {"fx_err": 7.0}, "test3_colon_zoom": profiled},
+                knots,
+            )
+    ((with_profile, without),) = run_summaries(tmp_path).values()
+    # the zoom columns from the profile's eval, the fixed-K ones from the plain eval
+    assert with_profile["colon/zoom/fx_corr"] == 0.8 and with_profile["colon/zoom/fx_err"] == 4.0
+    assert with_profile["colon/fixed/fx_err"] == 2.0 and with_profile["zoom_knots"] == 4
+    assert without["colon/zoom/fx_err"] == 9.0 and "zoom_knots" not in without
