@@ -276,15 +276,24 @@ def exact_identifiability(depth_at, poses: torch.Tensor, intrinsics: torch.Tenso
     )
 
 
+def identifiability_configuration(experiment: str, cfg) -> dict:
+    """What the identifiability figures depend on (the test split's frame gap and size): a
+    cache of another configuration, or of the older layout (scenes only), is computed again."""
+    gap = max(abs(o) for o in cfg.data.frame_ids)
+    return {"experiment": experiment, "gap": gap, "size": [cfg.data.height, cfg.data.width]}
+
+
 def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
     """The exact-geometry identifiability of every scene's fixed-K test sequences (at the
     data's resolution and frame gaps), beside the focal errors each row reached there."""
     cache = out / "identifiability.json"
-    if cache.is_file():
-        by_scene = json.loads(cache.read_text())
+    datamodule, cfg = benchmark_data(experiment)
+    key = identifiability_configuration(experiment, cfg)
+    gap = key["gap"]
+    cached = json.loads(cache.read_text()) if cache.is_file() else {}
+    if cached.get("configuration") == key:
+        by_scene = cached["scenes"]
     else:
-        datamodule, cfg = benchmark_data(experiment)
-        gap = max(abs(o) for o in cfg.data.frame_ids)
         by_scene = defaultdict(list)
         for trajectory in datamodule.trajectories():
             scene, kind = scene_of(trajectory.name)
@@ -298,7 +307,7 @@ def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
                 gap,
             )
             by_scene[scene].append(report.to_dict())
-        cache.write_text(json.dumps(by_scene, indent=2) + "\n")
+        cache.write_text(json.dumps({"configuration": key, "scenes": by_scene}, indent=2) + "\n")
     labels = sorted({k.split(" | ")[0] for k in summary})
     header = [
         "scene",

@@ -5,18 +5,27 @@ learned a camera; a learnable row's zoom columns come from its eval with a zoom 
 import json
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
-from synthetic_bench import run_summaries, write_identifiability  # noqa: E402
+import synthetic_bench  # noqa: E402
+from synthetic_bench import (  # noqa: E402
+    benchmark_data,
+    identifiability_configuration,
+    run_summaries,
+    write_identifiability,
+)
 
 REPORT = {"residual_px": 0.02, "focal_tolerance": 12.0, "rotation_deg": 4.0}
 
 
 def _table(tmp_path: Path, summary: dict) -> list[list[str]]:
     # the cached exact-geometry reports stand in for rendering the test split
+    key = identifiability_configuration("synthetic_bench", benchmark_data("synthetic_bench")[1])
+    scenes = {"colon": [REPORT, {**REPORT, "focal_tolerance": 8.0}]}
     (tmp_path / "identifiability.json").write_text(
-        json.dumps({"colon": [REPORT, {**REPORT, "focal_tolerance": 8.0}]})
+        json.dumps({"configuration": key, "scenes": scenes})
     )
     write_identifiability(tmp_path, "synthetic_bench", summary)
     lines = (tmp_path / "identifiability.md").read_text().splitlines()
@@ -67,3 +76,37 @@ def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path
     assert with_profile["colon/zoom/fx_corr"] == 0.8 and with_profile["colon/zoom/fx_err"] == 4.0
     assert with_profile["colon/fixed/fx_err"] == 2.0 and with_profile["zoom_knots"] == 4
     assert without["colon/zoom/fx_err"] == 9.0 and "zoom_knots" not in without
+
+
+class _Report:
+    def to_dict(self):
+        return REPORT
+
+
+def test_a_cache_of_another_configuration_is_computed_again(tmp_path, monkeypatch):
+    """The exact-geometry figures depend on the frame gap and size: a cache of the older
+    layout (scenes only) or of another gap is recomputed, a matching one is read."""
+    _, cfg = benchmark_data("synthetic_bench")
+    trajectory = SimpleNamespace(
+        name="test0_colon_fixed",
+        dataset=SimpleNamespace(load_depth=None, poses=[None], intrinsics=[None]),
+    )
+    datamodule = SimpleNamespace(trajectories=lambda: [trajectory])
+    computed = []
+    monkeypatch.setattr(synthetic_bench, "benchmark_data", lambda experiment: (datamodule, cfg))
+    monkeypatch.setattr(
+        synthetic_bench, "exact_identifiability", lambda *a: computed.append(a) or _Report()
+    )
+    cache = tmp_path / "identifiability.json"
+    cache.write_text(json.dumps({"colon": [{**REPORT, "focal_tolerance": 99.0}]}))
+    write_identifiability(tmp_path, "synthetic_bench", {})
+    assert len(computed) == 1 and computed[0][-1] == max(abs(o) for o in cfg.data.frame_ids)
+    assert json.loads(cache.read_text())["scenes"] == {"colon": [REPORT]}
+    write_identifiability(tmp_path, "synthetic_bench", {})
+    assert len(computed) == 1  # the matching cache is read
+    stale = json.loads(cache.read_text())
+    stale["configuration"]["gap"] += 2
+    cache.write_text(json.dumps(stale))
+    write_identifiability(tmp_path, "synthetic_bench", {})
+    assert len(computed) == 2
+    assert "| colon | 0.0200 | 12.0 | 4.00 |" in (tmp_path / "identifiability.md").read_text()
