@@ -114,9 +114,9 @@ class PairMotion:
     Attributes:
         T_source_from_target: (B, 4, 4) rigid motion from the target to the source camera.
         K_target: (B, 3, 3) intrinsics the target is backprojected with.
-        K_source: (B, 3, 3) intrinsics the source is projected with: with the dataset's K
-            (``intrinsics="fixed"``) the source frame's own when the batch has it, else
-            K_target zoomed by the relative zoom, else K_target.
+        K_source: (B, 3, 3) intrinsics the source is projected with: the source frame's own
+            with the dataset's K (``intrinsics="fixed"``) when the batch has it, else
+            K_target; zoomed by the relative zoom where the pose net has a zoom head.
         K_head: (B, 3, 3) the pose net's intrinsics head's prediction (logged, and used as
             K_target with ``intrinsics="predicted"``).
         log_zoom: (B,) ``log(f_source / f_target)``, or None without a zoom head.
@@ -525,13 +525,14 @@ class SfMLitModule(L.LightningModule):
             rows = slice(i * target.shape[0], (i + 1) * target.shape[0])
             K_t = K_target[rows]
             K_s = K_t
-            log_zoom = None
-            if out.log_zoom is not None:
-                # the head gives log(f_second / f_first); the source comes first for offset < 0
-                log_zoom = out.log_zoom[rows] * (1 if offset > 0 else -1)
-                K_s = zoom_intrinsics(K_t, log_zoom)
             if self.intrinsics == "fixed" and K_sources is not None:
                 K_s = K_sources[i].to(K_t)
+            log_zoom = None
+            if out.log_zoom is not None:
+                # the head gives log(f_second / f_first); the source comes first for offset < 0;
+                # on top of the dataset's source K it is a residual (zero at the truth)
+                log_zoom = out.log_zoom[rows] * (1 if offset > 0 else -1)
+                K_s = zoom_intrinsics(K_s, log_zoom)
             T = pose_from_axis_angle(axis_angle[rows], translation[rows], invert=offset < 0)
             pairs.append(PairMotion(T, K_t, K_s, out.K[rows], log_zoom))
         return pairs
