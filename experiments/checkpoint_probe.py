@@ -199,16 +199,20 @@ def geometry_errors(
         # the farthest true depth so that their warp is defined
         true_depth = torch.where(has_depth, depths[i : i + 1], depths[i][has_depth[0]].max())
         model_depth = model.predict_depth(target)[1][0]
-        T_model, K_model = model.predict_motion(target, source, gap, K=intrinsics[i : i + 1])
+        # each frame with its own K where the model takes the dataset's, as in training
+        (pair,) = model.predict_motions(
+            target, [source], [gap], intrinsics[i : i + 1], K_sources=[intrinsics[j : j + 1]]
+        )
+        T_model, K_model, K_model_source = pair.T_source_from_target, pair.K_target, pair.K_source
         T_true = relative_pose(poses[j], poses[i])[None]
         scale = true_depth[has_depth].median() / model_depth[has_depth].median()
         T_scaled = T_model.clone()
         T_scaled[:, :3, 3] *= scale
         K_true, K_true_source = intrinsics[i : i + 1], intrinsics[j : j + 1]
         warps = {
-            "model": (model_depth, T_model, K_model, K_model),
+            "model": (model_depth, T_model, K_model, K_model_source),
             "model depth, true motion": (model_depth * scale, T_true, K_true, K_true_source),
-            "true depth, model motion": (true_depth, T_scaled, K_model, K_model),
+            "true depth, model motion": (true_depth, T_scaled, K_model, K_model_source),
             "truth": (true_depth, T_true, K_true, K_true_source),
         }
         warped, valid = {}, has_depth.clone()
@@ -361,10 +365,13 @@ def far_profile(model, video, every: int) -> dict[str, list[float]] | None:
         motions = {"model motion": [], "true motion": []}
         for j in (i - 1, i + 1):
             source = frames[j : j + 1]
-            T, K = model.predict_motion(target, source, j - i, K=Ks[i : i + 1])
+            (pair,) = model.predict_motions(
+                target, [source], [j - i], Ks[i : i + 1], K_sources=[Ks[j : j + 1]]
+            )
+            T, K, K_source = pair.T_source_from_target, pair.K_target, pair.K_source
             if model.motion_refinement is not None:
-                T = model.motion_refinement(target, source, depth, T, K, K)
-            motions["model motion"].append((source, T, K, K, 1.0))
+                T = model.motion_refinement(target, source, depth, T, K, K_source)
+            motions["model motion"].append((source, T, K, K_source, 1.0))
             T_true = relative_pose(poses[j], poses[i])[None]
             rotation_errors.append(float(rotation_angles(T_true, T).rad2deg()))
             direction = F.cosine_similarity(T[:, :3, 3], T_true[:, :3, 3]).clamp(-1, 1)

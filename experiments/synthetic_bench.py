@@ -155,40 +155,47 @@ def summarise_run(results: dict) -> dict:
 
 
 def zoom_eval_knots(eval_dir: Path) -> int | None:
-    """``eval.calibration.zoom_knots`` of the eval written to ``eval_dir`` (its Hydra
-    overrides), or None when it has none."""
+    """``eval.calibration.zoom_knots`` of the eval written to ``eval_dir`` (its resolved Hydra
+    config), or None when it has none."""
     from omegaconf import OmegaConf
 
-    overrides_file = eval_dir / ".hydra" / "overrides.yaml"
-    if not overrides_file.is_file():
+    config_file = eval_dir / ".hydra" / "config.yaml"
+    if not config_file.is_file():
         return None
-    overrides = parse_overrides(list(OmegaConf.load(overrides_file)))
-    knots = overrides.get("eval.calibration.zoom_knots")
+    knots = OmegaConf.select(OmegaConf.load(config_file), "eval.calibration.zoom_knots")
     return None if knots is None else int(knots)
+
+
+def zoom_eval(eval_path: Path) -> Path:
+    """The run's eval with a fitted zoom profile beside its ``eval/metrics.json`` (it may not
+    exist)."""
+    return eval_path.parent.parent / "eval_zoom" / "metrics.json"
 
 
 def run_summaries(out: Path) -> dict[str, list[dict]]:
     """Per row label, every run's :func:`summarise_run` of its ``eval/metrics.json``.
 
-    Where the run also has ``eval_zoom/metrics.json`` (a learnable row scored again with a
-    fitted zoom profile, ``eval.calibration.zoom_knots``), the zooming sequences' per-frame
-    columns (``*/zoom/fx_corr``, ``*/zoom/fx_err``) come from it, and ``zoom_knots`` says how
-    many knots; without a profile a learnable camera's focal is one number per video, whose
-    correlation with the truth is undefined."""
-    runs: dict[str, list[dict]] = defaultdict(list)
+    Where every run of a label also has ``eval_zoom/metrics.json`` (a learnable row scored
+    again with a fitted zoom profile, ``eval.calibration.zoom_knots``), the zooming sequences'
+    figures (every ``*/zoom/*`` key) come from it, and ``zoom_knots`` says how many knots.
+    Without a profile a learnable camera's focal is one number per video, whose correlation
+    with the truth is undefined; a label with the profile for only some runs keeps the plain
+    eval for all, so no mean mixes the two."""
+    paths: dict[str, list[Path]] = defaultdict(list)
     for path in sorted(out.glob("**/eval/metrics.json")):
-        label, _ = row_label(path)
-        flat = summarise_run(json.loads(path.read_text()))
-        zoom_dir = path.parent.parent / "eval_zoom"
-        if (zoom_dir / "metrics.json").is_file():
-            profiled = summarise_run(json.loads((zoom_dir / "metrics.json").read_text()))
-            for key in [k for k in flat if k.endswith(("/zoom/fx_corr", "/zoom/fx_err"))]:
-                del flat[key]
-            flat |= {
-                k: v for k, v in profiled.items() if k.endswith(("/zoom/fx_corr", "/zoom/fx_err"))
-            }
-            flat["zoom_knots"] = zoom_eval_knots(zoom_dir)
-        runs[label].append(flat)
+        paths[row_label(path)[0]].append(path)
+    runs: dict[str, list[dict]] = {}
+    for label, evals in paths.items():
+        profiled = all(zoom_eval(path).is_file() for path in evals)
+        runs[label] = []
+        for path in evals:
+            flat = summarise_run(json.loads(path.read_text()))
+            if profiled:
+                zoom = summarise_run(json.loads(zoom_eval(path).read_text()))
+                flat = {k: v for k, v in flat.items() if "/zoom/" not in k}
+                flat |= {k: v for k, v in zoom.items() if "/zoom/" in k}
+                flat["zoom_knots"] = zoom_eval_knots(zoom_eval(path).parent)
+            runs[label].append(flat)
     return runs
 
 
@@ -245,12 +252,14 @@ def write_tables(out: Path, experiment: str) -> None:
                 "zoom_fx_corr": column("fx_corr", "zoom"),
                 "zoom_fx_err": column("fx_err", "zoom"),
             }
-    knots = sorted({r["zoom_knots"] for rs in runs.values() for r in rs if r.get("zoom_knots")})
+    knots = sorted(
+        {str(r["zoom_knots"] or "?") for rs in runs.values() for r in rs if "zoom_knots" in r}
+    )
     if knots:
         lines.append("")
         lines.append(
             "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
-            f"profile (`eval.calibration.zoom_knots={','.join(map(str, knots))}`, each run's "
+            f"profile (`eval.calibration.zoom_knots={','.join(knots)}`, each run's "
             "`eval_zoom`)."
         )
     (out / "table_intrinsics.md").write_text("\n".join(lines) + "\n")
@@ -277,10 +286,14 @@ def exact_identifiability(depth_at, poses: torch.Tensor, intrinsics: torch.Tenso
 
 
 def identifiability_configuration(experiment: str, cfg) -> dict:
-    """What the identifiability figures depend on (the test split's frame gap and size): a
-    cache of another configuration, or of the older layout (scenes only), is computed again."""
+    """What the identifiability figures depend on (the data config: the test split's
+    sequences, size and frame gap): a cache of another configuration, or of the older layout
+    (scenes only), is computed again."""
+    from omegaconf import OmegaConf
+
     gap = max(abs(o) for o in cfg.data.frame_ids)
-    return {"experiment": experiment, "gap": gap, "size": [cfg.data.height, cfg.data.width]}
+    data = OmegaConf.to_container(cfg.data, resolve=True)
+    return {"experiment": experiment, "gap": gap, "data": data}
 
 
 def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
@@ -367,6 +380,9 @@ def focal_plot(out: Path, order: list[str]) -> Path:
         for path in sorted(out.glob("**/eval/metrics.json")):
             if row_label(path)[0] != label:
                 continue
+            # a learnable row's per-frame focal: with its fitted zoom profile where it has one
+            if zoom_eval(path).is_file():
+                path = zoom_eval(path)
             details = json.loads(path.read_text()).get("details", {}).get("intrinsics", {})
             zooms = [
                 (n, d) for n, d in details.items() if "gt_focal_per_frame" in d and "rotating" in n

@@ -21,6 +21,10 @@ INITS=${INITS:-0.533,1.025}
 JOBS=${JOBS:-2}
 ROWS=${ROWS:-uncalibrated,global,fixed,predicted}
 ZOOM_KNOTS=${ZOOM_KNOTS:-4}
+if ! [[ "$ZOOM_KNOTS" =~ ^[0-9]+$ ]] || [ "$ZOOM_KNOTS" -eq 1 ]; then
+  echo "ZOOM_KNOTS: 0 (no zoom profile) or at least 2 knots, got '$ZOOM_KNOTS'" >&2
+  exit 2
+fi
 PYTHON=${PYTHON:-python}
 # spinning OpenMP threads slow every step badly on shared cores
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
@@ -74,13 +78,13 @@ fi
 while IFS= read -r run; do
   if [ ! -f "$run/eval/metrics.json" ]; then
     "$PYTHON" -m endosfm3d.eval "ckpt_path='$run/checkpoints/last.ckpt'" \
-      eval.calibration.initial_focal=prior "hydra.run.dir='$run/eval'"
+      eval.calibration.initial_focal=prior "hydra.run.dir='$run/eval'" < /dev/null
   fi
-  if [ "$ZOOM_KNOTS" != 0 ] && [ ! -f "$run/eval_zoom/metrics.json" ] \
+  if [ "$ZOOM_KNOTS" -gt 0 ] && [ ! -f "$run/eval_zoom/metrics.json" ] \
     && grep -Eq 'model/intrinsics=(uncalibrated|global)' "$run/metrics.json"; then
     "$PYTHON" -m endosfm3d.eval "ckpt_path='$run/checkpoints/last.ckpt'" \
       eval.calibration.initial_focal=prior eval.calibration.zoom_knots="$ZOOM_KNOTS" \
-      "hydra.run.dir='$run/eval_zoom'"
+      "hydra.run.dir='$run/eval_zoom'" < /dev/null
   fi
 done < <(find "$OUT" -name metrics.json -not -path "*/eval/*" -not -path "*/eval_zoom/*" \
   -not -path "*/colmap/*" -exec dirname {} \; | sort)

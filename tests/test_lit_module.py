@@ -1,4 +1,5 @@
-"""SfMLitModule wiring: learning-rate groups, and batched pair calls equal per-pair calls."""
+"""SfMLitModule wiring: learning-rate groups, batched pair calls equal per-pair calls, and
+which K projects each source."""
 
 import pytest
 import torch
@@ -8,7 +9,9 @@ from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
 from endosfm3d.geometry import disp_to_depth, pose_from_axis_angle
-from endosfm3d.lit_module import SfMLitModule
+from endosfm3d.lit_module import SfMLitModule, zoom_intrinsics
+from endosfm3d.models.camera import PinholeCamera
+from endosfm3d.models.pose import PoseIntrinsicsOutput
 
 
 def _model(tmp_path, *overrides):
@@ -221,3 +224,48 @@ def test_detach_depth_scale_keeps_the_forward_and_drops_the_gradient_through_the
         torch.testing.assert_close(grad, expected[detach] * raw_per_disparity)
     torch.testing.assert_close(depths[True], depths[False])
     assert not torch.allclose(expected[True], expected[False], atol=1e-4)
+
+
+class _ZoomingPose(torch.nn.Module):
+    """A pose 'net' with a zoom head: no motion, a known K and log zoom for every pair."""
+
+    def __init__(self, K, log_zoom):
+        super().__init__()
+        self.K, self.log_zoom = K, log_zoom
+
+    def forward(self, a, b):
+        zeros = a.new_zeros(a.shape[0], 3)
+        log_zoom = torch.full((a.shape[0],), self.log_zoom)
+        return PoseIntrinsicsOutput(zeros, zeros, self.K.expand(a.shape[0], 3, 3), log_zoom)
+
+
+@pytest.mark.parametrize("intrinsics", ["fixed", "predicted", "global"])
+def test_the_dataset_s_source_K_is_used_with_fixed_intrinsics_only(intrinsics):
+    """With the dataset's K a source is projected with its own K (``K_sources``), the zoom
+    head's zoom a residual on top; a model that estimates K ignores the dataset's and zooms
+    its own target K. The head gives log(f_second / f_first), so a source before the target
+    gets the inverse zoom."""
+    head_K = torch.tensor([[50.0, 0, 40], [0, 50, 32], [0, 0, 1]])
+    target_K = torch.tensor([[60.0, 0, 40], [0, 60, 32], [0, 0, 1]])[None]
+    source_Ks = [target_K * torch.tensor([[1.1], [1.1], [1.0]]), target_K * 0.9 + 0.1]
+    source_Ks[1][:, 2] = torch.tensor([0.0, 0, 1])
+    camera = PinholeCamera(initial_focal=0.7) if intrinsics == "global" else None
+    model = SfMLitModule(
+        torch.nn.Identity(),
+        _ZoomingPose(head_K, 0.2),
+        intrinsics=intrinsics,
+        camera=camera,
+        channels_last=False,
+    )
+    images = torch.rand(3, 1, 3, 16, 20)
+    pairs = model.predict_motions(
+        images[0], [images[1], images[2]], [-1, 1], target_K, K_sources=source_Ks
+    )
+    target = {"fixed": target_K, "predicted": head_K[None]}.get(intrinsics)
+    if camera is not None:
+        target = camera(16, 20).detach()
+    for pair, base, sign in zip(pairs, source_Ks, (-1, 1)):
+        torch.testing.assert_close(pair.log_zoom, torch.tensor([0.2 * sign]))
+        own = base if intrinsics == "fixed" else target
+        torch.testing.assert_close(pair.K_target.detach(), target.expand(1, 3, 3))
+        torch.testing.assert_close(pair.K_source, zoom_intrinsics(own, pair.log_zoom))

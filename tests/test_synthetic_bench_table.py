@@ -44,38 +44,45 @@ def test_without_learned_rows_the_table_has_only_the_geometry_columns(tmp_path):
     assert len(header) == len(rule) == len(colon) == 4 and all(header)
 
 
-def _eval(directory: Path, intrinsics: dict, overrides: list[str] | None = None) -> None:
+def _eval(directory: Path, intrinsics: dict, zoom_knots: int | None = None) -> None:
     directory.mkdir(parents=True)
     (directory / "metrics.json").write_text(json.dumps({"intrinsics": intrinsics}))
-    if overrides is not None:
+    if zoom_knots is not None:
         (directory / ".hydra").mkdir()
-        (directory / ".hydra" / "overrides.yaml").write_text("".join(f"- {o}\n" for o in overrides))
+        (directory / ".hydra" / "config.yaml").write_text(
+            f"eval:\n  calibration:\n    zoom_knots: {zoom_knots}\n"
+        )
 
 
 def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path):
+    """Every zoom figure of a label comes from its runs' eval with a zoom profile when all of
+    them have one, the fixed-K figures from the plain eval; with the profile for only some
+    runs, the plain eval for all (no mean of the two)."""
     fixed_video = {"fx_err": 2.0, "fx_err_init": 35.0}
-    flat_zoom = {"fx_corr": float("nan"), "fx_err": 9.0}
-    for seed, profiled in ((0, {"fx_corr": 0.8, "fx_err": 4.0}), (1, None)):
+    flat_zoom = {"fx_corr": float("nan"), "fx_err": 9.0, "focal_tolerance": 50.0}
+    for seed, corr in ((0, 0.8), (1, 0.6)):
         run = tmp_path / "uncal" / str(seed)
         run.mkdir(parents=True)
         overrides = ["model/intrinsics=uncalibrated", "model.camera.initial_focal=0.533"]
         (run / "metrics.json").write_text(
             json.dumps({"config": {"overrides": [*overrides, f"seed={seed}"]}})
         )
-        both = {"test0_colon_fixed": fixed_video, "test3_colon_zoom": flat_zoom}
-        _eval(run / "eval", both)
-        if profiled is not None:
-            knots = ["eval.calibration.zoom_knots=4"]
-            _eval(
-                run / "eval_zoom",
-                {"test0_colon_fixed": {"fx_err": 7.0}, "test3_colon_zoom": profiled},
-                knots,
-            )
-    ((with_profile, without),) = run_summaries(tmp_path).values()
-    # the zoom columns from the profile's eval, the fixed-K ones from the plain eval
-    assert with_profile["colon/zoom/fx_corr"] == 0.8 and with_profile["colon/zoom/fx_err"] == 4.0
-    assert with_profile["colon/fixed/fx_err"] == 2.0 and with_profile["zoom_knots"] == 4
-    assert without["colon/zoom/fx_err"] == 9.0 and "zoom_knots" not in without
+        _eval(run / "eval", {"test0_colon_fixed": fixed_video, "test3_colon_zoom": flat_zoom})
+        profiled = {"fx_corr": corr, "fx_err": 4.0, "focal_tolerance": 20.0}
+        fixed_refit = {"fx_err": 7.0}
+        _eval(
+            run / "eval_zoom",
+            {"test0_colon_fixed": fixed_refit, "test3_colon_zoom": profiled},
+            zoom_knots=4,
+        )
+    ((first, second),) = run_summaries(tmp_path).values()
+    assert (first["colon/zoom/fx_corr"], second["colon/zoom/fx_corr"]) == (0.8, 0.6)
+    assert first["colon/zoom/fx_err"] == 4.0 and first["colon/zoom/focal_tolerance"] == 20.0
+    assert first["colon/fixed/fx_err"] == 2.0 and first["zoom_knots"] == 4
+    (tmp_path / "uncal" / "1" / "eval_zoom" / "metrics.json").unlink()
+    ((first, second),) = run_summaries(tmp_path).values()
+    assert first["colon/zoom/fx_err"] == second["colon/zoom/fx_err"] == 9.0
+    assert "zoom_knots" not in first
 
 
 class _Report:

@@ -45,7 +45,7 @@ from torch.utils.data import DataLoader
 from endosfm3d import batch as keys
 from endosfm3d.checkpoint import check_targets, load_model
 from endosfm3d.data.base import Trajectory, resize_image
-from endosfm3d.geometry import invert_pose, make_intrinsics, scale_intrinsics
+from endosfm3d.geometry import invert_pose, make_intrinsics
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.metrics import (
     DEPTH_COLUMNS,
@@ -250,16 +250,10 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     count = len(dataset)
     frames = [dataset.load_color(i, 0) for i in range(count)] + [dataset.load_color(count - 1, 1)]
     frames = torch.stack([resize_image(f, dataset.height, dataset.width) for f in frames])
-    K = torch.stack([dataset[i][keys.K][0] for i in range(count)])
-    # the last frame is no pair's first: its own K (the last pair's source), scaled like the
-    # others
-    native_h, native_w = dataset.load_color(count - 1, 1).shape[-2:]
-    last = scale_intrinsics(
-        dataset.frame_intrinsics(count - 1, 1).float(),
-        dataset.width / native_w,
-        dataset.height / native_h,
-    )
-    return frames.to(device), torch.cat([K, last[None]])
+    samples = [dataset[i][keys.K_FRAMES] for i in range(count)]
+    # each pair's first frame, and the last frame, no pair's first: the last pair's source
+    K = torch.stack([pair[0] for pair in samples] + [samples[-1][1]])
+    return frames.to(device), K
 
 
 def calibrate_trajectory(

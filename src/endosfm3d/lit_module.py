@@ -119,7 +119,9 @@ class PairMotion:
             K_target; zoomed by the relative zoom where the pose net has a zoom head.
         K_head: (B, 3, 3) the pose net's intrinsics head's prediction (logged, and used as
             K_target with ``intrinsics="predicted"``).
-        log_zoom: (B,) ``log(f_source / f_target)``, or None without a zoom head.
+        log_zoom: (B,) the zoom head's ``log(f_source / f_target)``, or None without a zoom
+            head. With the dataset's source K (``intrinsics="fixed"`` and ``K_sources``) it
+            zooms that K, so it is a residual there (zero at the truth).
     """
 
     T_source_from_target: Tensor

@@ -141,9 +141,11 @@ class FrameSequenceDataset(Dataset, ABC):
         """K (3, 3) of sample ``index`` in pixels of the native frame size."""
 
     def frame_intrinsics(self, index: int, offset: int) -> Tensor:
-        """K (3, 3) of the frame ``offset`` away from sample ``index``'s target, native size.
+        """K (3, 3) of the frame ``offset`` away from sample ``index``'s target, in pixels of
+        that frame's native size.
 
-        One K per sequence by default; a dataset whose K changes between frames (a zooming
+        One K per sequence by default (the target's, so a dataset whose frames differ in
+        native size must override this); a dataset whose K changes between frames (a zooming
         camera) returns that frame's own."""
         return self.native_intrinsics(index)
 
@@ -186,7 +188,6 @@ class FrameSequenceDataset(Dataset, ABC):
                 frames = frames.flip(-1)
                 K = K.clone()
                 K[0, 2] = self.width - K[0, 2]
-                K_frames = K_frames.clone()
                 K_frames[:, 0, 2] = self.width - K_frames[:, 0, 2]
                 depth = None if depth is None else depth.flip(-1)
                 poses = [None if p is None else _FLIP @ p @ _FLIP for p in poses]
