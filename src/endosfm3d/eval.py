@@ -247,12 +247,13 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     The trajectory's dataset holds its consecutive pairs (frame k, k + 1), k < N - 1.
     """
     dataset = trajectory.dataset
-    count = len(dataset)
-    frames = [dataset.load_color(i, 0) for i in range(count)] + [dataset.load_color(count - 1, 1)]
-    frames = torch.stack([resize_image(f, dataset.height, dataset.width) for f in frames])
-    samples = [dataset[i][keys.K_FRAMES] for i in range(count)]
-    # each pair's first frame, and the last frame, no pair's first: the last pair's source
-    K = torch.stack([pair[0] for pair in samples] + [samples[-1][1]])
+    # one read of every pair (test datasets do not augment): each pair's first frame, and the
+    # last frame, no pair's first: the last pair's source
+    pairs = [dataset[i] for i in range(len(dataset))]
+    frames, K = (
+        torch.stack([pair[key][0] for pair in pairs] + [pairs[-1][key][1]])
+        for key in (keys.FRAMES, keys.K_FRAMES)
+    )
     return frames.to(device), K
 
 
