@@ -27,7 +27,7 @@ sweep:  ## the paper's ablation (2x2x2 x 3 seeds) as one multirun, e.g. make swe
 table:  ## paper-layout table of a sweep folder: make table SWEEP_DIR=runs/train/multirun_...
 	$(PYTHON) -m endosfm3d.table $(SWEEP_DIR) $(ARGS)
 
-bench-synthetic:  ## synthetic self-calibration benchmark (6 rows x 3 seeds at 128x160, many CPU hours; QUICK=1 for 64x80) -> runs/synthetic_bench
+bench-synthetic:  ## synthetic self-calibration benchmark (6 rows x 3 seeds at 128x160, many CPU hours; QUICK=1: 64x80, seed 0, 23 min here) -> runs/synthetic_bench
 	PYTHON=$(PYTHON) bash experiments/synthetic_bench.sh $(ARGS)
 
 view:  ## browser viewer of a reconstruction or training run: make view DIR=recon/ [ARGS="--port 8081"]

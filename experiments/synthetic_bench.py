@@ -1,6 +1,15 @@
 """The synthetic self-calibration benchmark's scoring half (``experiments/synthetic_bench.sh``
 trains and evaluates the runs first).
 
+``python experiments/synthetic_bench.py rows --rows R --inits F`` prints the overrides of one
+training per line: each row of ``R`` (``uncalibrated``, ``global``, ``fixed``, ``predicted``),
+a row with a learnable camera once per initial focal of ``F``.
+
+``python experiments/synthetic_bench.py evaluate OUT --zoom-knots N --jobs J`` runs
+``endosfm3d.eval`` on every trained run under ``OUT`` that has no ``eval/metrics.json``, and on a
+row with a learnable camera (with ``N`` > 0) again with a zoom profile of ``N`` knots into
+``eval_zoom``, ``J`` evals side by side.
+
 ``python experiments/synthetic_bench.py render OUT`` renders the benchmark's sequences into the
 cache once, before the trainings that read them run side by side.
 
@@ -35,6 +44,7 @@ import argparse
 import json
 import math
 import statistics
+import subprocess
 import sys
 from collections import defaultdict
 from pathlib import Path
@@ -51,6 +61,10 @@ SCENES = ("colon", "abdomen", "colon-rotating")
 DEPTH_COLUMNS = ("abs_rel", "rmse", "a1", "snippet_ate")
 # the training overrides that name a row
 ROW_KEYS = ("model/intrinsics", "model.camera.initial_focal")
+# the intrinsics rows; those with a learnable camera per video are trained from each initial
+# focal and scored a second time with a fitted zoom profile
+ROWS = ("uncalibrated", "global", "fixed", "predicted")
+CAMERA_ROWS = ("uncalibrated", "global")
 
 
 def benchmark_data(experiment: str):
@@ -111,6 +125,110 @@ def run_colmap(out: Path, experiment: str, inits: list[float]) -> None:
             print(f"COLMAP f/W {init} {trajectory.name}: {row}", flush=True)
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(json.dumps(results, indent=2, default=lambda v: None) + "\n")
+
+
+# ------------------------------------------------------------------------- runs and evals
+def training_rows(rows: list[str], inits: list[float]) -> list[list[str]]:
+    """The overrides of one training per row (and initial focal, for a row with a camera)."""
+    unknown = [row for row in rows if row not in ROWS]
+    if not rows:
+        raise ValueError(f"ROWS: no row to train (one or more of {', '.join(ROWS)})")
+    if unknown:
+        raise ValueError(f"ROWS: unknown row(s) {unknown} (one of {', '.join(ROWS)})")
+    trainings = []
+    for row in rows:
+        if row in CAMERA_ROWS:
+            trainings += [
+                [f"model/intrinsics={row}", f"model.camera.initial_focal={init}"] for init in inits
+            ]
+        else:
+            trainings.append([f"model/intrinsics={row}"])
+    return trainings
+
+
+def zoom_knots_count(text: str) -> int:
+    """``ZOOM_KNOTS``: 0 (no zoom profile) or at least 2 knots."""
+    if not text.isdigit() or int(text) == 1:
+        raise argparse.ArgumentTypeError(
+            f"ZOOM_KNOTS: 0 (no zoom profile) or at least 2 knots, got {text!r}"
+        )
+    return int(text)
+
+
+def positive_count(text: str) -> int:
+    """``JOBS``: a whole number of at least 1."""
+    if not text.isdigit() or int(text) < 1:
+        raise argparse.ArgumentTypeError(f"JOBS: a whole number of at least 1, got {text!r}")
+    return int(text)
+
+
+def trained_runs(out: Path) -> list[Path]:
+    """Every training run under ``out`` (a directory with the training's ``metrics.json``)."""
+    skipped = {"eval", "eval_zoom", "colmap"}
+    return sorted(
+        path.parent
+        for path in out.glob("**/metrics.json")
+        if not skipped & set(path.relative_to(out).parts[:-1])
+    )
+
+
+def has_camera(run: Path) -> bool:
+    """Whether the run trained a row with a learnable camera per video."""
+    train = json.loads((run / "metrics.json").read_text())
+    overrides = parse_overrides(train.get("config", {}).get("overrides", []))
+    return overrides.get("model/intrinsics") in CAMERA_ROWS
+
+
+def eval_commands(out: Path, zoom_knots: int) -> list[tuple[list[str], Path]]:
+    """The ``endosfm3d.eval`` command lines still to run, each with the directory it writes:
+    every run's test protocol (a learnable camera calibrated on each test video from the
+    training's own wrong initial focal), and for a run with a camera, with ``zoom_knots`` > 0,
+    the same with a fitted zoom profile, whose per-frame focal the table's zoom columns report
+    (one focal per video has no correlation with the truth). Runs already evaluated are left
+    out."""
+    commands = []
+    for run in trained_runs(out):
+        base = [
+            sys.executable,
+            "-m",
+            "endosfm3d.eval",
+            f"ckpt_path='{run}/checkpoints/last.ckpt'",
+            "eval.calibration.initial_focal=prior",
+        ]
+        if not (run / "eval" / "metrics.json").is_file():
+            commands.append(([*base, f"hydra.run.dir='{run}/eval'"], run / "eval"))
+        profiled = zoom_eval(run / "eval" / "metrics.json").is_file()
+        if zoom_knots and has_camera(run) and not profiled:
+            zoom = [f"eval.calibration.zoom_knots={zoom_knots}", f"hydra.run.dir='{run}/eval_zoom'"]
+            commands.append(([*base, *zoom], run / "eval_zoom"))
+    return commands
+
+
+def run_evals(commands: list[tuple[list[str], Path]], jobs: int) -> None:
+    """Runs the evals, ``jobs`` side by side with one torch thread each (and each one's output
+    in ``DIR.log`` beside its directory), or one after the other on the console. Every eval
+    runs even when one fails; then the failed ones are named, and the exit is non-zero."""
+    import os
+    from concurrent.futures import ThreadPoolExecutor
+
+    def run(command: list[str], directory: Path) -> int:
+        if jobs == 1:
+            print(" ".join(command[1:]), flush=True)
+            return subprocess.run(command, stdin=subprocess.DEVNULL).returncode
+        log = directory.parent / f"{directory.name}.log"
+        print(f"{' '.join(command[1:])} > {log}", flush=True)
+        with open(log, "w") as output:
+            env = os.environ | {"OMP_NUM_THREADS": "1"}
+            return subprocess.run(
+                command, stdin=subprocess.DEVNULL, stdout=output, stderr=subprocess.STDOUT, env=env
+            ).returncode
+
+    with ThreadPoolExecutor(max_workers=jobs) as pool:
+        codes = list(pool.map(lambda item: run(*item), commands))
+    failed = [(directory, code) for (_, directory), code in zip(commands, codes) if code != 0]
+    if failed:
+        named = ", ".join(f"{directory} (exit {code})" for directory, code in failed)
+        raise SystemExit(f"{len(failed)} of {len(commands)} evals failed: {named}")
 
 
 # ---------------------------------------------------------------------------------- tables
@@ -422,15 +540,29 @@ def focal_tracking_r(series: dict) -> float:
 
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("command", choices=("render", "colmap", "table"))
-    parser.add_argument("out", type=Path)
+    parser.add_argument("command", choices=("rows", "render", "evaluate", "colmap", "table"))
+    parser.add_argument("out", type=Path, nargs="?", help="the benchmark's runs (not for rows)")
     parser.add_argument("--experiment", default="synthetic_bench")
-    parser.add_argument("--inits", default="0.533,1.025", help="COLMAP's initial f / W")
+    parser.add_argument("--inits", default="0.533,1.025", help="initial f / W")
+    parser.add_argument("--rows", default=",".join(ROWS), help="the intrinsics rows to train")
+    parser.add_argument("--zoom-knots", type=zoom_knots_count, default=4)
+    parser.add_argument("--jobs", type=positive_count, default=1, help="evals side by side")
     args = parser.parse_args(argv)
-    if args.command == "render":
+    inits = [float(v) for v in args.inits.split(",") if v]
+    if args.out is None and args.command != "rows":
+        parser.error(f"{args.command}: the benchmark's directory OUT is missing")
+    if args.command == "rows":
+        try:
+            trainings = training_rows([r for r in args.rows.split(",") if r], inits)
+        except ValueError as error:
+            parser.exit(2, f"{error}\n")
+        print("\n".join(" ".join(training) for training in trainings))
+    elif args.command == "evaluate":
+        run_evals(eval_commands(args.out, args.zoom_knots), args.jobs)
+    elif args.command == "render":
         benchmark_data(args.experiment)[0].prepare_data()
     elif args.command == "colmap":
-        run_colmap(args.out, args.experiment, [float(v) for v in args.inits.split(",") if v])
+        run_colmap(args.out, args.experiment, inits)
     else:
         write_tables(args.out, args.experiment)
 

@@ -1,8 +1,11 @@
 """The benchmark's tables (experiments/synthetic_bench.py): the identifiability table has one
 column per row label beside the exact-geometry figures, and no empty column when no row
-learned a camera; a learnable row's zoom columns come from its eval with a zoom profile."""
+learned a camera; a learnable row's zoom columns come from its eval with a zoom profile; the
+trainings and evals the benchmark script runs, with one definition of the rows with a camera."""
 
 import json
+import os
+import subprocess
 import sys
 from pathlib import Path
 from types import SimpleNamespace
@@ -117,3 +120,97 @@ def test_a_cache_of_another_configuration_is_computed_again(tmp_path, monkeypatc
     write_identifiability(tmp_path, "synthetic_bench", {})
     assert len(computed) == 2
     assert "| colon | 0.0200 | 12.0 | 4.00 |" in (tmp_path / "identifiability.md").read_text()
+
+
+def _trained(run: Path, *overrides: str) -> Path:
+    run.mkdir(parents=True)
+    (run / "metrics.json").write_text(json.dumps({"config": {"overrides": list(overrides)}}))
+    return run
+
+
+def test_a_row_with_a_camera_is_trained_from_each_initial_focal(capsys):
+    synthetic_bench.main(["rows", "--rows", "global,fixed", "--inits", "0.533,1.025"])
+    assert capsys.readouterr().out.splitlines() == [
+        "model/intrinsics=global model.camera.initial_focal=0.533",
+        "model/intrinsics=global model.camera.initial_focal=1.025",
+        "model/intrinsics=fixed",
+    ]
+    for bad in (
+        ["--rows", "fixed,zoomed"],
+        ["--rows", ""],
+        ["--zoom-knots", "1"],
+        ["--zoom-knots", "four"],
+        ["--jobs", "0"],
+    ):
+        try:
+            synthetic_bench.main(["rows", *bad])
+        except SystemExit as stop:
+            assert stop.code == 2
+        else:
+            raise AssertionError(f"{bad} was accepted")
+
+
+def test_every_run_is_evaluated_once_and_a_camera_row_again_with_a_zoom_profile(tmp_path):
+    uncalibrated = _trained(tmp_path / "0", "model/intrinsics=uncalibrated", "seed=0")
+    fixed = _trained(tmp_path / "1", "model/intrinsics=fixed", "seed=0")
+    _trained(tmp_path / "colmap" / "initial_focal=0.533")  # not a training run
+    _eval(fixed / "eval", {})  # evaluated before
+    commands = synthetic_bench.eval_commands(tmp_path, zoom_knots=4)
+    assert [directory for _, directory in commands] == [
+        uncalibrated / "eval",
+        uncalibrated / "eval_zoom",
+    ]
+    (plain, _), (zoom, _) = commands
+    assert plain[-1] == f"hydra.run.dir='{uncalibrated}/eval'"
+    assert "eval.calibration.zoom_knots=4" in zoom and zoom[-1].endswith("/eval_zoom'")
+    assert f"ckpt_path='{uncalibrated}/checkpoints/last.ckpt'" in plain
+    _eval(uncalibrated / "eval_zoom", {}, zoom_knots=4)
+    assert synthetic_bench.eval_commands(tmp_path, 4) == commands[:1]
+    assert synthetic_bench.eval_commands(tmp_path, zoom_knots=0) == commands[:1]
+
+
+def test_side_by_side_evals_all_run_and_the_failed_ones_are_named(tmp_path):
+    """One failing eval does not stop the others; each one's output is in its log."""
+
+    def command(code: str) -> list[str]:
+        return [sys.executable, "-c", code]
+
+    good, bad = tmp_path / "0" / "eval", tmp_path / "1" / "eval"
+    good.parent.mkdir()
+    bad.parent.mkdir()
+    commands = [
+        (command("import sys; print('bad'); sys.exit(3)"), bad),
+        (command(f"open({str(good.parent / 'done')!r}, 'w'); print('good')"), good),
+    ]
+    try:
+        synthetic_bench.run_evals(commands, jobs=2)
+    except SystemExit as stop:
+        assert str(stop) == f"1 of 2 evals failed: {bad} (exit 3)"
+    else:
+        raise AssertionError("a failed eval was not reported")
+    assert (good.parent / "done").is_file()
+    assert (bad.parent / "eval.log").read_text() == "bad\n"
+    assert (good.parent / "eval.log").read_text() == "good\n"
+
+
+def test_the_benchmark_script_refuses_a_bad_plan_before_any_training(tmp_path):
+    """An unknown row, a one-knot zoom profile or no lanes stop the script at once, with the
+    reason, before it renders or trains anything."""
+    script = Path(__file__).resolve().parents[1] / "experiments" / "synthetic_bench.sh"
+    for bad, reason in (
+        ({"ROWS": "fixed,zoomed"}, "unknown row(s) ['zoomed']"),
+        ({"ZOOM_KNOTS": "1"}, "at least 2 knots, got '1'"),
+        ({"JOBS": "0"}, "JOBS: a whole number of at least 1, got '0'"),
+    ):
+        out = tmp_path / "_".join(bad)
+        env = {**os.environ, "OUT": str(out), "PYTHON": sys.executable, **bad}
+        done = subprocess.run(
+            ["bash", str(script)],
+            env=env,
+            capture_output=True,
+            text=True,
+            timeout=120,
+            cwd=script.parents[1],
+        )
+        assert done.returncode == 2 and reason in done.stderr, (bad, done.stderr)
+        assert not out.exists()
