@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import subprocess
 import sys
@@ -208,7 +209,6 @@ def run_evals(commands: list[tuple[list[str], Path]], jobs: int) -> None:
     """Runs the evals, ``jobs`` side by side with one torch thread each (and each one's output
     in ``DIR.log`` beside its directory), or one after the other on the console. Every eval
     runs even when one fails; then the failed ones are named, and the exit is non-zero."""
-    import os
     from concurrent.futures import ThreadPoolExecutor
 
     def run(command: list[str], directory: Path) -> int:
@@ -548,7 +548,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--zoom-knots", type=zoom_knots_count, default=4)
     parser.add_argument("--jobs", type=positive_count, default=1, help="evals side by side")
     args = parser.parse_args(argv)
-    inits = [float(v) for v in args.inits.split(",") if v]
+    try:
+        inits = [float(v) for v in args.inits.split(",") if v]
+    except ValueError:
+        parser.error(f"INITS: comma-separated initial f / W, got {args.inits!r}")
     if args.out is None and args.command != "rows":
         parser.error(f"{args.command}: the benchmark's directory OUT is missing")
     if args.command == "rows":

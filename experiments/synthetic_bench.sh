@@ -34,10 +34,10 @@ export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 bench() { "$PYTHON" experiments/synthetic_bench.py "$@"; }
 
 # one training per row, seed and initial focal (synthetic_bench.py says which rows have a
-# camera to start from each initial focal, and refuses an unknown row, ZOOM_KNOTS or JOBS before
-# any training); the rows run in JOBS parallel lanes (row i in lane i mod JOBS), each a Hydra
-# multirun over the seeds with one torch thread (at these image sizes one process cannot keep
-# two cores busy)
+# camera to start from each initial focal, and refuses a bad ROWS, INITS, ZOOM_KNOTS or JOBS
+# before any training); the rows run in JOBS parallel lanes (row i in lane i mod JOBS), each a
+# Hydra multirun over the seeds with one torch thread (at these image sizes one process cannot
+# keep two cores busy)
 listed=$(bench rows --rows "$ROWS" --inits "$INITS" --zoom-knots "$ZOOM_KNOTS" --jobs "$JOBS")
 mapfile -t rows <<< "$listed"
 train_rows() {  # train_rows ROW...: the rows one after the other

@@ -141,6 +141,7 @@ def test_a_row_with_a_camera_is_trained_from_each_initial_focal(capsys):
         ["--zoom-knots", "1"],
         ["--zoom-knots", "four"],
         ["--jobs", "0"],
+        ["--inits", "0.533,1.25x"],
     ):
         try:
             synthetic_bench.main(["rows", *bad])
@@ -194,13 +195,14 @@ def test_side_by_side_evals_all_run_and_the_failed_ones_are_named(tmp_path):
 
 
 def test_the_benchmark_script_refuses_a_bad_plan_before_any_training(tmp_path):
-    """An unknown row, a one-knot zoom profile or no lanes stop the script at once, with the
-    reason, before it renders or trains anything."""
+    """An unknown row, a one-knot zoom profile, no lanes or an initial focal that is not a
+    number stop the script at once, with the reason, before it renders or trains anything."""
     script = Path(__file__).resolve().parents[1] / "experiments" / "synthetic_bench.sh"
     for bad, reason in (
         ({"ROWS": "fixed,zoomed"}, "unknown row(s) ['zoomed']"),
         ({"ZOOM_KNOTS": "1"}, "at least 2 knots, got '1'"),
         ({"JOBS": "0"}, "JOBS: a whole number of at least 1, got '0'"),
+        ({"INITS": "0.5x"}, "INITS: comma-separated initial f / W, got '0.5x'"),
     ):
         out = tmp_path / "_".join(bad)
         env = {**os.environ, "OUT": str(out), "PYTHON": sys.executable, **bad}
