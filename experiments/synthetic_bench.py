@@ -55,7 +55,7 @@ import torch
 from endosfm3d.calibration import focal_identifiability
 from endosfm3d.geometry import relative_pose
 from endosfm3d.metrics import focal_tracking
-from endosfm3d.table import parse_overrides
+from endosfm3d.table import recorded_overrides
 from endosfm3d.train import compose_config
 
 SCENES = ("colon", "abdomen", "colon-rotating")
@@ -175,8 +175,7 @@ def trained_runs(out: Path) -> list[Path]:
 
 def has_camera(run: Path) -> bool:
     """Whether the run trained a row with a learnable camera per video."""
-    train = json.loads((run / "metrics.json").read_text())
-    overrides = parse_overrides(train.get("config", {}).get("overrides", []))
+    overrides = recorded_overrides(json.loads((run / "metrics.json").read_text()))
     return overrides.get("model/intrinsics") in CAMERA_ROWS
 
 
@@ -237,8 +236,9 @@ def row_label(eval_path: Path) -> tuple[str, int | None]:
     results = json.loads(eval_path.read_text())
     if results.get("method") == "colmap":
         return f"COLMAP, {results['initial_focal']}", None
-    train = json.loads((eval_path.parent.parent / "metrics.json").read_text())
-    overrides = parse_overrides(train.get("config", {}).get("overrides", []))
+    overrides = recorded_overrides(
+        json.loads((eval_path.parent.parent / "metrics.json").read_text())
+    )
     label = ", ".join(overrides[k] for k in ROW_KEYS if k in overrides)
     seed = overrides.get("seed")
     return label, int(seed) if seed is not None else 0

@@ -233,6 +233,12 @@ def parse_overrides(overrides: list[str]) -> dict[str, str]:
     return parsed
 
 
+def recorded_overrides(train_results: dict) -> dict[str, str]:
+    """The command-line overrides a training ``metrics.json`` recorded, as a dict (empty when
+    it has none)."""
+    return parse_overrides(train_results.get("config", {}).get("overrides", []))
+
+
 def _ignored(key: str) -> bool:
     bare = key.lstrip("+~")
     return any(fnmatch.fnmatchcase(bare, pattern) for pattern in IGNORED_OVERRIDES)
@@ -380,7 +386,7 @@ def load_runs(
         else:
             train_results = results
             metrics = flatten_train_metrics(results, stage, path)
-        overrides = parse_overrides(train_results.get("config", {}).get("overrides", []))
+        overrides = recorded_overrides(train_results)
         seed = overrides.get("seed")
         seed = (
             int(seed)
