@@ -34,6 +34,14 @@ eval:
     # also fits a correction of that profile, piecewise linear between K knots
     # (endosfm3d.calibration.calibrate_video)
     zoom_knots: 0
+    # also fit one contrast exponent of the depth about its median, for a depth net whose
+    # depth is compressed or exaggerated (calibrate_video(fit_depth_contrast=); README)
+    fit_depth_contrast: false
+    # the frame gaps of the fitted pairs (null: the model's frame_ids), and whether a pair
+    # wider than one frame starts from the product of the consecutive pairs' motions instead
+    # of the pose net's own, trained on consecutive frames (README, "Gap 3 from chained motion")
+    gaps: null
+    compose_motion: false
   # which K turns the pose net's motion into the scored trajectory (a pose net in image units
   # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
   # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",

@@ -1,7 +1,7 @@
 """Is a synthetic-data checkpoint's depth good enough to calibrate against?
 
     python experiments/checkpoint_probe.py CKPT [--split val|train|test] [--gaps 1,3] [--every 7]
-        [--depth-panels PNG] [--far-profile]
+        [--depth-panels PNG] [--far-profile] [--refine-motion] [--fit-depth-contrast]
 
 Two tables for the checkpoint's own synthetic data (its run config's ``data``):
 
@@ -17,8 +17,9 @@ Two tables for the checkpoint's own synthetic data (its run config's ``data``):
   better than no motion points at the pose net;
 * **calibration**: :func:`endosfm3d.calibration.calibrate_video` on every fixed-K video of
   the split with the checkpoint's depth and motion, from 0.65x and from 1.25x the true focal:
-  the focal error reached and the identifiability report (tolerance, pair spread, pairs at
-  the search edge, determined or not).
+  the focal error reached, the depth contrast fitted with ``--fit-depth-contrast`` (1.00
+  without) and the identifiability report (tolerance, pair spread, pairs at the search edge,
+  determined or not).
 
 With ``--depth-panels PNG``, one row per scene (its first video's middle frame): the image,
 the true log depth, the median-scaled predicted log depth on the truth's colour range, and
@@ -529,6 +530,11 @@ def main() -> None:
         action="store_true",
         help="start the calibration's pair motions by direct alignment (MOTION_REFINEMENT)",
     )
+    parser.add_argument(
+        "--fit-depth-contrast",
+        action="store_true",
+        help="fit the depth's contrast too (calibrate_video(fit_depth_contrast=True))",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -562,8 +568,11 @@ def main() -> None:
     if args.skip_calibration:
         return
     print(f"\ncalibration of the fixed-K {args.split} videos (gaps {gaps or 'of the model'})")
-    print("| scene | start | f error | tolerance | pair spread | at edge | determined | time |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| scene | start | f error | depth contrast | tolerance | pair spread | at edge "
+        "| determined | time |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for video in videos:
         if video.config.intrinsics != "fixed":
             continue
@@ -578,12 +587,14 @@ def main() -> None:
                 factor * true_focal / width,
                 gaps=gaps,
                 refinement=MOTION_REFINEMENT if args.refine_motion else None,
+                fit_depth_contrast=args.fit_depth_contrast,
             )
             report = fit.identifiability
             error = 100 * (float(fit.K[0, 0]) / true_focal - 1)
             print(
                 f"| {scene_label(video.config)} | {factor:.2f}x | {error:+.1f} % | "
-                f"{report.focal_tolerance:.1f} % | {report.pair_spread:.1f} % | "
+                f"{fit.depth_contrast:.2f} | {report.focal_tolerance:.1f} % | "
+                f"{report.pair_spread:.1f} % | "
                 f"{report.pairs_at_edge}/{report.num_fitted_pairs} | {report.determined} | "
                 f"{time.perf_counter() - start:.0f} s |",
                 flush=True,

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import json
 import math
+import re
+from pathlib import Path
 
 import pytest
 import torch
@@ -15,7 +17,7 @@ from calibration_oracles import (
     ObservedMotion,
     render_clean,
 )
-from config_helpers import compose_train
+from config_helpers import CONF_DIR, compose_train
 from hydra.utils import instantiate
 
 from endosfm3d.batch import Batch
@@ -23,6 +25,7 @@ from endosfm3d.calibration import (
     MOTION_REFINEMENT,
     IdentifiabilityReport,
     calibrate_video,
+    chain_motions,
     focal_identifiability,
     frame_zoom,
     profile_minima,
@@ -291,6 +294,39 @@ def test_direct_alignment_rescues_the_calibration_from_a_pose_net_that_learned_n
     assert spread[True] < 0.5 * spread[False], spread
 
 
+def test_chained_consecutive_motions_are_the_wide_pairs_motions():
+    from endosfm3d.geometry import pose_from_axis_angle
+
+    generator = torch.Generator().manual_seed(0)
+    poses = pose_from_axis_angle(
+        0.2 * torch.randn(8, 3, generator=generator, dtype=torch.float64),
+        torch.randn(8, 3, generator=generator, dtype=torch.float64),
+    )
+    # steps[k]: frame k's camera into frame k + 1's (the pair (k, k + 1), target k)
+    steps = torch.stack([relative_pose(poses[k + 1], poses[k]) for k in range(7)])
+    pairs = [(0, 3), (2, 7), (4, 5), (0, 7)]
+    expected = torch.stack([relative_pose(poses[b], poses[a]) for a, b in pairs])
+    torch.testing.assert_close(chain_motions(steps, pairs), expected)
+    for bad in [(3, 3), (5, 2), (0, 8)]:
+        with pytest.raises(ValueError, match=re.escape(f"pair {bad}")):
+            chain_motions(steps, [bad])
+
+
+def test_a_calibration_from_chained_motions_recovers_the_focal_at_a_wide_gap():
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        ObservedMotion(sequence, true * 1.3),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    fit = calibrate_video(
+        model, sequence.images, true * 1.3, gaps=[1, 3], max_pairs=16, compose_motion=True
+    )
+    error = float(fit.K[0, 0]) / (true * 80) - 1
+    assert abs(error) < 0.02, f"focal {100 * error:+.1f} % off"
+
+
 def test_zoom_profile_basis_interpolates_between_evenly_spaced_knots():
     basis = zoom_profile_basis(7, 3)
     assert basis.shape == (7, 3)
@@ -360,6 +396,34 @@ def test_a_wrong_depth_map_makes_the_calibration_not_determined():
     assert report.pair_spread > 20
     assert "pairs disagree" in report.message
     assert report.to_dict()["pair_spread"] == pytest.approx(report.pair_spread)
+    assert fit.depth_contrast == 1.0  # not fitted unless asked
+
+
+def test_a_fitted_depth_contrast_undoes_a_compressed_depth_and_leaves_an_exact_one():
+    # depth^0.5 about its median biases the focal (+18.7 % from 1.3x without the contrast,
+    # measured with experiments/calibration_wrong_depth.py); the fitted contrast should be the
+    # inverse exponent, 2, and the focal right again. With exact depth it must stay at 1.
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    fits = {}
+    for name, depth in (
+        ("exact", GroundTruthDepth(sequence)),
+        ("compressed", DistortedDepth(sequence, exponent=0.5)),
+    ):
+        model = SfMLitModule(
+            depth,
+            ObservedMotion(sequence, true * 1.3),
+            objective=Objective({"photometric": PhotometricReprojection()}),
+        ).eval()
+        fits[name] = calibrate_video(
+            model, sequence.images, true * 1.3, gaps=[1, 3], max_pairs=16, fit_depth_contrast=True
+        )
+    assert fits["exact"].depth_contrast == pytest.approx(1.0, abs=0.05)
+    assert fits["compressed"].depth_contrast == pytest.approx(2.0, rel=0.15)
+    for name, fit in fits.items():
+        error = float(fit.K[0, 0]) / (true * 80) - 1
+        assert abs(error) < 0.03, f"{name}: focal {100 * error:+.1f} % off"
+    assert fits["compressed"].to_dict()["depth_contrast"] == fits["compressed"].depth_contrast
 
 
 def _geometry_report(determined: bool = True) -> IdentifiabilityReport:
@@ -563,7 +627,10 @@ def test_a_pooling_round_writes_and_records_every_camera_s_decision(tmp_path, mo
     # camera id -> (the fit's f / W, its report); frames carry the camera id
     outcomes = {0: (0.7, measured), 1: (0.66, measured), 2: (1.5, forward), 3: (0.9, disagreeing)}
 
+    seen_options = []
+
     def fake_calibration(model, frames, initial_focal, **options):
+        seen_options.append(options)
         focal, report = outcomes[int(frames[0, 0, 0, 0])]
         K = torch.tensor([[focal * 80, 0.0, 40.0], [0.0, focal * 80, 32.0], [0.0, 0.0, 1.0]])
         return SimpleNamespace(K=K, identifiability=report)
@@ -591,9 +658,12 @@ def test_a_pooling_round_writes_and_records_every_camera_s_decision(tmp_path, mo
         default_root_dir=str(tmp_path),
     )
     model = Model()
-    callback = rounds_module.CameraCalibration(start=0.0, undetermined="pool", max_change=1.25)
+    callback = rounds_module.CameraCalibration(
+        start=0.0, undetermined="pool", max_change=1.25, fit_depth_contrast=True
+    )
     with caplog.at_level("INFO", logger=rounds_module.__name__):
         callback.on_train_epoch_end(trainer, model)
+    assert [options["fit_depth_contrast"] for options in seen_options] == [True] * 4
     cameras = json.loads((tmp_path / "calibration.json").read_text())[0]["cameras"]
     assert [cameras[str(c)]["update"] for c in range(4)] == [
         "measured",
@@ -612,3 +682,66 @@ def test_a_pooling_round_writes_and_records_every_camera_s_decision(tmp_path, mo
     assert model.logged["train/camera_focal_err"] == pytest.approx(
         100 * 3 * (1 - 0.66 / 0.7) / 4, rel=1e-4
     )
+
+
+def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypatch):
+    from omegaconf import OmegaConf
+
+    import endosfm3d.calibration as calibration_module
+    from endosfm3d.eval import calibrate_trajectory
+    from endosfm3d.recon.predictor import NetworkPredictor
+    from endosfm3d.reconstruct import ReconstructConfig, options_from_config
+
+    calls = []
+
+    def recording_fit(model, frames, initial_focal, **options):
+        calls.append((initial_focal, options))
+        return "fit"
+
+    monkeypatch.setattr(calibration_module, "calibrate_video", recording_fit)
+    frames = torch.zeros(4, 3, 8, 10)
+    predictor = NetworkPredictor.__new__(NetworkPredictor)
+    predictor.model, predictor.device = None, torch.device("cpu")
+    for contrast, gaps, compose in ((False, None, False), (True, [1, 3], True)):
+        ev = OmegaConf.create(
+            {
+                "calibration": {
+                    "initial_focal": 0.7,
+                    "zoom_knots": 0,
+                    "fit_depth_contrast": contrast,
+                    "gaps": gaps,
+                    "compose_motion": compose,
+                }
+            }
+        )
+        assert calibrate_trajectory(None, frames, ev) == ("fit", 0.7)
+        assert predictor.calibrate(frames, 0.7, 0, contrast, gaps, compose) == "fit"
+        for _, options in calls[-2:]:
+            assert options["fit_depth_contrast"] is contrast
+            assert options["gaps"] == gaps and options["compose_motion"] is compose
+    assert len(calls) == 4
+    # the eval config's defaults, and reconstruct's options by their names on the command line
+    defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
+    assert defaults.fit_depth_contrast is False and defaults.compose_motion is False
+    assert defaults.gaps is None
+    cfg = OmegaConf.merge(
+        OmegaConf.structured(ReconstructConfig),
+        OmegaConf.from_dotlist(
+            [
+                "input=v.mp4",
+                "ckpt_path=m.ckpt",
+                "out=o",
+                "calibration_fit_depth_contrast=true",
+                "calibration_gaps=[1,3]",
+                "calibration_compose_motion=true",
+            ]
+        ),
+    )
+    options = options_from_config(cfg, None)
+    assert options.calibration_fit_depth_contrast is True
+    assert list(options.calibration_gaps) == [1, 3] and options.calibration_compose_motion
+    # a gap below 1 is refused with the option named, before any fit
+    ev.calibration.gaps = [0, 3]
+    with pytest.raises(ValueError, match=re.escape("eval.calibration.gaps=[0, 3]")):
+        calibrate_trajectory(None, frames, ev)
+    assert len(calls) == 4

@@ -385,6 +385,9 @@ class VideoCalibration:
             (:meth:`IdentifiabilityReport.with_pair_fits`).
         pair_focals: the best focal length (pixels) of every fitted pair on its own, from the
             profile search.
+        depth_contrast: with ``fit_depth_contrast``, the exponent fitted on the depth about
+            its median (1: the network's depth as it is; 2: its log contrast doubled); 1.0
+            without.
     """
 
     K: Tensor
@@ -396,6 +399,7 @@ class VideoCalibration:
     identifiability: IdentifiabilityReport
     profile: list[tuple[float, float]]
     pair_focals: list[float]
+    depth_contrast: float = 1.0
 
     def to_dict(self) -> dict:
         return {
@@ -407,6 +411,7 @@ class VideoCalibration:
             "steps": self.steps,
             "profile": [list(p) for p in self.profile],
             "pair_focals": list(self.pair_focals),
+            "depth_contrast": self.depth_contrast,
             "identifiability": self.identifiability.to_dict(),
         }
 
@@ -440,6 +445,25 @@ def _frozen_predictions(
     return depths, torch.cat(axis_angles), torch.cat(translations), torch.cat(zooms)
 
 
+def chain_motions(steps: Tensor, pairs: Sequence[tuple[int, int]]) -> Tensor:
+    """The motion (P, 4, 4) of each pair (a, b), a < b, as the product of the consecutive ones.
+
+    Args:
+        steps: (N - 1, 4, 4), ``steps[k]`` maps points from frame k's camera into frame
+            k + 1's (``T_source_from_target`` of the pair (k, k + 1)).
+        pairs: (a, b) frame pairs, ``0 <= a < b <= N - 1``.
+    """
+    chained = []
+    for a, b in pairs:
+        if not 0 <= a < b <= len(steps):
+            raise ValueError(f"pair ({a}, {b}) is not a < b within {len(steps) + 1} frames")
+        T = steps[a]
+        for k in range(a + 1, b):
+            T = steps[k] @ T
+        chained.append(T)
+    return torch.stack(chained)
+
+
 def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) -> Tensor:
     """Per-frame log zoom (N,) integrated from the consecutive pairs' relative zoom, mean 0.
 
@@ -453,6 +477,23 @@ def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) 
             steps[b] = z
     profile = torch.cumsum(steps, 0)
     return profile - profile.mean()
+
+
+def check_gaps(gaps: Sequence[int] | None, key: str) -> None:
+    """``gaps`` of :func:`calibrate_video`: None (the model's) or frame gaps, each an integer
+    of at least 1.
+
+    Raises:
+        ValueError: naming ``key``, the option the value came from.
+    """
+    if gaps is None:
+        return
+    values = list(gaps)
+    if not values or any(isinstance(g, bool) or not isinstance(g, int) or g < 1 for g in values):
+        raise ValueError(
+            f"{key}={values}; expected null (the model's frame gaps) or a list of frame gaps, "
+            "each an integer of at least 1"
+        )
 
 
 def check_zoom_knots(zoom_knots: int, key: str, num_frames: int | None = None) -> None:
@@ -550,6 +591,8 @@ def calibrate_video(
     max_edge_fraction: float = DEFAULT_MAX_EDGE_FRACTION,
     refinement: MotionRefinement | None = None,
     zoom_knots: int = 0,
+    fit_depth_contrast: bool = False,
+    compose_motion: bool = False,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -595,6 +638,16 @@ def calibrate_video(
             (default) starts from the pose net's motion.
         zoom_knots: 0 (default: the zoom profile as the networks give it) or the number of
             knots of the fitted profile correction.
+        fit_depth_contrast: fit, with the motion in every stage, one exponent ``c`` for the
+            video that turns each depth map into ``median * (depth / median) ** c``: for a
+            depth net whose depth is compressed or exaggerated about the right median, which
+            biases f. It undoes depth^0.5 and depth^2 on exact synthetic geometry, but not the
+            benchmark's trained depth, whose error is not one of contrast (README, "A depth
+            with the wrong contrast"), so it is off by default.
+        compose_motion: start the motion of a pair wider than one frame from the product of
+            the consecutive pairs' motions between its frames (:func:`chain_motions`) rather
+            than from the pose net's own prediction for the pair, which was trained on
+            consecutive frames (README, "Gap 3 from chained motion"). Off by default.
     """
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -604,6 +657,7 @@ def calibrate_video(
     from endosfm3d.losses import masked_mean, photometric_error
 
     n, _, height, width = frames.shape
+    check_gaps(gaps, "gaps")
     gaps = sorted({abs(o) for o in model.frame_ids if o != 0}) if gaps is None else list(gaps)
     consecutive = [(a, a + 1) for a in range(n - 1)]
     fitted = [(a, a + g) for g in gaps for a in range(n - g)]
@@ -641,7 +695,19 @@ def calibrate_video(
         correction = hats @ knots
         return head_zoom + correction - correction.mean()
 
-    axis_angle, translation = axis_angle[len(consecutive) :], translation[len(consecutive) :]
+    if compose_motion:
+        # a pair wider than the pose net's training gap starts from the product of the
+        # consecutive pairs' motions between its frames
+        steps_T = pose_from_axis_angle(
+            axis_angle[: len(consecutive)], translation[: len(consecutive)]
+        )
+        composed = chain_motions(steps_T, fitted)
+        axis_angle, translation = (
+            rotation_matrix_to_axis_angle(composed[:, :3, :3]),
+            composed[:, :3, 3],
+        )
+    else:
+        axis_angle, translation = axis_angle[len(consecutive) :], translation[len(consecutive) :]
     first = torch.tensor([a for a, _ in fitted], device=device)
     second = torch.tensor([b for _, b in fitted], device=device)
     # every pair warps its later frame into the earlier one (the earlier is the target)
@@ -682,9 +748,26 @@ def calibrate_video(
         return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
 
     masks: dict[float, Tensor] = {}
+    # fit_depth_contrast: every target depth becomes median * (depth / median) ** contrast,
+    # one contrast for the video, its median (the scale the motion is fitted at) kept
+    log_contrast = torch.zeros((), device=device, requires_grad=fit_depth_contrast)
+    medians = {
+        scale: torch.stack(
+            [d[d > 0].median() if bool((d > 0).any()) else d.new_ones(()) for d in depth]
+        ).view(-1, 1, 1, 1)
+        for scale, (_, _, depth) in levels.items()
+    }
+
+    def contrasted(depth: Tensor, scale: float) -> Tensor:
+        if not fit_depth_contrast:
+            return depth
+        median = medians[scale]
+        exponent = log_contrast.exp()
+        return torch.where(depth > 0, median * (depth.clamp_min(1e-6) / median) ** exponent, depth)
 
     def error_at(log_focal: Tensor, scale: float) -> Tensor:
         target, source, depth = levels[scale]
+        depth = contrasted(depth, scale)
         T, K_t, K_s = geometry(log_focal, scale)
         warped, _ = warp_image(source, depth, T, K_t, K_s)
         return photometric_error(warped, target, ssim_alpha)
@@ -722,23 +805,33 @@ def calibrate_video(
             return float(masked_mean(error, masks[scale])), per_pair.cpu()
 
     def motion_only() -> list:
-        return [{"params": [rot, trans], "lr": motion_lr}]
+        contrast = [{"params": [log_contrast], "lr": lr}] if fit_depth_contrast else []
+        return [{"params": [rot, trans], "lr": motion_lr}, *contrast]
 
     start = torch.tensor(math.log(initial_focal), device=device)
     with torch.no_grad():
         loss_first = float(loss_at(start))
     descend(motion_only(), start, motion_steps, 0.5)
-    fitted_motion = (rot.detach().clone(), trans.detach().clone())
+    fitted_motion = (rot.detach().clone(), trans.detach().clone(), log_contrast.detach().clone())
     profile, pair_profiles = [], []
     for factor in search:
         with torch.no_grad():
             rot.copy_(fitted_motion[0])
             trans.copy_(fitted_motion[1])
+            log_contrast.copy_(fitted_motion[2])
         candidate = torch.tensor(math.log(initial_focal * factor), device=device)
         value, per_pair = descend(motion_only(), candidate, search_steps, 0.5)
-        profile.append((value, float(candidate), rot.detach().clone(), trans.detach().clone()))
+        profile.append(
+            (
+                value,
+                float(candidate),
+                rot.detach().clone(),
+                trans.detach().clone(),
+                log_contrast.detach().clone(),
+            )
+        )
         pair_profiles.append(per_pair)
-    _, best, best_rot, best_trans = min(profile, key=lambda entry: entry[0])
+    _, best, best_rot, best_trans, best_contrast = min(profile, key=lambda entry: entry[0])
     order = sorted(range(len(profile)), key=lambda k: profile[k][1])
     pair_log_focal, pair_at_edge = profile_minima(
         torch.tensor([profile[k][1] for k in order], dtype=torch.float64),
@@ -747,6 +840,7 @@ def calibrate_video(
     with torch.no_grad():
         rot.copy_(best_rot)
         trans.copy_(best_trans)
+        log_contrast.copy_(best_contrast)
     log_focal = torch.tensor(best, device=device, requires_grad=True)
     loss_last, _ = descend(
         [{"params": [log_focal, knots], "lr": lr}, *motion_only()], log_focal, steps, 1.0
@@ -754,13 +848,14 @@ def calibrate_video(
     with torch.no_grad():
         T, K_t, K_s = geometry(log_focal, 1.0)
         K = K_of(log_focal)
+        fitted_depth = contrasted(levels[1.0][2], 1.0)
     widest = [i for i, (a, b) in enumerate(fitted) if b - a == max(gaps)]
     # a dozen pairs spread over the video measure it as well as all of them, much faster
     chosen = [
         widest[round(k)] for k in torch.linspace(0, len(widest) - 1, min(12, len(widest))).tolist()
     ]
     report = focal_identifiability(
-        [depths[first[i], 0] for i in chosen],
+        [fitted_depth[i, 0] for i in chosen],
         [T[i] for i in chosen],
         [K_t[i] for i in chosen],
         [K_s[i] for i in chosen],
@@ -780,6 +875,7 @@ def calibrate_video(
         loss_last=loss_last,
         steps=motion_steps + len(search) * search_steps + steps,
         identifiability=report,
-        profile=[(math.exp(c), value) for value, c, _, _ in profile],
+        profile=[(math.exp(c), value) for value, c, *_ in profile],
         pair_focals=(pair_log_focal.exp() * width).tolist(),
+        depth_contrast=float(log_contrast.detach().exp()),
     )

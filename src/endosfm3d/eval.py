@@ -263,11 +263,22 @@ def calibrate_trajectory(
     """The test-time calibration of a learnable camera on one trajectory's frames
     (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`),
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
-    from endosfm3d.calibration import calibrate_video, starting_focal
+    from endosfm3d.calibration import calibrate_video, check_gaps, starting_focal
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
-    zoom_knots = ev.calibration.get("zoom_knots", 0)
-    return calibrate_video(model, frames, start, zoom_knots=zoom_knots), start
+    gaps = ev.calibration.get("gaps")
+    gaps = None if gaps is None else list(gaps)
+    check_gaps(gaps, "eval.calibration.gaps")
+    fit = calibrate_video(
+        model,
+        frames,
+        start,
+        gaps=gaps,
+        zoom_knots=ev.calibration.get("zoom_knots", 0),
+        fit_depth_contrast=bool(ev.calibration.get("fit_depth_contrast", False)),
+        compose_motion=bool(ev.calibration.get("compose_motion", False)),
+    )
+    return fit, start
 
 
 def calibrated_intrinsics(fit: VideoCalibration) -> torch.Tensor:

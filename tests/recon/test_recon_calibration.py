@@ -159,6 +159,17 @@ def test_a_zoom_profile_of_one_knot_is_refused_before_any_work(forward_video, tm
     assert not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("gaps", [[0, 3], [], [1.5]])
+def test_calibration_gaps_below_one_or_not_integers_are_refused_before_any_work(
+    forward_video, tmp_path, gaps
+):
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    with pytest.raises(ValueError, match=r"calibration_gaps=.*expected null"):
+        reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(calibration_gaps=gaps))
+    assert not (tmp_path / "out").exists()
+
+
 def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(
     tmp_path_factory, tmp_path
 ):

@@ -45,7 +45,7 @@ class CameraCalibration(L.Callback):
             their depth and motion say anything about f.
         every_n_epochs: later rounds every this many epochs.
         search: focal factors of each round's profile search around the current focal.
-        max_pairs, motion_steps, search_steps, steps: see
+        max_pairs, motion_steps, search_steps, steps, fit_depth_contrast: see
             :func:`~endosfm3d.calibration.calibrate_video`.
         max_change: a round changes a camera's focal by at most this factor (either way),
             so that one poor fit early in training cannot throw the camera far off.
@@ -75,6 +75,7 @@ class CameraCalibration(L.Callback):
         motion_steps: int = 20,
         search_steps: int = 6,
         steps: int = 30,
+        fit_depth_contrast: bool = False,
         max_change: float = 1.25,
         update: str = "determined",
         undetermined: str = "keep",
@@ -97,6 +98,7 @@ class CameraCalibration(L.Callback):
             motion_steps=motion_steps,
             search_steps=search_steps,
             steps=steps,
+            fit_depth_contrast=fit_depth_contrast,
         )
         self.max_change = max_change
         self.dirpath = dirpath

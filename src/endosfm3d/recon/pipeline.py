@@ -63,7 +63,12 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from endosfm3d.calibration import IdentifiabilityReport, check_zoom_knots, focal_identifiability
+from endosfm3d.calibration import (
+    IdentifiabilityReport,
+    check_gaps,
+    check_zoom_knots,
+    focal_identifiability,
+)
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH, invert_pose, scale_intrinsics
@@ -144,6 +149,12 @@ class ReconstructOptions:
         calibration_zoom_knots: a zooming video's per-frame focal (``intrinsics.json``): 0
             takes the zoom head's relative zoom (none without one), K >= 2 also fits a
             piecewise-linear correction between K knots (``calibrate_video(zoom_knots=)``).
+        calibration_fit_depth_contrast: also fit one contrast exponent of the depth
+            (``calibrate_video(fit_depth_contrast=)``), for a depth net whose depth is
+            compressed or exaggerated about the right median.
+        calibration_gaps: the frame gaps of the fitted pairs (None: the model's frame gaps).
+        calibration_compose_motion: a pair wider than one frame starts from the product of the
+            consecutive pairs' motions (``calibrate_video(compose_motion=)``).
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -186,6 +197,9 @@ class ReconstructOptions:
     calibration_frames: int = 60
     calibration_undetermined: str = "keep"
     calibration_zoom_knots: int = 0
+    calibration_fit_depth_contrast: bool = False
+    calibration_gaps: Sequence[int] | None = None
+    calibration_compose_motion: bool = False
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -303,6 +317,7 @@ def check_options(
             f"{CALIBRATION_UNDETERMINED}"
         )
     check_zoom_knots(options.calibration_zoom_knots, "calibration_zoom_knots")
+    check_gaps(options.calibration_gaps, "calibration_gaps")
     if options.mesh:
         require_open3d()
 
@@ -378,7 +393,12 @@ def reconstruct(
             first = (len(indices) - count) // 2
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
             calibration = predictor.calibrate(
-                frames, options.calibration_initial_focal, options.calibration_zoom_knots
+                frames,
+                options.calibration_initial_focal,
+                options.calibration_zoom_knots,
+                options.calibration_fit_depth_contrast,
+                options.calibration_gaps,
+                options.calibration_compose_motion,
             )
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"
