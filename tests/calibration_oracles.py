@@ -116,3 +116,14 @@ class NoMotion(nn.Module):
         zeros = a.new_zeros(a.shape[0], 3)
         eye = torch.eye(3, dtype=a.dtype, device=a.device)
         return PoseIntrinsicsOutput(zeros, zeros, eye.repeat(a.shape[0], 1, 1))
+
+
+class ConsecutiveOnlyMotion(ObservedMotion):
+    """A pose net trained on consecutive frames only: the true motion for a pair one frame
+    apart, none for a wider pair (a gap it never saw)."""
+
+    def forward(self, a, b):
+        out = super().forward(a, b)
+        i, j = frame_index(self.sequence, a), frame_index(self.sequence, b)
+        seen = ((j - i).abs() <= 1).to(out.axis_angle.dtype)[:, None]
+        return PoseIntrinsicsOutput(out.axis_angle * seen, out.translation * seen, out.K)

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 import torch
 from calibration_oracles import (
+    ConsecutiveOnlyMotion,
     DistortedDepth,
     GroundTruthDepth,
     NoMotion,
@@ -28,6 +29,7 @@ from endosfm3d.calibration import (
     chain_motions,
     focal_identifiability,
     frame_zoom,
+    parse_gaps,
     profile_minima,
     zoom_profile_basis,
 )
@@ -312,19 +314,26 @@ def test_chained_consecutive_motions_are_the_wide_pairs_motions():
             chain_motions(steps, [bad])
 
 
-def test_a_calibration_from_chained_motions_recovers_the_focal_at_a_wide_gap():
+def test_chained_motion_rescues_a_wide_gap_that_the_pose_net_never_saw():
+    # the pose net knows consecutive pairs only (no motion for gap 3): from its own guess the
+    # gap-3 fit fails (measured +258 %); from the product of the consecutive motions it is
+    # right (+0.9 %) and a measurement
     sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
     model = SfMLitModule(
         GroundTruthDepth(sequence),
-        ObservedMotion(sequence, true * 1.3),
+        ConsecutiveOnlyMotion(sequence, true * 1.3),
         objective=Objective({"photometric": PhotometricReprojection()}),
     ).eval()
-    fit = calibrate_video(
-        model, sequence.images, true * 1.3, gaps=[1, 3], max_pairs=16, compose_motion=True
-    )
-    error = float(fit.K[0, 0]) / (true * 80) - 1
-    assert abs(error) < 0.02, f"focal {100 * error:+.1f} % off"
+    errors = {}
+    for compose in (False, True):
+        fit = calibrate_video(
+            model, sequence.images, true * 1.3, gaps=[3], max_pairs=16, compose_motion=compose
+        )
+        errors[compose] = float(fit.K[0, 0]) / (true * 80) - 1
+    assert abs(errors[True]) < 0.02, f"chained: focal {100 * errors[True]:+.1f} % off"
+    assert fit.identifiability.determined, fit.identifiability.message
+    assert abs(errors[False]) > 0.2, f"the pose net's own guess: {100 * errors[False]:+.1f} %"
 
 
 def test_zoom_profile_basis_interpolates_between_evenly_spaced_knots():
@@ -367,7 +376,7 @@ def test_a_fitted_zoom_profile_tracks_the_zoom_the_networks_do_not_give(motion):
     assert float((tracked / true - 1).abs().mean()) < 0.03
 
 
-def test_a_zoom_profile_of_one_knot_is_refused():
+def test_a_zoom_profile_of_one_knot_or_a_gap_the_video_cannot_hold_is_refused():
     sequence = render_clean("colon", "rotating", seed=5, frames=4)
     model = SfMLitModule(
         GroundTruthDepth(sequence),
@@ -376,6 +385,21 @@ def test_a_zoom_profile_of_one_knot_is_refused():
     ).eval()
     with pytest.raises(ValueError, match="zoom_knots=1"):
         calibrate_video(model, sequence.images, 0.8, zoom_knots=1)
+    with pytest.raises(
+        ValueError, match=re.escape("4 frames: too few for frame pairs at gaps [1, 4]")
+    ):
+        calibrate_video(model, sequence.images, 0.8, gaps=[1, 4])
+
+
+def test_frame_gaps_are_integers_of_at_least_one_sorted_and_each_once():
+    import numpy as np
+
+    assert parse_gaps(None, "gaps") is None
+    assert parse_gaps([3, 1, 3], "gaps") == [1, 3]
+    assert parse_gaps((np.int64(2),), "gaps") == [2]
+    for bad in (3, "13", [], [0], [1, -2], [1.5], [True]):
+        with pytest.raises(ValueError, match=re.escape(f"eval.calibration.gaps={bad!r}")):
+            parse_gaps(bad, "eval.calibration.gaps")
 
 
 def test_a_wrong_depth_map_makes_the_calibration_not_determined():

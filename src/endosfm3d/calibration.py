@@ -23,6 +23,7 @@ tolerance exceeds ``max_tolerance`` (%).
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, replace
 
@@ -445,21 +446,21 @@ def _frozen_predictions(
     return depths, torch.cat(axis_angles), torch.cat(translations), torch.cat(zooms)
 
 
-def chain_motions(steps: Tensor, pairs: Sequence[tuple[int, int]]) -> Tensor:
+def chain_motions(consecutive: Tensor, pairs: Sequence[tuple[int, int]]) -> Tensor:
     """The motion (P, 4, 4) of each pair (a, b), a < b, as the product of the consecutive ones.
 
     Args:
-        steps: (N - 1, 4, 4), ``steps[k]`` maps points from frame k's camera into frame
-            k + 1's (``T_source_from_target`` of the pair (k, k + 1)).
+        consecutive: (N - 1, 4, 4), ``consecutive[k]`` maps points from frame k's camera into
+            frame k + 1's (``T_source_from_target`` of the pair (k, k + 1)).
         pairs: (a, b) frame pairs, ``0 <= a < b <= N - 1``.
     """
     chained = []
     for a, b in pairs:
-        if not 0 <= a < b <= len(steps):
-            raise ValueError(f"pair ({a}, {b}) is not a < b within {len(steps) + 1} frames")
-        T = steps[a]
+        if not 0 <= a < b <= len(consecutive):
+            raise ValueError(f"pair ({a}, {b}) is not a < b within {len(consecutive) + 1} frames")
+        T = consecutive[a]
         for k in range(a + 1, b):
-            T = steps[k] @ T
+            T = consecutive[k] @ T
         chained.append(T)
     return torch.stack(chained)
 
@@ -479,21 +480,33 @@ def frame_zoom(num_frames: int, pairs: list[tuple[int, int]], log_zoom: Tensor) 
     return profile - profile.mean()
 
 
-def check_gaps(gaps: Sequence[int] | None, key: str) -> None:
-    """``gaps`` of :func:`calibrate_video`: None (the model's) or frame gaps, each an integer
-    of at least 1.
+def parse_gaps(gaps, key: str) -> list[int] | None:
+    """``gaps`` of :func:`calibrate_video` as an option gives them: None (the model's frame
+    gaps) or a list of frame gaps, each an integer of at least 1; returned sorted, each once.
 
     Raises:
         ValueError: naming ``key``, the option the value came from.
     """
     if gaps is None:
-        return
-    values = list(gaps)
-    if not values or any(isinstance(g, bool) or not isinstance(g, int) or g < 1 for g in values):
-        raise ValueError(
-            f"{key}={values}; expected null (the model's frame gaps) or a list of frame gaps, "
-            "each an integer of at least 1"
-        )
+        return None
+    problem = (
+        f"{key}={gaps!r}; expected null (the model's frame gaps) or a list of frame gaps, "
+        "each an integer of at least 1"
+    )
+    if isinstance(gaps, (str, bytes)) or not hasattr(gaps, "__iter__"):
+        raise ValueError(problem)
+    values = []
+    for gap in gaps:
+        try:
+            value = operator.index(gap) if not isinstance(gap, bool) else 0
+        except TypeError:
+            raise ValueError(problem) from None
+        if value < 1:
+            raise ValueError(problem)
+        values.append(value)
+    if not values:
+        raise ValueError(problem)
+    return sorted(set(values))
 
 
 def check_zoom_knots(zoom_knots: int, key: str, num_frames: int | None = None) -> None:
@@ -628,7 +641,8 @@ def calibrate_video(
         initial_focal: f / W to start from (a field-of-view prior, or the model's camera).
         gaps: frame gaps of the pairs (default: those of the model's ``frame_ids``).
         motion_steps, search, search_steps, steps: the three stages above.
-        lr, motion_lr: Adam learning rates of the log focal and of the image-unit motion.
+        lr, motion_lr: Adam learning rates of the log focal (and of the depth's contrast)
+            and of the image-unit motion.
         max_pairs: at most this many pairs, spread evenly over the video, enter the fit.
         batch_size: frames per network call.
         threshold_px, max_tolerance: see :func:`focal_identifiability`.
@@ -638,16 +652,18 @@ def calibrate_video(
             (default) starts from the pose net's motion.
         zoom_knots: 0 (default: the zoom profile as the networks give it) or the number of
             knots of the fitted profile correction.
-        fit_depth_contrast: fit, with the motion in every stage, one exponent ``c`` for the
-            video that turns each depth map into ``median * (depth / median) ** c``: for a
-            depth net whose depth is compressed or exaggerated about the right median, which
-            biases f. It undoes depth^0.5 and depth^2 on exact synthetic geometry, but not the
-            benchmark's trained depth, whose error is not one of contrast (README, "A depth
-            with the wrong contrast"), so it is off by default.
+        fit_depth_contrast: fit, with the motion in stages 1-3 (learning rate ``lr``), one
+            exponent ``c`` for the video that turns each depth map into
+            ``median * (depth / median) ** c``: for a depth net whose depth is compressed or
+            exaggerated about the right median, which biases f. It undoes depth^0.5 and
+            depth^2 on exact synthetic geometry, but not the benchmark's trained depth, whose
+            error is not one of contrast (README, "A depth with the wrong contrast"), so it is
+            off by default. Only the fit uses it: the depth the model predicts is unchanged.
         compose_motion: start the motion of a pair wider than one frame from the product of
             the consecutive pairs' motions between its frames (:func:`chain_motions`) rather
-            than from the pose net's own prediction for the pair, which was trained on
-            consecutive frames (README, "Gap 3 from chained motion"). Off by default.
+            than from the pose net's own prediction for the pair (a pose net trained on
+            consecutive frames, ``frame_ids`` of +-1, never saw a wider one; README, "Gap 3
+            from chained motion"). Off by default.
     """
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -657,11 +673,11 @@ def calibrate_video(
     from endosfm3d.losses import masked_mean, photometric_error
 
     n, _, height, width = frames.shape
-    check_gaps(gaps, "gaps")
-    gaps = sorted({abs(o) for o in model.frame_ids if o != 0}) if gaps is None else list(gaps)
+    gaps = parse_gaps(gaps, "gaps")
+    gaps = sorted({abs(o) for o in model.frame_ids if o != 0}) if gaps is None else gaps
     consecutive = [(a, a + 1) for a in range(n - 1)]
     fitted = [(a, a + g) for g in gaps for a in range(n - g)]
-    if not fitted:
+    if max(gaps) >= n:
         raise ValueError(f"the video has {n} frames: too few for frame pairs at gaps {gaps}")
     check_zoom_knots(zoom_knots, "zoom_knots", n)
     if len(fitted) > max_pairs:
@@ -681,8 +697,10 @@ def calibrate_video(
 
     K_start = K_of(torch.tensor(math.log(initial_focal), device=device))
     # the relative zoom of consecutive pairs gives the per-frame zoom profile
+    # with compose_motion the wide pairs' motion comes from the consecutive pairs' alone
+    predicted = consecutive + ([] if compose_motion else fitted)
     depths, axis_angle, translation, log_zoom = _frozen_predictions(
-        model, frames, consecutive + fitted, K_start, batch_size
+        model, frames, predicted, K_start, batch_size
     )
     head_zoom = frame_zoom(n, consecutive, log_zoom[: len(consecutive)].cpu()).to(device)
     knots = torch.zeros(zoom_knots, device=device, requires_grad=True)
@@ -698,10 +716,7 @@ def calibrate_video(
     if compose_motion:
         # a pair wider than the pose net's training gap starts from the product of the
         # consecutive pairs' motions between its frames
-        steps_T = pose_from_axis_angle(
-            axis_angle[: len(consecutive)], translation[: len(consecutive)]
-        )
-        composed = chain_motions(steps_T, fitted)
+        composed = chain_motions(pose_from_axis_angle(axis_angle, translation), fitted)
         axis_angle, translation = (
             rotation_matrix_to_axis_angle(composed[:, :3, :3]),
             composed[:, :3, 3],
@@ -749,25 +764,25 @@ def calibrate_video(
 
     masks: dict[float, Tensor] = {}
     # fit_depth_contrast: every target depth becomes median * (depth / median) ** contrast,
-    # one contrast for the video, its median (the scale the motion is fitted at) kept
+    # one contrast for the video, each depth map's median (full resolution, the same at both
+    # levels: the scale the motion is fitted at) kept
     log_contrast = torch.zeros((), device=device, requires_grad=fit_depth_contrast)
-    medians = {
-        scale: torch.stack(
-            [d[d > 0].median() if bool((d > 0).any()) else d.new_ones(()) for d in depth]
+    if fit_depth_contrast:
+        medians = torch.stack(
+            [d[d > 0].median() if bool((d > 0).any()) else d.new_ones(()) for d in levels[1.0][2]]
         ).view(-1, 1, 1, 1)
-        for scale, (_, _, depth) in levels.items()
-    }
 
-    def contrasted(depth: Tensor, scale: float) -> Tensor:
+    def contrasted(depth: Tensor) -> Tensor:
         if not fit_depth_contrast:
             return depth
-        median = medians[scale]
         exponent = log_contrast.exp()
-        return torch.where(depth > 0, median * (depth.clamp_min(1e-6) / median) ** exponent, depth)
+        return torch.where(
+            depth > 0, medians * (depth.clamp_min(1e-6) / medians) ** exponent, depth
+        )
 
     def error_at(log_focal: Tensor, scale: float) -> Tensor:
         target, source, depth = levels[scale]
-        depth = contrasted(depth, scale)
+        depth = contrasted(depth)
         T, K_t, K_s = geometry(log_focal, scale)
         warped, _ = warp_image(source, depth, T, K_t, K_s)
         return photometric_error(warped, target, ssim_alpha)
@@ -804,51 +819,48 @@ def calibrate_video(
             per_pair = masked_mean(error, masks[scale], dim=(1, 2, 3))
             return float(masked_mean(error, masks[scale])), per_pair.cpu()
 
-    def motion_only() -> list:
+    # what is fitted at a fixed focal: the motion, and the depth's contrast when asked
+    nuisance = [rot, trans, log_contrast]
+
+    def nuisance_groups() -> list:
         contrast = [{"params": [log_contrast], "lr": lr}] if fit_depth_contrast else []
         return [{"params": [rot, trans], "lr": motion_lr}, *contrast]
+
+    def snapshot() -> list[Tensor]:
+        return [x.detach().clone() for x in nuisance]
+
+    def restore(state: list[Tensor]) -> None:
+        with torch.no_grad():
+            for x, value in zip(nuisance, state):
+                x.copy_(value)
 
     start = torch.tensor(math.log(initial_focal), device=device)
     with torch.no_grad():
         loss_first = float(loss_at(start))
-    descend(motion_only(), start, motion_steps, 0.5)
-    fitted_motion = (rot.detach().clone(), trans.detach().clone(), log_contrast.detach().clone())
+    descend(nuisance_groups(), start, motion_steps, 0.5)
+    fitted_at_start = snapshot()
     profile, pair_profiles = [], []
     for factor in search:
-        with torch.no_grad():
-            rot.copy_(fitted_motion[0])
-            trans.copy_(fitted_motion[1])
-            log_contrast.copy_(fitted_motion[2])
+        restore(fitted_at_start)
         candidate = torch.tensor(math.log(initial_focal * factor), device=device)
-        value, per_pair = descend(motion_only(), candidate, search_steps, 0.5)
-        profile.append(
-            (
-                value,
-                float(candidate),
-                rot.detach().clone(),
-                trans.detach().clone(),
-                log_contrast.detach().clone(),
-            )
-        )
+        value, per_pair = descend(nuisance_groups(), candidate, search_steps, 0.5)
+        profile.append((value, float(candidate), snapshot()))
         pair_profiles.append(per_pair)
-    _, best, best_rot, best_trans, best_contrast = min(profile, key=lambda entry: entry[0])
+    _, best, best_state = min(profile, key=lambda entry: entry[0])
     order = sorted(range(len(profile)), key=lambda k: profile[k][1])
     pair_log_focal, pair_at_edge = profile_minima(
         torch.tensor([profile[k][1] for k in order], dtype=torch.float64),
         torch.stack([pair_profiles[k] for k in order]).double(),
     )
-    with torch.no_grad():
-        rot.copy_(best_rot)
-        trans.copy_(best_trans)
-        log_contrast.copy_(best_contrast)
+    restore(best_state)
     log_focal = torch.tensor(best, device=device, requires_grad=True)
     loss_last, _ = descend(
-        [{"params": [log_focal, knots], "lr": lr}, *motion_only()], log_focal, steps, 1.0
+        [{"params": [log_focal, knots], "lr": lr}, *nuisance_groups()], log_focal, steps, 1.0
     )
     with torch.no_grad():
         T, K_t, K_s = geometry(log_focal, 1.0)
         K = K_of(log_focal)
-        fitted_depth = contrasted(levels[1.0][2], 1.0)
+        fitted_depth = contrasted(levels[1.0][2])
     widest = [i for i, (a, b) in enumerate(fitted) if b - a == max(gaps)]
     # a dozen pairs spread over the video measure it as well as all of them, much faster
     chosen = [
@@ -875,7 +887,7 @@ def calibrate_video(
         loss_last=loss_last,
         steps=motion_steps + len(search) * search_steps + steps,
         identifiability=report,
-        profile=[(math.exp(c), value) for value, c, *_ in profile],
+        profile=[(math.exp(c), value) for value, c, _ in profile],
         pair_focals=(pair_log_focal.exp() * width).tolist(),
         depth_contrast=float(log_contrast.detach().exp()),
     )

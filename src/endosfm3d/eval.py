@@ -263,12 +263,10 @@ def calibrate_trajectory(
     """The test-time calibration of a learnable camera on one trajectory's frames
     (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`),
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
-    from endosfm3d.calibration import calibrate_video, check_gaps, starting_focal
+    from endosfm3d.calibration import calibrate_video, parse_gaps, starting_focal
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
-    gaps = ev.calibration.get("gaps")
-    gaps = None if gaps is None else list(gaps)
-    check_gaps(gaps, "eval.calibration.gaps")
+    gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")
     fit = calibrate_video(
         model,
         frames,

@@ -65,9 +65,9 @@ from torch import Tensor
 
 from endosfm3d.calibration import (
     IdentifiabilityReport,
-    check_gaps,
     check_zoom_knots,
     focal_identifiability,
+    parse_gaps,
 )
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
@@ -151,7 +151,9 @@ class ReconstructOptions:
             piecewise-linear correction between K knots (``calibrate_video(zoom_knots=)``).
         calibration_fit_depth_contrast: also fit one contrast exponent of the depth
             (``calibrate_video(fit_depth_contrast=)``), for a depth net whose depth is
-            compressed or exaggerated about the right median.
+            compressed or exaggerated about the right median. It serves the focal fit only
+            (recorded in ``intrinsics.json``); the depth maps and the point cloud are the
+            network's.
         calibration_gaps: the frame gaps of the fitted pairs (None: the model's frame gaps).
         calibration_compose_motion: a pair wider than one frame starts from the product of the
             consecutive pairs' motions (``calibrate_video(compose_motion=)``).
@@ -317,7 +319,7 @@ def check_options(
             f"{CALIBRATION_UNDETERMINED}"
         )
     check_zoom_knots(options.calibration_zoom_knots, "calibration_zoom_knots")
-    check_gaps(options.calibration_gaps, "calibration_gaps")
+    parse_gaps(options.calibration_gaps, "calibration_gaps")
     if options.mesh:
         require_open3d()
 
@@ -395,10 +397,10 @@ def reconstruct(
             calibration = predictor.calibrate(
                 frames,
                 options.calibration_initial_focal,
-                options.calibration_zoom_knots,
-                options.calibration_fit_depth_contrast,
-                options.calibration_gaps,
-                options.calibration_compose_motion,
+                zoom_knots=options.calibration_zoom_knots,
+                fit_depth_contrast=options.calibration_fit_depth_contrast,
+                gaps=options.calibration_gaps,
+                compose_motion=options.calibration_compose_motion,
             )
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"

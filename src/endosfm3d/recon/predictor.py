@@ -130,7 +130,7 @@ class NetworkPredictor:
             start,
             zoom_knots=zoom_knots,
             fit_depth_contrast=fit_depth_contrast,
-            gaps=None if gaps is None else list(gaps),
+            gaps=gaps,
             compose_motion=compose_motion,
         )
 
