@@ -739,7 +739,8 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             }
         )
         assert calibrate_trajectory(None, frames, ev) == ("fit", 0.7)
-        assert predictor.calibrate(frames, 0.7, 0, contrast, gaps, compose) == "fit"
+        fit_options = {"fit_depth_contrast": contrast, "gaps": gaps, "compose_motion": compose}
+        assert predictor.calibrate(frames, 0.7, **fit_options) == "fit"
         for _, options in calls[-2:]:
             assert options["fit_depth_contrast"] is contrast
             assert options["gaps"] == gaps and options["compose_motion"] is compose

@@ -9,7 +9,7 @@ refinement additionally needs :meth:`NetworkPredictor.refining` and
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Protocol
 
@@ -98,15 +98,7 @@ class NetworkPredictor:
         with torch.no_grad():
             return self.model.camera(height, width)[0].float().cpu()
 
-    def calibrate(
-        self,
-        frames: Tensor,
-        initial_focal: str | float = "learned",
-        zoom_knots: int = 0,
-        fit_depth_contrast: bool = False,
-        gaps: Sequence[int] | None = None,
-        compose_motion: bool = False,
-    ):
+    def calibrate(self, frames: Tensor, initial_focal: str | float = "learned", **fit_options):
         """Fit this video's camera with the networks frozen
         (:func:`endosfm3d.calibration.calibrate_video`); :meth:`use_calibration` makes the model
         use it.
@@ -115,8 +107,8 @@ class NetworkPredictor:
             frames: (N, 3, H, W) consecutive frames at the network's input size.
             initial_focal: "learned" (the mean of the model's cameras), "prior" (the
                 training's initial focal) or f / W.
-            zoom_knots, fit_depth_contrast, gaps, compose_motion: see
-                :func:`~endosfm3d.calibration.calibrate_video`.
+            fit_options: keywords of :func:`~endosfm3d.calibration.calibrate_video`
+                (``zoom_knots``, ``gaps``, ...), passed on as they are.
 
         Returns:
             the :class:`~endosfm3d.calibration.VideoCalibration`.
@@ -124,15 +116,7 @@ class NetworkPredictor:
         from endosfm3d.calibration import calibrate_video, starting_focal
 
         start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
-        return calibrate_video(
-            self.model,
-            frames.to(self.device),
-            start,
-            zoom_knots=zoom_knots,
-            fit_depth_contrast=fit_depth_contrast,
-            gaps=gaps,
-            compose_motion=compose_motion,
-        )
+        return calibrate_video(self.model, frames.to(self.device), start, **fit_options)
 
     def use_calibration(self, fit, width: int) -> None:
         """Every camera of the model is set to the fit's focal length (in memory only)."""
