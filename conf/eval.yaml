@@ -42,6 +42,10 @@ eval:
     # of the pose net's own, trained on consecutive frames (README, "Gap 3 from chained motion")
     gaps: null
     compose_motion: false
+    # leave out of the fit, per frame pair, this fraction of its pixels: those that no focal
+    # of the profile search explains (calibrate_video(unexplained_fraction=); README, "Pixels
+    # no focal explains")
+    unexplained_fraction: 0.0
   # which K turns the pose net's motion into the scored trajectory (a pose net in image units
   # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
   # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",

@@ -127,3 +127,15 @@ class ConsecutiveOnlyMotion(ObservedMotion):
         i, j = frame_index(self.sequence, a), frame_index(self.sequence, b)
         seen = ((j - i).abs() <= 1).to(out.axis_angle.dtype)[:, None]
         return PoseIntrinsicsOutput(out.axis_angle * seen, out.translation * seen, out.K)
+
+
+def paste_sliding_patch(sequence, side: int, speed: float) -> None:
+    """Paste into ``sequence``'s frames (in place) a ``side``-pixel square of texture in the
+    lower left corner that slides ``speed`` pixels per frame whatever the camera does, as an
+    instrument in front of the tissue would: pixels that no focal length explains."""
+    texture = sequence.images[0].flip(-1).flip(-2).clone()
+    height = sequence.images.shape[-2]
+    for t in range(len(sequence.images)):
+        shift = int(round(speed * t))
+        patch = torch.roll(texture, shifts=(0, shift), dims=(1, 2))[:, :side, :side]
+        sequence.images[t, :, height - side :, :side] = patch

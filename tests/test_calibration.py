@@ -16,10 +16,12 @@ from calibration_oracles import (
     GroundTruthDepth,
     NoMotion,
     ObservedMotion,
+    paste_sliding_patch,
     render_clean,
 )
 from config_helpers import CONF_DIR, compose_train
 from hydra.utils import instantiate
+from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from endosfm3d.batch import Batch
 from endosfm3d.calibration import (
@@ -27,6 +29,7 @@ from endosfm3d.calibration import (
     IdentifiabilityReport,
     calibrate_video,
     chain_motions,
+    explained_pixels,
     focal_identifiability,
     frame_zoom,
     parse_gaps,
@@ -266,8 +269,28 @@ def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_
     # exact depth: the pairs agree, and the result counts as a measurement
     report = fit.identifiability
     assert report.determined, report.message
-    assert report.num_fitted_pairs == len(fit.pair_focals) == 16
+    assert report.num_fitted_pairs == len(fit.pair_focals) == len(fit.pair_gaps) == 16
     assert report.pair_spread < 10 and report.pairs_at_edge <= 1
+    # the report is computed on the narrowest pairs (gap 1): every one of them, and their
+    # rotation is a gap-1 pair's, a third of a gap-3 pair's
+    assert sorted(set(fit.pair_gaps)) == [1, 3]
+    assert report.num_pairs == min(12, fit.pair_gaps.count(1))
+
+    def mean_rotation(gap: int) -> float:
+        angles = [
+            float(
+                torch.linalg.norm(
+                    rotation_matrix_to_axis_angle(
+                        relative_pose(sequence.poses[a + gap], sequence.poses[a])[:3, :3]
+                    )
+                )
+            )
+            for a in range(len(sequence.images) - gap)
+        ]
+        return math.degrees(sum(angles) / len(angles))
+
+    assert report.rotation_deg == pytest.approx(mean_rotation(1), rel=0.2)
+    assert mean_rotation(3) > 2.5 * mean_rotation(1)
 
 
 @pytest.mark.parametrize("factor", [0.7, 1.3])
@@ -421,6 +444,47 @@ def test_a_wrong_depth_map_makes_the_calibration_not_determined():
     assert "pairs disagree" in report.message
     assert report.to_dict()["pair_spread"] == pytest.approx(report.pair_spread)
     assert fit.depth_contrast == 1.0  # not fitted unless asked
+
+
+def test_explained_pixels_leave_out_the_highest_floor_fraction_of_each_pair_in_view():
+    generator = torch.Generator().manual_seed(0)
+    floor = torch.rand(3, 1, 20, 30, generator=generator)
+    mask = torch.ones(3, 1, 20, 30)
+    mask[1, :, :, :10] = 0  # a third of pair 1 out of view
+    mask[2] = 0  # pair 2 entirely out of view
+    keep = explained_pixels(floor, mask, 0.25)
+    assert keep.dtype == mask.dtype and keep.shape == mask.shape
+    assert not bool((keep * (1 - mask)).any())  # nothing out of view comes back
+    for i, in_view in ((0, 600), (1, 400)):
+        kept, dropped = floor[i][keep[i] > 0], floor[i][(mask[i] > 0) & (keep[i] == 0)]
+        assert abs(len(kept) - 0.75 * in_view) <= 1
+        assert float(kept.max()) <= float(dropped.min())
+    assert not bool(keep[2].any())
+    assert torch.equal(explained_pixels(floor, mask, 0.0), mask)
+
+
+def test_leaving_unexplained_pixels_out_keeps_the_exact_geometry_s_focal():
+    # an instrument-like patch slides across a quarter of every frame against the camera's
+    # motion; with exact depth and motion otherwise, the fit without the 30 % of pixels no
+    # focal explains still finds the true focal (its benefit, on a trained model's depth,
+    # is measured in the README: "Pixels no focal explains")
+    sequence = render_clean("colon", "rotating", seed=5, frames=16)
+    paste_sliding_patch(sequence, side=32, speed=2.0)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    for factor in (0.7, 1.3):
+        model = SfMLitModule(
+            GroundTruthDepth(sequence),
+            ObservedMotion(sequence, true * factor),
+            objective=Objective({"photometric": PhotometricReprojection()}),
+        ).eval()
+        fit = calibrate_video(
+            model, sequence.images, true * factor, max_pairs=16, unexplained_fraction=0.3
+        )
+        error = float(fit.K[0, 0]) / (true * 80) - 1
+        assert abs(error) < 0.03, f"from {factor}x: focal {100 * error:+.1f} % off"
+        assert fit.identifiability.determined, fit.identifiability.message
+    with pytest.raises(ValueError, match=re.escape("unexplained_fraction=1.0: expected")):
+        calibrate_video(model, sequence.images, true, unexplained_fraction=1.0)
 
 
 def test_a_fitted_depth_contrast_undoes_a_compressed_depth_and_leaves_an_exact_one():
@@ -638,6 +702,8 @@ def test_camera_calibration_refuses_unknown_update_rules():
         CameraCalibration(undetermined="guess")
     with pytest.raises(ValueError, match="max_change"):
         CameraCalibration(max_change=0.9)
+    with pytest.raises(ValueError, match=re.escape("unexplained_fraction=1.5")):
+        CameraCalibration(unexplained_fraction=1.5)
 
 
 def test_a_pooling_round_writes_and_records_every_camera_s_decision(tmp_path, monkeypatch, caplog):
@@ -683,11 +749,16 @@ def test_a_pooling_round_writes_and_records_every_camera_s_decision(tmp_path, mo
     )
     model = Model()
     callback = rounds_module.CameraCalibration(
-        start=0.0, undetermined="pool", max_change=1.25, fit_depth_contrast=True
+        start=0.0,
+        undetermined="pool",
+        max_change=1.25,
+        fit_depth_contrast=True,
+        unexplained_fraction=0.3,
     )
     with caplog.at_level("INFO", logger=rounds_module.__name__):
         callback.on_train_epoch_end(trainer, model)
     assert [options["fit_depth_contrast"] for options in seen_options] == [True] * 4
+    assert [options["unexplained_fraction"] for options in seen_options] == [0.3] * 4
     cameras = json.loads((tmp_path / "calibration.json").read_text())[0]["cameras"]
     assert [cameras[str(c)]["update"] for c in range(4)] == [
         "measured",
@@ -726,7 +797,10 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     frames = torch.zeros(4, 3, 8, 10)
     predictor = NetworkPredictor.__new__(NetworkPredictor)
     predictor.model, predictor.device = None, torch.device("cpu")
-    for contrast, gaps, compose in ((False, None, False), (True, [1, 3], True)):
+    for contrast, gaps, compose, unexplained in (
+        (False, None, False, 0.0),
+        (True, [1, 3], True, 0.3),
+    ):
         ev = OmegaConf.create(
             {
                 "calibration": {
@@ -735,20 +809,27 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                     "fit_depth_contrast": contrast,
                     "gaps": gaps,
                     "compose_motion": compose,
+                    "unexplained_fraction": unexplained,
                 }
             }
         )
         assert calibrate_trajectory(None, frames, ev) == ("fit", 0.7)
-        fit_options = {"fit_depth_contrast": contrast, "gaps": gaps, "compose_motion": compose}
+        fit_options = {
+            "fit_depth_contrast": contrast,
+            "gaps": gaps,
+            "compose_motion": compose,
+            "unexplained_fraction": unexplained,
+        }
         assert predictor.calibrate(frames, 0.7, **fit_options) == "fit"
         for _, options in calls[-2:]:
             assert options["fit_depth_contrast"] is contrast
             assert options["gaps"] == gaps and options["compose_motion"] is compose
+            assert options["unexplained_fraction"] == unexplained
     assert len(calls) == 4
     # the eval config's defaults, and reconstruct's options by their names on the command line
     defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
     assert defaults.fit_depth_contrast is False and defaults.compose_motion is False
-    assert defaults.gaps is None
+    assert defaults.gaps is None and defaults.unexplained_fraction == 0.0
     cfg = OmegaConf.merge(
         OmegaConf.structured(ReconstructConfig),
         OmegaConf.from_dotlist(
@@ -759,14 +840,24 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                 "calibration_fit_depth_contrast=true",
                 "calibration_gaps=[1,3]",
                 "calibration_compose_motion=true",
+                "calibration_unexplained_fraction=0.3",
             ]
         ),
     )
     options = options_from_config(cfg, None)
     assert options.calibration_fit_depth_contrast is True
     assert list(options.calibration_gaps) == [1, 3] and options.calibration_compose_motion
+    assert options.calibration_unexplained_fraction == 0.3
     # a gap below 1 is refused with the option named, before any fit
     ev.calibration.gaps = [0, 3]
     with pytest.raises(ValueError, match=re.escape("eval.calibration.gaps=[0, 3]")):
         calibrate_trajectory(None, frames, ev)
+    # so is a fraction of pixels outside [0, 1)
+    ev.calibration.gaps = None
+    for bad in (1.0, -0.1, "0.3", True):
+        ev.calibration.unexplained_fraction = bad
+        with pytest.raises(
+            ValueError, match=re.escape(f"eval.calibration.unexplained_fraction={bad!r}")
+        ):
+            calibrate_trajectory(None, frames, ev)
     assert len(calls) == 4

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 import operator
 from collections.abc import Sequence
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, field, replace
 
 import torch
 from torch import Tensor
@@ -386,6 +386,7 @@ class VideoCalibration:
             (:meth:`IdentifiabilityReport.with_pair_fits`).
         pair_focals: the best focal length (pixels) of every fitted pair on its own, from the
             profile search.
+        pair_gaps: the frame gap of each of those pairs.
         depth_contrast: with ``fit_depth_contrast``, the exponent fitted on the depth about
             its median (1: the network's depth as it is; 2: its log contrast doubled); 1.0
             without.
@@ -400,6 +401,7 @@ class VideoCalibration:
     identifiability: IdentifiabilityReport
     profile: list[tuple[float, float]]
     pair_focals: list[float]
+    pair_gaps: list[int] = field(default_factory=list)
     depth_contrast: float = 1.0
 
     def to_dict(self) -> dict:
@@ -412,6 +414,7 @@ class VideoCalibration:
             "steps": self.steps,
             "profile": [list(p) for p in self.profile],
             "pair_focals": list(self.pair_focals),
+            "pair_gaps": list(self.pair_gaps),
             "depth_contrast": self.depth_contrast,
             "identifiability": self.identifiability.to_dict(),
         }
@@ -507,6 +510,33 @@ def parse_gaps(gaps, key: str) -> list[int] | None:
     if not values:
         raise ValueError(problem)
     return sorted(set(values))
+
+
+def check_unexplained_fraction(fraction, key: str) -> float:
+    """``fraction`` as a float in [0, 1), else a ValueError naming ``key``."""
+    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)):
+        raise ValueError(f"{key}={fraction!r}: expected a number in [0, 1)")
+    if not 0.0 <= fraction < 1.0:
+        raise ValueError(f"{key}={fraction!r}: expected a number in [0, 1)")
+    return float(fraction)
+
+
+def explained_pixels(floor: Tensor, mask: Tensor, fraction: float) -> Tensor:
+    """Per pair (the first dimension), its pixels in view (``mask`` > 0) but for the
+    ``fraction`` of them whose ``floor`` is highest, as a mask of ``mask``'s dtype and shape.
+
+    ``floor`` is each pixel's lowest photometric error over a focal search: a pixel whose
+    error stays high at every focal is one no focal explains (a wrong depth, an occlusion, a
+    moving instrument), and leaving it out keeps it from pulling the fit.
+    """
+    keep = torch.zeros_like(mask)
+    for i in range(len(mask)):
+        inside = mask[i] > 0
+        if not bool(inside.any()):
+            continue
+        limit = torch.quantile(floor[i][inside].float(), 1.0 - fraction)
+        keep[i] = ((floor[i] <= limit) & inside).to(mask.dtype)
+    return keep
 
 
 def check_zoom_knots(zoom_knots: int, key: str, num_frames: int | None = None) -> None:
@@ -606,6 +636,7 @@ def calibrate_video(
     zoom_knots: int = 0,
     fit_depth_contrast: bool = False,
     compose_motion: bool = False,
+    unexplained_fraction: float = 0.0,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -634,6 +665,10 @@ def calibrate_video(
     piecewise linear in the frame index between K evenly spaced knots, its mean over the
     frames held at 0 (the mean is the fitted focal's), for a zoom head that did not learn
     the zoom.
+
+    The identifiability report (:func:`focal_identifiability`, at the fitted depth and
+    motion) is computed on a dozen of the narrowest pairs (gap ``min(gaps)``), spread over
+    the video, and completed with the spread of every fitted pair's own best focal.
 
     Args:
         model: a trained :class:`~endosfm3d.lit_module.SfMLitModule` (eval mode).
@@ -664,6 +699,14 @@ def calibrate_video(
             than from the pose net's own prediction for the pair (a pose net trained on
             consecutive frames, ``frame_ids`` of +-1, never saw a wider one; README, "Gap 3
             from chained motion"). Off by default.
+        unexplained_fraction: after the profile search, leave out of the fit, per pair, this
+            fraction of its pixels: those whose photometric error stays highest at every
+            focal of the search (their error at their own best focal, :func:`explained_pixels`),
+            which no focal explains, as a wrong depth or an occlusion does. The profile and
+            the pairs' own best focals are re-scored without them before the best focal is
+            picked, and stage 3 fits without them; the report's reprojection residual is
+            geometric and unchanged. 0 (default) keeps every pixel in view (README, "Pixels
+            no focal explains").
     """
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -680,6 +723,7 @@ def calibrate_video(
     if max(gaps) >= n:
         raise ValueError(f"the video has {n} frames: too few for frame pairs at gaps {gaps}")
     check_zoom_knots(zoom_knots, "zoom_knots", n)
+    unexplained_fraction = check_unexplained_fraction(unexplained_fraction, "unexplained_fraction")
     if len(fitted) > max_pairs:
         picks = torch.linspace(0, len(fitted) - 1, max_pairs).round().long().unique().tolist()
         fitted = [fitted[k] for k in picks]
@@ -806,8 +850,9 @@ def calibrate_video(
 
     def descend(
         parameters: list, log_focal: Tensor, count: int, scale: float
-    ) -> tuple[float, Tensor]:
-        """``count`` Adam steps; the loss after them, overall and per pair (one warp)."""
+    ) -> tuple[float, Tensor, Tensor]:
+        """``count`` Adam steps; the loss after them, overall and per pair, and the error
+        map (one warp)."""
         optimizer = torch.optim.Adam(parameters)
         for _ in range(count):
             loss = loss_at(log_focal, scale)
@@ -817,7 +862,15 @@ def calibrate_video(
         with torch.no_grad():
             error = error_at(log_focal, scale)
             per_pair = masked_mean(error, masks[scale], dim=(1, 2, 3))
-            return float(masked_mean(error, masks[scale])), per_pair.cpu()
+            return float(masked_mean(error, masks[scale])), per_pair.cpu(), error
+
+    def drop_unexplained(floor: Tensor) -> None:
+        """Remove from both levels' masks the pixels :func:`explained_pixels` leaves out of
+        the half-resolution error ``floor``."""
+        keep = explained_pixels(floor, masks[0.5], unexplained_fraction)
+        masks[0.5] = masks[0.5] * keep
+        full = F.interpolate(keep, size=masks[1.0].shape[-2:], mode="nearest")
+        masks[1.0] = masks[1.0] * full
 
     # what is fitted at a fixed focal: the motion, and the depth's contrast when asked
     nuisance = [rot, trans, log_contrast]
@@ -839,13 +892,25 @@ def calibrate_video(
         loss_first = float(loss_at(start))
     descend(nuisance_groups(), start, motion_steps, 0.5)
     fitted_at_start = snapshot()
-    profile, pair_profiles = [], []
+    profile, pair_profiles, error_maps = [], [], []
     for factor in search:
         restore(fitted_at_start)
         candidate = torch.tensor(math.log(initial_focal * factor), device=device)
-        value, per_pair = descend(nuisance_groups(), candidate, search_steps, 0.5)
+        value, per_pair, error = descend(nuisance_groups(), candidate, search_steps, 0.5)
         profile.append((value, float(candidate), snapshot()))
         pair_profiles.append(per_pair)
+        error_maps.append(error)
+    if unexplained_fraction > 0:
+        # leave out of every later stage, per pair, the pixels that no focal of the search
+        # explains (highest error at their best focal): a wrong depth or an occlusion
+        drop_unexplained(torch.stack(error_maps).amin(0))
+        for k, (_, log_f, state) in enumerate(profile):
+            restore(state)
+            with torch.no_grad():
+                error = error_at(torch.tensor(log_f, device=device), 0.5)
+                pair_profiles[k] = masked_mean(error, masks[0.5], dim=(1, 2, 3)).cpu()
+                profile[k] = (float(masked_mean(error, masks[0.5])), log_f, state)
+    del error_maps
     _, best, best_state = min(profile, key=lambda entry: entry[0])
     order = sorted(range(len(profile)), key=lambda k: profile[k][1])
     pair_log_focal, pair_at_edge = profile_minima(
@@ -854,17 +919,23 @@ def calibrate_video(
     )
     restore(best_state)
     log_focal = torch.tensor(best, device=device, requires_grad=True)
-    loss_last, _ = descend(
+    loss_last, _, _ = descend(
         [{"params": [log_focal, knots], "lr": lr}, *nuisance_groups()], log_focal, steps, 1.0
     )
     with torch.no_grad():
         T, K_t, K_s = geometry(log_focal, 1.0)
         K = K_of(log_focal)
         fitted_depth = contrasted(levels[1.0][2])
-    widest = [i for i, (a, b) in enumerate(fitted) if b - a == max(gaps)]
+    # The report is computed on the narrowest pairs. A wider gap's loss is sharper in f, but
+    # a learned depth's error grows with the gap as well, which that curvature cannot see:
+    # computed on the widest pairs (gaps 1 and 3, chained motion), the tolerance covered the
+    # focal error on 17 of the benchmark's 36 test videos, against 35 of 36 at gap 1 alone
+    # (README, "Gap 3 from chained motion").
+    narrowest = [i for i, (a, b) in enumerate(fitted) if b - a == min(gaps)]
     # a dozen pairs spread over the video measure it as well as all of them, much faster
     chosen = [
-        widest[round(k)] for k in torch.linspace(0, len(widest) - 1, min(12, len(widest))).tolist()
+        narrowest[round(k)]
+        for k in torch.linspace(0, len(narrowest) - 1, min(12, len(narrowest))).tolist()
     ]
     report = focal_identifiability(
         [fitted_depth[i, 0] for i in chosen],
@@ -889,5 +960,6 @@ def calibrate_video(
         identifiability=report,
         profile=[(math.exp(c), value) for value, c, _ in profile],
         pair_focals=(pair_log_focal.exp() * width).tolist(),
+        pair_gaps=[b - a for a, b in fitted],
         depth_contrast=float(log_contrast.detach().exp()),
     )

@@ -263,10 +263,18 @@ def calibrate_trajectory(
     """The test-time calibration of a learnable camera on one trajectory's frames
     (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`),
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
-    from endosfm3d.calibration import calibrate_video, parse_gaps, starting_focal
+    from endosfm3d.calibration import (
+        calibrate_video,
+        check_unexplained_fraction,
+        parse_gaps,
+        starting_focal,
+    )
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
     gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")
+    unexplained = check_unexplained_fraction(
+        ev.calibration.get("unexplained_fraction", 0.0), "eval.calibration.unexplained_fraction"
+    )
     fit = calibrate_video(
         model,
         frames,
@@ -275,6 +283,7 @@ def calibrate_trajectory(
         zoom_knots=ev.calibration.get("zoom_knots", 0),
         fit_depth_contrast=bool(ev.calibration.get("fit_depth_contrast", False)),
         compose_motion=bool(ev.calibration.get("compose_motion", False)),
+        unexplained_fraction=unexplained,
     )
     return fit, start
 

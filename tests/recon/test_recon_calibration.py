@@ -170,6 +170,21 @@ def test_calibration_gaps_below_one_or_not_integers_are_refused_before_any_work(
     assert not (tmp_path / "out").exists()
 
 
+def test_a_fraction_of_unexplained_pixels_outside_zero_to_one_is_refused_before_any_work(
+    forward_video, tmp_path
+):
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    with pytest.raises(ValueError, match=r"calibration_unexplained_fraction=1\.0: expected"):
+        reconstruct(
+            FrameSource(path),
+            predictor,
+            tmp_path / "out",
+            _options(calibration_unexplained_fraction=1.0),
+        )
+    assert not (tmp_path / "out").exists()
+
+
 def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(
     tmp_path_factory, tmp_path
 ):

@@ -27,7 +27,11 @@ from pathlib import Path
 import lightning as L
 import torch
 
-from endosfm3d.calibration import IdentifiabilityReport, calibrate_video
+from endosfm3d.calibration import (
+    IdentifiabilityReport,
+    calibrate_video,
+    check_unexplained_fraction,
+)
 from endosfm3d.metrics import intrinsics_parameters
 
 log = logging.getLogger(__name__)
@@ -45,7 +49,8 @@ class CameraCalibration(L.Callback):
             their depth and motion say anything about f.
         every_n_epochs: later rounds every this many epochs.
         search: focal factors of each round's profile search around the current focal.
-        max_pairs, motion_steps, search_steps, steps, fit_depth_contrast: see
+        max_pairs, motion_steps, search_steps, steps, fit_depth_contrast,
+        unexplained_fraction: see
             :func:`~endosfm3d.calibration.calibrate_video`.
         max_change: a round changes a camera's focal by at most this factor (either way),
             so that one poor fit early in training cannot throw the camera far off.
@@ -76,6 +81,7 @@ class CameraCalibration(L.Callback):
         search_steps: int = 6,
         steps: int = 30,
         fit_depth_contrast: bool = False,
+        unexplained_fraction: float = 0.0,
         max_change: float = 1.25,
         update: str = "determined",
         undetermined: str = "keep",
@@ -99,6 +105,9 @@ class CameraCalibration(L.Callback):
             search_steps=search_steps,
             steps=steps,
             fit_depth_contrast=fit_depth_contrast,
+            unexplained_fraction=check_unexplained_fraction(
+                unexplained_fraction, "unexplained_fraction"
+            ),
         )
         self.max_change = max_change
         self.dirpath = dirpath

@@ -65,6 +65,7 @@ from torch import Tensor
 
 from endosfm3d.calibration import (
     IdentifiabilityReport,
+    check_unexplained_fraction,
     check_zoom_knots,
     focal_identifiability,
     parse_gaps,
@@ -157,6 +158,9 @@ class ReconstructOptions:
         calibration_gaps: the frame gaps of the fitted pairs (None: the model's frame gaps).
         calibration_compose_motion: a pair wider than one frame starts from the product of the
             consecutive pairs' motions (``calibrate_video(compose_motion=)``).
+        calibration_unexplained_fraction: leave out of the fit, per frame pair, this fraction
+            of its pixels, those no focal of the search explains
+            (``calibrate_video(unexplained_fraction=)``).
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -202,6 +206,7 @@ class ReconstructOptions:
     calibration_fit_depth_contrast: bool = False
     calibration_gaps: Sequence[int] | None = None
     calibration_compose_motion: bool = False
+    calibration_unexplained_fraction: float = 0.0
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -320,6 +325,9 @@ def check_options(
         )
     check_zoom_knots(options.calibration_zoom_knots, "calibration_zoom_knots")
     parse_gaps(options.calibration_gaps, "calibration_gaps")
+    check_unexplained_fraction(
+        options.calibration_unexplained_fraction, "calibration_unexplained_fraction"
+    )
     if options.mesh:
         require_open3d()
 
@@ -401,6 +409,7 @@ def reconstruct(
                 fit_depth_contrast=options.calibration_fit_depth_contrast,
                 gaps=options.calibration_gaps,
                 compose_motion=options.calibration_compose_motion,
+                unexplained_fraction=options.calibration_unexplained_fraction,
             )
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"
