@@ -514,9 +514,8 @@ def parse_gaps(gaps, key: str) -> list[int] | None:
 
 def check_unexplained_fraction(fraction, key: str) -> float:
     """``fraction`` as a float in [0, 1), else a ValueError naming ``key``."""
-    if isinstance(fraction, bool) or not isinstance(fraction, (int, float)):
-        raise ValueError(f"{key}={fraction!r}: expected a number in [0, 1)")
-    if not 0.0 <= fraction < 1.0:
+    number = isinstance(fraction, (int, float)) and not isinstance(fraction, bool)
+    if not (number and 0.0 <= fraction < 1.0):
         raise ValueError(f"{key}={fraction!r}: expected a number in [0, 1)")
     return float(fraction)
 
@@ -903,13 +902,11 @@ def calibrate_video(
     if unexplained_fraction > 0:
         # leave out of every later stage, per pair, the pixels that no focal of the search
         # explains (highest error at their best focal): a wrong depth or an occlusion
+        # (re-scored from the search's own error maps: only the mask changed)
         drop_unexplained(torch.stack(error_maps).amin(0))
-        for k, (_, log_f, state) in enumerate(profile):
-            restore(state)
-            with torch.no_grad():
-                error = error_at(torch.tensor(log_f, device=device), 0.5)
-                pair_profiles[k] = masked_mean(error, masks[0.5], dim=(1, 2, 3)).cpu()
-                profile[k] = (float(masked_mean(error, masks[0.5])), log_f, state)
+        for k, ((_, log_f, state), error) in enumerate(zip(profile, error_maps, strict=True)):
+            pair_profiles[k] = masked_mean(error, masks[0.5], dim=(1, 2, 3)).cpu()
+            profile[k] = (float(masked_mean(error, masks[0.5])), log_f, state)
     del error_maps
     _, best, best_state = min(profile, key=lambda entry: entry[0])
     order = sorted(range(len(profile)), key=lambda k: profile[k][1])

@@ -136,52 +136,30 @@ def test_without_calibration_the_model_s_own_camera_is_the_reconstruction_s(
     assert intrinsics["K"]["cx"] == pytest.approx(40.0)
 
 
-def test_an_unknown_calibration_undetermined_is_refused(forward_video, tmp_path):
-    sequence, path = forward_video
-    predictor = NetworkPredictor(_model(sequence, 0.8))
-    with pytest.raises(ValueError, match=r"calibration_undetermined='always'; expected one of"):
-        reconstruct(
-            FrameSource(path),
-            predictor,
-            tmp_path / "out",
-            _options(calibration_undetermined="always"),
-        )
-    assert not (tmp_path / "out").exists()
-
-
-def test_a_zoom_profile_of_one_knot_is_refused_before_any_work(forward_video, tmp_path):
-    sequence, path = forward_video
-    predictor = NetworkPredictor(_model(sequence, 0.8))
-    with pytest.raises(ValueError, match=r"calibration_zoom_knots=1; expected 0"):
-        reconstruct(
-            FrameSource(path), predictor, tmp_path / "out", _options(calibration_zoom_knots=1)
-        )
-    assert not (tmp_path / "out").exists()
-
-
-@pytest.mark.parametrize("gaps", [[0, 3], [], [1.5]])
-def test_calibration_gaps_below_one_or_not_integers_are_refused_before_any_work(
-    forward_video, tmp_path, gaps
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (
+            {"calibration_undetermined": "always"},
+            r"calibration_undetermined='always'; expected one of",
+        ),
+        ({"calibration_zoom_knots": 1}, r"calibration_zoom_knots=1; expected 0"),
+        ({"calibration_gaps": [0, 3]}, r"calibration_gaps=.*expected null"),
+        ({"calibration_gaps": []}, r"calibration_gaps=.*expected null"),
+        ({"calibration_gaps": [1.5]}, r"calibration_gaps=.*expected null"),
+        (
+            {"calibration_unexplained_fraction": 1.0},
+            r"calibration_unexplained_fraction=1\.0: expected",
+        ),
+    ],
+)
+def test_a_bad_calibration_option_is_refused_with_its_name_before_any_work(
+    forward_video, tmp_path, bad, message
 ):
     sequence, path = forward_video
     predictor = NetworkPredictor(_model(sequence, 0.8))
-    with pytest.raises(ValueError, match=r"calibration_gaps=.*expected null"):
-        reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(calibration_gaps=gaps))
-    assert not (tmp_path / "out").exists()
-
-
-def test_a_fraction_of_unexplained_pixels_outside_zero_to_one_is_refused_before_any_work(
-    forward_video, tmp_path
-):
-    sequence, path = forward_video
-    predictor = NetworkPredictor(_model(sequence, 0.8))
-    with pytest.raises(ValueError, match=r"calibration_unexplained_fraction=1\.0: expected"):
-        reconstruct(
-            FrameSource(path),
-            predictor,
-            tmp_path / "out",
-            _options(calibration_unexplained_fraction=1.0),
-        )
+    with pytest.raises(ValueError, match=message):
+        reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(**bad))
     assert not (tmp_path / "out").exists()
 
 
