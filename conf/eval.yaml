@@ -46,6 +46,10 @@ eval:
     # of the profile search explains (calibrate_video(unexplained_fraction=); README, "Pixels
     # no focal explains")
     unexplained_fraction: 0.0
+    # refine every frame pair's motion by direct alignment before the fit
+    # (calibrate_video(refinement=MOTION_REFINEMENT); README, "The zoom profile: the forward
+    # motion took it")
+    refine_motion: false
   # which K turns the pose net's motion into the scored trajectory (a pose net in image units
   # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
   # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",

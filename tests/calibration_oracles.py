@@ -109,6 +109,27 @@ class ObservedMotion(nn.Module):
         return PoseIntrinsicsOutput(axis_angle, translation, K)
 
 
+class ZoomAsForwardMotion(ObservedMotion):
+    """The true motion with each pair's relative zoom d = log(f_b / f_a) taken for forward
+    motion, ``t_z + d * radial_depth``: what a pose net trained with one camera per video
+    predicts on a zooming one (README, "The zoom profile: the forward motion took it")."""
+
+    def forward(self, a, b):
+        from endosfm3d.calibration import radial_depth, zoom_compensated_translation
+
+        out = super().forward(a, b)
+        i, j = frame_index(self.sequence, a), frame_index(self.sequence, b)
+        focal = self.sequence.intrinsics[:, 0, 0]
+        depth = self.sequence.depths[i]
+        depth = torch.where(
+            depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
+        )
+        out.translation = zoom_compensated_translation(
+            out.translation, (focal[j] / focal[i]).log(), radial_depth(depth)
+        )
+        return out
+
+
 class NoMotion(nn.Module):
     """A pose net that learned nothing: no motion for every pair."""
 

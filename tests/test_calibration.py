@@ -16,6 +16,7 @@ from calibration_oracles import (
     GroundTruthDepth,
     NoMotion,
     ObservedMotion,
+    ZoomAsForwardMotion,
     paste_sliding_patch,
     render_clean,
 )
@@ -34,9 +35,11 @@ from endosfm3d.calibration import (
     frame_zoom,
     parse_gaps,
     profile_minima,
+    radial_depth,
+    zoom_compensated_translation,
     zoom_profile_basis,
 )
-from endosfm3d.geometry import relative_pose, warp_image
+from endosfm3d.geometry import make_intrinsics, relative_pose, reproject, warp_image
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection, masked_mean, photometric_error
 from endosfm3d.models.camera import PinholeCamera, focal_from_fov
@@ -369,6 +372,43 @@ def test_zoom_profile_basis_interpolates_between_evenly_spaced_knots():
     assert zoom_profile_basis(5, 0).shape == (5, 0)
 
 
+def test_radial_depth_is_the_forward_translation_that_best_imitates_a_unit_zoom():
+    torch.manual_seed(0)
+    assert torch.allclose(radial_depth(torch.full((2, 1, 6, 8), 4.0)), torch.tensor([4.0, 4.0]))
+    depth = 2 + 8 * torch.rand(1, 1, 6, 8, dtype=torch.float64)
+    depth[..., 0, 0] = 0  # no depth: left out
+    v = torch.arange(6, dtype=torch.float64)[:, None] + 0.5 - 3
+    u = torch.arange(8, dtype=torch.float64)[None, :] + 0.5 - 4
+    rho2, valid = (v**2 + u**2), depth[0, 0] > 0
+
+    def misfit(t_z):  # the radial flow of a unit zoom, rho, against t_z's, rho * t_z / Z
+        return float((rho2 * (1 - t_z / depth[0, 0]) ** 2)[valid].sum())
+
+    best = float(radial_depth(depth))
+    assert 2 < best < 10
+    assert misfit(best) < min(misfit(best * 0.99), misfit(best * 1.01))
+
+
+def test_a_zoom_with_its_compensating_forward_translation_moves_no_pixel_to_first_order():
+    depth = torch.full((1, 1, 16, 20), 5.0)  # a frontal plane: radial_depth is exact
+    K = make_intrinsics(*(torch.tensor([x]) for x in (18.0, 18.0, 10.0, 8.0)))
+    T = torch.eye(4)[None]
+    still, _ = reproject(depth, T, K, K)
+    for zoom in (1e-3, 1e-2):
+        K_source = K.clone()
+        K_source[:, :2, :2] *= math.exp(zoom)
+        zoomed, _ = reproject(depth, T, K, K_source)
+        T_compensated = T.clone()
+        T_compensated[:, :3, 3] = zoom_compensated_translation(
+            T[:, :3, 3], torch.tensor([zoom]), radial_depth(depth)
+        )
+        compensated, _ = reproject(depth, T_compensated, K, K_source)
+        moved = (zoomed - still).abs().max()
+        left = (compensated - still).abs().max()
+        assert moved > 0.5 * zoom * 10  # the zoom alone moves the corners by about zoom * rho
+        assert left < 2 * zoom * float(moved), (zoom, float(left), float(moved))
+
+
 def _zooming_fit(motion: str, zoom_knots: int):
     """A zooming colon video, exact depth and motion, and no zoom from the networks:
     its per-frame focal as calibrated with ``zoom_knots``, and the truth."""
@@ -397,6 +437,36 @@ def test_a_fitted_zoom_profile_tracks_the_zoom_the_networks_do_not_give(motion):
     r = float(torch.corrcoef(torch.stack([tracked, true.float()]))[0, 1])
     assert r > 0.9, r
     assert float((tracked / true - 1).abs().mean()) < 0.03
+
+
+@pytest.mark.parametrize("compensation", [False, True])
+def test_the_zoom_profile_comes_out_of_a_forward_motion_that_took_the_zoom(compensation):
+    """A pose net that explained each pair's zoom by forward motion: the fit with exact depth
+    still finds the zoom, with t_z moving with the profile or not (measured: r 0.995 / 0.998,
+    relative profile error 0.16 / 0.09 %): what tells a zoom from forward motion is the
+    depth's variation, exact here (a trained depth's did not, README)."""
+    sequence = render_clean("colon", "rotating", seed=3, intrinsics="zoom", supersampling=3)
+    true = sequence.intrinsics[:, 0, 0].double()
+    start = 0.8 * float(true.mean()) / 80
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        ZoomAsForwardMotion(sequence, start),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    fit = calibrate_video(
+        model,
+        sequence.images,
+        start,
+        gaps=[1, 3],
+        max_pairs=16,
+        zoom_knots=4,
+        zoom_flow_compensation=compensation,
+    )
+    tracked = fit.focal_per_frame.double()
+    r = float(torch.corrcoef(torch.stack([tracked, true]))[0, 1])
+    profile = (tracked / tracked.mean()) / (true / true.mean()) - 1
+    assert r > 0.95, r
+    assert float(profile.abs().mean()) < 0.01
 
 
 def test_a_zoom_profile_of_one_knot_or_a_gap_the_video_cannot_hold_is_refused():
@@ -797,9 +867,9 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     frames = torch.zeros(4, 3, 8, 10)
     predictor = NetworkPredictor.__new__(NetworkPredictor)
     predictor.model, predictor.device = None, torch.device("cpu")
-    for contrast, gaps, compose, unexplained in (
-        (False, None, False, 0.0),
-        (True, [1, 3], True, 0.3),
+    for contrast, gaps, compose, unexplained, refine in (
+        (False, None, False, 0.0, False),
+        (True, [1, 3], True, 0.3, True),
     ):
         ev = OmegaConf.create(
             {
@@ -810,6 +880,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                     "gaps": gaps,
                     "compose_motion": compose,
                     "unexplained_fraction": unexplained,
+                    "refine_motion": refine,
                 }
             }
         )
@@ -819,17 +890,20 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             "gaps": gaps,
             "compose_motion": compose,
             "unexplained_fraction": unexplained,
+            "refinement": MOTION_REFINEMENT if refine else None,
         }
         assert predictor.calibrate(frames, 0.7, **fit_options) == "fit"
         for _, options in calls[-2:]:
             assert options["fit_depth_contrast"] is contrast
             assert options["gaps"] == gaps and options["compose_motion"] is compose
             assert options["unexplained_fraction"] == unexplained
+            assert options["refinement"] is (MOTION_REFINEMENT if refine else None)
     assert len(calls) == 4
     # the eval config's defaults, and reconstruct's options by their names on the command line
     defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
     assert defaults.fit_depth_contrast is False and defaults.compose_motion is False
     assert defaults.gaps is None and defaults.unexplained_fraction == 0.0
+    assert defaults.refine_motion is False
     cfg = OmegaConf.merge(
         OmegaConf.structured(ReconstructConfig),
         OmegaConf.from_dotlist(
@@ -841,6 +915,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                 "calibration_gaps=[1,3]",
                 "calibration_compose_motion=true",
                 "calibration_unexplained_fraction=0.3",
+                "calibration_refine_motion=true",
             ]
         ),
     )
@@ -848,6 +923,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     assert options.calibration_fit_depth_contrast is True
     assert list(options.calibration_gaps) == [1, 3] and options.calibration_compose_motion
     assert options.calibration_unexplained_fraction == 0.3
+    assert options.calibration_refine_motion is True
     # a gap below 1 is refused with the option named, before any fit
     ev.calibration.gaps = [0, 3]
     with pytest.raises(ValueError, match=re.escape("eval.calibration.gaps=[0, 3]")):
@@ -860,4 +936,9 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             ValueError, match=re.escape(f"eval.calibration.unexplained_fraction={bad!r}")
         ):
             calibrate_trajectory(None, frames, ev)
+    # and a refine_motion that is not true or false
+    ev.calibration.unexplained_fraction = 0.0
+    ev.calibration.refine_motion = "false"
+    with pytest.raises(ValueError, match=re.escape("eval.calibration.refine_motion='false'")):
+        calibrate_trajectory(None, frames, ev)
     assert len(calls) == 4

@@ -8,8 +8,21 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
 
-from calibration_depth_swap import DEPTHS, SwappedDepth, composite_depth  # noqa: E402
-from calibration_oracles import MAX_DEPTH, GroundTruthDepth, render_clean  # noqa: E402
+from calibration_depth_swap import (  # noqa: E402
+    DEPTHS,
+    ModelMotion,
+    SwappedDepth,
+    composite_depth,
+    zoom_scores,
+)
+from calibration_oracles import (  # noqa: E402
+    MAX_DEPTH,
+    GroundTruthDepth,
+    ObservedMotion,
+    as_disparity,
+    frame_index,
+    render_clean,
+)
 
 from endosfm3d.lit_module import SfMLitModule  # noqa: E402
 
@@ -54,3 +67,39 @@ def test_swapped_depth_of_an_exact_model_is_the_truth_in_every_region():
     for depth in DEPTHS:
         swapped = SwappedDepth(video, trained, depth, border=4)(video.images)[0]
         torch.testing.assert_close(swapped, expected, rtol=1e-4, atol=1e-6, msg=depth)
+
+
+class _TwiceTheDepth(GroundTruthDepth):
+    """A depth net whose depth is twice the truth (a model's own scale)."""
+
+    def forward(self, images):
+        depth = self.sequence.depths[frame_index(self.sequence, images)]
+        return [as_disparity(torch.where(depth > 0, 2 * depth, torch.full_like(depth, 100.0)))]
+
+
+def test_model_motion_puts_the_pose_net_s_translation_in_the_truth_s_units():
+    """A model whose depth is twice the truth and whose motion is the true motion at that
+    scale: its translation is halved, its rotation kept."""
+    video = render_clean("colon", "rotating", seed=3, frames=3, size=(32, 40))
+    observed = ObservedMotion(video, 0.8)
+    trained = SfMLitModule(_TwiceTheDepth(video), observed).eval()
+    a, b = video.images[:2], video.images[1:]
+    out = ModelMotion(video, trained)(a, b)
+    truth = observed(a, b)
+    torch.testing.assert_close(out.axis_angle, truth.axis_angle)
+    torch.testing.assert_close(out.translation, truth.translation / 2, rtol=1e-4, atol=1e-7)
+    # with the true forward translation: t_z is the truth's, the rest the model's
+    mixed = ModelMotion(video, trained, true_forward=observed)(a, b)
+    torch.testing.assert_close(mixed.translation[:, 2], truth.translation[:, 2])
+    torch.testing.assert_close(mixed.translation[:, :2], out.translation[:, :2])
+    assert not torch.allclose(mixed.translation[:, 2], out.translation[:, 2])
+
+
+def test_zoom_scores_of_a_profile_right_up_to_scale_and_of_a_reversed_one():
+    true = torch.tensor([100.0, 110.0, 120.0, 130.0])
+    r, error, profile = zoom_scores(1.1 * true, true)
+    assert r == pytest.approx(1.0) and error == pytest.approx(10.0) and profile < 1e-9
+    r, error, profile = zoom_scores(true.flip(0), true)
+    expected = 100 * float((true.flip(0) / true - 1).abs().mean())
+    assert r == pytest.approx(-1.0) and error == pytest.approx(expected, rel=1e-6)
+    assert profile == pytest.approx(expected, rel=1e-6)  # both means are 115

@@ -520,6 +520,14 @@ def check_unexplained_fraction(fraction, key: str) -> float:
     return float(fraction)
 
 
+def check_flag(value, key: str) -> bool:
+    """A true / false option of the calibration (``refine_motion``, ...), refused with its
+    ``key`` named when it is anything else (a string "false" would otherwise be true)."""
+    if not isinstance(value, bool):
+        raise ValueError(f"{key}={value!r}; expected true or false")
+    return value
+
+
 def explained_pixels(floor: Tensor, mask: Tensor, fraction: float) -> Tensor:
     """Per pair (the first dimension), its pixels in view (``mask`` > 0) but for the
     ``fraction`` of them whose ``floor`` is highest, as a mask of ``mask``'s dtype and shape.
@@ -551,6 +559,32 @@ def check_zoom_knots(zoom_knots: int, key: str, num_frames: int | None = None) -
         raise ValueError(
             f"{key}={zoom_knots}; expected 0 (no profile fit) or at least 2 knots{video}"
         )
+
+
+def radial_depth(depth: Tensor) -> Tensor:
+    """(B,) per depth map (B, 1, H, W), the forward translation that, divided by the depth,
+    best matches a unit relative zoom's flow in the least-squares sense: the radial flow of a
+    zoom d is d (u - c) and of a forward translation t_z about (u - c) t_z / Z, so t_z = d Z*
+    with ``Z* = sum(rho^2 / Z) / sum(rho^2 / Z^2)`` over the pixels with depth (rho: the
+    distance to the image centre). The depth itself where it is constant."""
+    height, width = depth.shape[-2:]
+    v = torch.arange(height, dtype=depth.dtype, device=depth.device) + 0.5 - height / 2
+    u = torch.arange(width, dtype=depth.dtype, device=depth.device) + 0.5 - width / 2
+    rho2 = v[:, None] ** 2 + u[None, :] ** 2
+    valid = depth > 0
+    inverse = torch.where(valid, depth.clamp_min(1e-12).reciprocal(), torch.zeros_like(depth))
+    return (rho2 * inverse).sum((1, 2, 3)) / (rho2 * inverse**2).sum((1, 2, 3)).clamp_min(1e-12)
+
+
+def zoom_compensated_translation(
+    translation: Tensor, relative_log_zoom: Tensor, pair_depth: Tensor
+) -> Tensor:
+    """(B, 3) ``translation`` with ``t_z`` moved by ``relative_log_zoom`` (B,), the source's
+    log(f_source / f_target), times ``pair_depth`` (B,, :func:`radial_depth` of the target's
+    depth): with it, that zoom and the translation move the source pixels as no zoom and the
+    plain translation do, to first order."""
+    forward = relative_log_zoom * pair_depth
+    return translation + torch.stack([torch.zeros_like(forward)] * 2 + [forward], -1)
 
 
 def zoom_profile_basis(num_frames: int, num_knots: int) -> Tensor:
@@ -636,6 +670,7 @@ def calibrate_video(
     fit_depth_contrast: bool = False,
     compose_motion: bool = False,
     unexplained_fraction: float = 0.0,
+    zoom_flow_compensation: bool = False,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -706,6 +741,13 @@ def calibrate_video(
             picked, and stage 3 fits without them; the report's reprojection residual is
             geometric and unchanged. 0 (default) keeps every pixel in view (README, "Pixels
             no focal explains").
+        zoom_flow_compensation: with ``zoom_knots``, move each pair's forward translation
+            with the profile's correction between its frames, by the relative zoom times the
+            pair's :func:`radial_depth`, so that the correction keeps the first-order flow
+            (the knots' counterpart of motion in image units). A reparametrisation: the same
+            minima, for a pose net that took the zoom for forward motion. Off by default: on
+            the benchmark's trained models it did not bring the profile closer (README, "The
+            zoom profile: the forward motion took it").
     """
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -798,12 +840,29 @@ def calibrate_video(
         ),
     }
 
+    compensated = zoom_knots > 0 and zoom_flow_compensation
+    if compensated:
+        # A change d of a pair's relative zoom log(f_source / f_target) scales the source image
+        # about the centre as a forward translation of d times the depth does (to first
+        # order, (u - c)(1 + d)(1 - t_z / Z)). So t_z moves with the profile's correction, by
+        # d times the pair's depth in the least-squares sense of that radial flow
+        # (radial_depth): a move of the knots at fixed motion keeps the first-order flow, and
+        # their gradient carries only what tells a zoom from a forward motion, the depth's
+        # variation.
+        pair_depth = radial_depth(depths[first])
+
     def geometry(log_focal: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
         K = K_of(log_focal, scale).expand(len(fitted), 3, 3)
         zoom = frame_log_zoom()
         K_t, K_s = zoom_intrinsics(K, zoom[first]), zoom_intrinsics(K, zoom[second])
         r_scale, t_scale = image_unit_factors(K_t, start_focal * scale)
-        return pose_from_axis_angle(rot * r_scale, trans * t_scale), K_t, K_s
+        translation = trans * t_scale
+        if compensated:
+            correction = zoom - head_zoom
+            translation = zoom_compensated_translation(
+                translation, correction[second] - correction[first], pair_depth
+            )
+        return pose_from_axis_angle(rot * r_scale, translation), K_t, K_s
 
     masks: dict[float, Tensor] = {}
     # fit_depth_contrast: every target depth becomes median * (depth / median) ** contrast,

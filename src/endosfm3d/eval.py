@@ -264,7 +264,9 @@ def calibrate_trajectory(
     (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`),
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
     from endosfm3d.calibration import (
+        MOTION_REFINEMENT,
         calibrate_video,
+        check_flag,
         check_unexplained_fraction,
         parse_gaps,
         starting_focal,
@@ -275,6 +277,9 @@ def calibrate_trajectory(
     unexplained = check_unexplained_fraction(
         ev.calibration.get("unexplained_fraction", 0.0), "eval.calibration.unexplained_fraction"
     )
+    refine_motion = check_flag(
+        ev.calibration.get("refine_motion", False), "eval.calibration.refine_motion"
+    )
     fit = calibrate_video(
         model,
         frames,
@@ -284,6 +289,7 @@ def calibrate_trajectory(
         fit_depth_contrast=bool(ev.calibration.get("fit_depth_contrast", False)),
         compose_motion=bool(ev.calibration.get("compose_motion", False)),
         unexplained_fraction=unexplained,
+        refinement=MOTION_REFINEMENT if refine_motion else None,
     )
     return fit, start
 

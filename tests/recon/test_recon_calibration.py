@@ -151,6 +151,10 @@ def test_without_calibration_the_model_s_own_camera_is_the_reconstruction_s(
             {"calibration_unexplained_fraction": 1.0},
             r"calibration_unexplained_fraction=1\.0: expected",
         ),
+        (
+            {"calibration_refine_motion": "false"},
+            r"calibration_refine_motion='false'; expected true or false",
+        ),
     ],
 )
 def test_a_bad_calibration_option_is_refused_with_its_name_before_any_work(
@@ -161,6 +165,35 @@ def test_a_bad_calibration_option_is_refused_with_its_name_before_any_work(
     with pytest.raises(ValueError, match=message):
         reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(**bad))
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("refine", [False, True])
+def test_reconstruct_passes_its_calibration_options_to_the_fit(
+    forward_video, tmp_path, monkeypatch, refine
+):
+    from endosfm3d.calibration import MOTION_REFINEMENT
+
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    received = {}
+
+    def recording_calibrate(frames, initial_focal, **fit_options):
+        received.update(fit_options, initial_focal=initial_focal)
+        raise RuntimeError("recorded")
+
+    monkeypatch.setattr(predictor, "calibrate", recording_calibrate)
+    options = _options(
+        calibration_refine_motion=refine,
+        calibration_unexplained_fraction=0.3,
+        calibration_gaps=[1, 3],
+        calibration_compose_motion=True,
+    )
+    with pytest.raises(RuntimeError, match="recorded"):
+        reconstruct(FrameSource(path), predictor, tmp_path / "out", options)
+    assert received["refinement"] is (MOTION_REFINEMENT if refine else None)
+    assert received["unexplained_fraction"] == 0.3 and received["compose_motion"] is True
+    assert list(received["gaps"]) == [1, 3] and received["initial_focal"] == "learned"
+    assert not (tmp_path / "out").exists()  # nothing left of the failed reconstruction
 
 
 def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(

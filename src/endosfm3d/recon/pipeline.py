@@ -64,7 +64,9 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from endosfm3d.calibration import (
+    MOTION_REFINEMENT,
     IdentifiabilityReport,
+    check_flag,
     check_unexplained_fraction,
     check_zoom_knots,
     focal_identifiability,
@@ -161,6 +163,8 @@ class ReconstructOptions:
         calibration_unexplained_fraction: leave out of the fit, per frame pair, this fraction
             of its pixels, those no focal of the search explains
             (``calibrate_video(unexplained_fraction=)``).
+        calibration_refine_motion: refine every frame pair's motion by direct alignment before
+            the fit (``calibrate_video(refinement=MOTION_REFINEMENT)``).
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -207,6 +211,7 @@ class ReconstructOptions:
     calibration_gaps: Sequence[int] | None = None
     calibration_compose_motion: bool = False
     calibration_unexplained_fraction: float = 0.0
+    calibration_refine_motion: bool = False
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -328,6 +333,7 @@ def check_options(
     check_unexplained_fraction(
         options.calibration_unexplained_fraction, "calibration_unexplained_fraction"
     )
+    check_flag(options.calibration_refine_motion, "calibration_refine_motion")
     if options.mesh:
         require_open3d()
 
@@ -410,6 +416,7 @@ def reconstruct(
                 gaps=options.calibration_gaps,
                 compose_motion=options.calibration_compose_motion,
                 unexplained_fraction=options.calibration_unexplained_fraction,
+                refinement=MOTION_REFINEMENT if options.calibration_refine_motion else None,
             )
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"
