@@ -580,9 +580,9 @@ def zoom_compensated_translation(
     translation: Tensor, relative_log_zoom: Tensor, pair_depth: Tensor
 ) -> Tensor:
     """(B, 3) ``translation`` with ``t_z`` moved by ``relative_log_zoom`` (B,), the source's
-    log(f_source / f_target), times ``pair_depth`` (B,, :func:`radial_depth` of the target's
-    depth): with it, that zoom and the translation move the source pixels as no zoom and the
-    plain translation do, to first order."""
+    log(f_source / f_target), times ``pair_depth`` (B,), the :func:`radial_depth` of the
+    target's depth: with it, that zoom and the translation move the source pixels as no zoom
+    and the plain translation do, to first order."""
     forward = relative_log_zoom * pair_depth
     return translation + torch.stack([torch.zeros_like(forward)] * 2 + [forward], -1)
 
