@@ -50,6 +50,10 @@ eval:
     # (calibrate_video(refinement=MOTION_REFINEMENT); README, "The zoom profile: the forward
     # motion took it")
     refine_motion: false
+    # with zoom_knots, move each pair's forward translation with the zoom profile so that the
+    # profile keeps the first-order flow (calibrate_video(zoom_flow_compensation=); same README
+    # section)
+    zoom_flow_compensation: false
   # which K turns the pose net's motion into the scored trajectory (a pose net in image units
   # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
   # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",

@@ -21,7 +21,7 @@ First, what a 5 % focal error costs each video with its exact geometry
         [--intrinsics fixed|zoom] [--depths truth,model,...] [--motions true,model,...]
         [--zoom-knots 4] [--unexplained-fraction 0.3] [--zoom-flow-compensation]
         [--refine-motion] [--border 16] [--gaps 1] [--threads 2]
-    # 14 s a fit at 2 threads (45 s with --refine-motion)
+    # 15-25 s a fit at 2 threads, 20-60 s with --refine-motion
 
 The stand-in motion is the test suite's (``tests/calibration_oracles.py``).
 """

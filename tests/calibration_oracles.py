@@ -111,7 +111,8 @@ class ObservedMotion(nn.Module):
 
 class ZoomAsForwardMotion(ObservedMotion):
     """The true motion with each pair's relative zoom d = log(f_b / f_a) taken for forward
-    motion, ``t_z + d * radial_depth``: what a pose net trained with one camera per video
+    motion, ``t_z - d * radial_depth`` (one camera for both frames explains the pair's flow
+    to first order with that translation): what a pose net trained with one camera per video
     predicts on a zooming one (README, "The zoom profile: the forward motion took it")."""
 
     def forward(self, a, b):
@@ -124,8 +125,10 @@ class ZoomAsForwardMotion(ObservedMotion):
         depth = torch.where(
             depth > 0, depth.clamp(MIN_DEPTH, MAX_DEPTH), torch.full_like(depth, MAX_DEPTH)
         )
+        # the zoom undone: the translation that, with no zoom, moves the pixels as the
+        # true zoom and translation do
         out.translation = zoom_compensated_translation(
-            out.translation, (focal[j] / focal[i]).log(), radial_depth(depth)
+            out.translation, -(focal[j] / focal[i]).log(), radial_depth(depth)
         )
         return out
 

@@ -439,12 +439,12 @@ def test_a_fitted_zoom_profile_tracks_the_zoom_the_networks_do_not_give(motion):
     assert float((tracked / true - 1).abs().mean()) < 0.03
 
 
-@pytest.mark.parametrize("compensation", [False, True])
-def test_the_zoom_profile_comes_out_of_a_forward_motion_that_took_the_zoom(compensation):
-    """A pose net that explained each pair's zoom by forward motion: the fit with exact depth
-    still finds the zoom, with t_z moving with the profile or not (measured: r 0.995 / 0.998,
-    relative profile error 0.16 / 0.09 %): what tells a zoom from forward motion is the
-    depth's variation, exact here (a trained depth's did not, README)."""
+def test_moving_t_z_with_the_zoom_profile_takes_the_zoom_out_of_a_forward_motion():
+    """A pose net that explained each pair's zoom by forward motion, and the exact depth. The
+    fit that moves t_z with the profile finds the zoom (measured r 0.998, relative profile
+    error 0.05 %); the plain fit stays nearer the motion it started from (r -0.96, 0.67 %;
+    on three more exact-geometry videos 0.99-2.6 % against 0.07-0.29 %, README). The option
+    needs a profile to move with."""
     sequence = render_clean("colon", "rotating", seed=3, intrinsics="zoom", supersampling=3)
     true = sequence.intrinsics[:, 0, 0].double()
     start = 0.8 * float(true.mean()) / 80
@@ -453,20 +453,26 @@ def test_the_zoom_profile_comes_out_of_a_forward_motion_that_took_the_zoom(compe
         ZoomAsForwardMotion(sequence, start),
         objective=Objective({"photometric": PhotometricReprojection()}),
     ).eval()
-    fit = calibrate_video(
-        model,
-        sequence.images,
-        start,
-        gaps=[1, 3],
-        max_pairs=16,
-        zoom_knots=4,
-        zoom_flow_compensation=compensation,
-    )
-    tracked = fit.focal_per_frame.double()
-    r = float(torch.corrcoef(torch.stack([tracked, true]))[0, 1])
-    profile = (tracked / tracked.mean()) / (true / true.mean()) - 1
-    assert r > 0.95, r
-    assert float(profile.abs().mean()) < 0.01
+    r, profile_error = {}, {}
+    for compensation in (False, True):
+        fit = calibrate_video(
+            model,
+            sequence.images,
+            start,
+            gaps=[1, 3],
+            max_pairs=16,
+            zoom_knots=4,
+            zoom_flow_compensation=compensation,
+        )
+        tracked = fit.focal_per_frame.double()
+        r[compensation] = float(torch.corrcoef(torch.stack([tracked, true]))[0, 1])
+        profile = (tracked / tracked.mean()) / (true / true.mean()) - 1
+        profile_error[compensation] = float(profile.abs().mean())
+    assert r[True] > 0.99, r
+    assert profile_error[True] < 0.003, profile_error
+    assert profile_error[False] > 3 * profile_error[True], profile_error
+    with pytest.raises(ValueError, match="zoom_flow_compensation=True needs a zoom profile"):
+        calibrate_video(model, sequence.images, start, zoom_flow_compensation=True)
 
 
 def test_a_zoom_profile_of_one_knot_or_a_gap_the_video_cannot_hold_is_refused():
@@ -871,6 +877,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
         (False, None, False, 0.0, False),
         (True, [1, 3], True, 0.3, True),
     ):
+        compensation = refine
         ev = OmegaConf.create(
             {
                 "calibration": {
@@ -881,6 +888,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                     "compose_motion": compose,
                     "unexplained_fraction": unexplained,
                     "refine_motion": refine,
+                    "zoom_flow_compensation": compensation,
                 }
             }
         )
@@ -898,12 +906,13 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             assert options["gaps"] == gaps and options["compose_motion"] is compose
             assert options["unexplained_fraction"] == unexplained
             assert options["refinement"] is (MOTION_REFINEMENT if refine else None)
+        assert calls[-2][1]["zoom_flow_compensation"] is compensation  # the eval's call
     assert len(calls) == 4
     # the eval config's defaults, and reconstruct's options by their names on the command line
     defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
     assert defaults.fit_depth_contrast is False and defaults.compose_motion is False
     assert defaults.gaps is None and defaults.unexplained_fraction == 0.0
-    assert defaults.refine_motion is False
+    assert defaults.refine_motion is False and defaults.zoom_flow_compensation is False
     cfg = OmegaConf.merge(
         OmegaConf.structured(ReconstructConfig),
         OmegaConf.from_dotlist(
@@ -936,9 +945,12 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             ValueError, match=re.escape(f"eval.calibration.unexplained_fraction={bad!r}")
         ):
             calibrate_trajectory(None, frames, ev)
-    # and a refine_motion that is not true or false
+    # and a flag that is not true or false (the string "false" would be true)
     ev.calibration.unexplained_fraction = 0.0
-    ev.calibration.refine_motion = "false"
-    with pytest.raises(ValueError, match=re.escape("eval.calibration.refine_motion='false'")):
-        calibrate_trajectory(None, frames, ev)
+    for key in ("fit_depth_contrast", "compose_motion", "refine_motion", "zoom_flow_compensation"):
+        saved = ev.calibration[key]
+        ev.calibration[key] = "false"
+        with pytest.raises(ValueError, match=re.escape(f"eval.calibration.{key}='false'")):
+            calibrate_trajectory(None, frames, ev)
+        ev.calibration[key] = saved
     assert len(calls) == 4

@@ -1,4 +1,5 @@
-"""The composite depths of experiments/calibration_depth_swap.py on hand-made maps."""
+"""The stand-ins of experiments/calibration_depth_swap.py: its composite depths on hand-made
+maps, its pose net in the truth's units, and its zoom scores."""
 
 import sys
 from pathlib import Path
@@ -77,22 +78,30 @@ class _TwiceTheDepth(GroundTruthDepth):
         return [as_disparity(torch.where(depth > 0, 2 * depth, torch.full_like(depth, 100.0)))]
 
 
+class _TwiceTheMotion(ObservedMotion):
+    """The true motion at that scale (its translation twice the truth's), but for a forward
+    translation three times the truth's: a pose net whose t_z is wrong."""
+
+    def forward(self, a, b):
+        out = super().forward(a, b)
+        out.translation = out.translation * torch.tensor([2.0, 2.0, 3.0])
+        return out
+
+
 def test_model_motion_puts_the_pose_net_s_translation_in_the_truth_s_units():
-    """A model whose depth is twice the truth and whose motion is the true motion at that
-    scale: its translation is halved, its rotation kept."""
+    """A model whose depth and lateral translation are twice the truth's and whose forward
+    translation is three times it: in the truth's units its rotation and lateral motion are
+    the true ones and its t_z 1.5 times the truth's, which the true-t_z variant replaces."""
     video = render_clean("colon", "rotating", seed=3, frames=3, size=(32, 40))
-    observed = ObservedMotion(video, 0.8)
-    trained = SfMLitModule(_TwiceTheDepth(video), observed).eval()
+    trained = SfMLitModule(_TwiceTheDepth(video), _TwiceTheMotion(video, 0.8)).eval()
     a, b = video.images[:2], video.images[1:]
+    truth = ObservedMotion(video, 0.8)(a, b)
     out = ModelMotion(video, trained)(a, b)
-    truth = observed(a, b)
     torch.testing.assert_close(out.axis_angle, truth.axis_angle)
-    torch.testing.assert_close(out.translation, truth.translation / 2, rtol=1e-4, atol=1e-7)
-    # with the true forward translation: t_z is the truth's, the rest the model's
-    mixed = ModelMotion(video, trained, true_forward=observed)(a, b)
-    torch.testing.assert_close(mixed.translation[:, 2], truth.translation[:, 2])
-    torch.testing.assert_close(mixed.translation[:, :2], out.translation[:, :2])
-    assert not torch.allclose(mixed.translation[:, 2], out.translation[:, 2])
+    expected = truth.translation * torch.tensor([1.0, 1.0, 1.5])
+    torch.testing.assert_close(out.translation, expected, rtol=1e-4, atol=1e-7)
+    mixed = ModelMotion(video, trained, true_forward=ObservedMotion(video, 0.8))(a, b)
+    torch.testing.assert_close(mixed.translation, truth.translation, rtol=1e-4, atol=1e-7)
 
 
 def test_zoom_scores_of_a_profile_right_up_to_scale_and_of_a_reversed_one():

@@ -568,22 +568,21 @@ def radial_depth(depth: Tensor) -> Tensor:
     with ``Z* = sum(rho^2 / Z) / sum(rho^2 / Z^2)`` over the pixels with depth (rho: the
     distance to the image centre). The depth itself where it is constant."""
     height, width = depth.shape[-2:]
-    v = torch.arange(height, dtype=depth.dtype, device=depth.device) + 0.5 - height / 2
-    u = torch.arange(width, dtype=depth.dtype, device=depth.device) + 0.5 - width / 2
-    rho2 = v[:, None] ** 2 + u[None, :] ** 2
+    pixels = pixel_grid(height, width, device=depth.device, dtype=depth.dtype)
+    rho2 = (pixels[0] - width / 2) ** 2 + (pixels[1] - height / 2) ** 2
     valid = depth > 0
     inverse = torch.where(valid, depth.clamp_min(1e-12).reciprocal(), torch.zeros_like(depth))
     return (rho2 * inverse).sum((1, 2, 3)) / (rho2 * inverse**2).sum((1, 2, 3)).clamp_min(1e-12)
 
 
 def zoom_compensated_translation(
-    translation: Tensor, relative_log_zoom: Tensor, pair_depth: Tensor
+    translation: Tensor, relative_log_zoom: Tensor, radial_depths: Tensor
 ) -> Tensor:
     """(B, 3) ``translation`` with ``t_z`` moved by ``relative_log_zoom`` (B,), the source's
-    log(f_source / f_target), times ``pair_depth`` (B,), the :func:`radial_depth` of the
+    log(f_source / f_target), times ``radial_depths`` (B,), the :func:`radial_depth` of the
     target's depth: with it, that zoom and the translation move the source pixels as no zoom
     and the plain translation do, to first order."""
-    forward = relative_log_zoom * pair_depth
+    forward = relative_log_zoom * radial_depths
     return translation + torch.stack([torch.zeros_like(forward)] * 2 + [forward], -1)
 
 
@@ -741,13 +740,14 @@ def calibrate_video(
             picked, and stage 3 fits without them; the report's reprojection residual is
             geometric and unchanged. 0 (default) keeps every pixel in view (README, "Pixels
             no focal explains").
-        zoom_flow_compensation: with ``zoom_knots``, move each pair's forward translation
-            with the profile's correction between its frames, by the relative zoom times the
-            pair's :func:`radial_depth`, so that the correction keeps the first-order flow
-            (the knots' counterpart of motion in image units). A reparametrisation: the same
-            minima, for a pose net that took the zoom for forward motion. Off by default: on
-            the benchmark's trained models it did not bring the profile closer (README, "The
-            zoom profile: the forward motion took it").
+        zoom_flow_compensation: with ``zoom_knots`` (needed), move each pair's forward
+            translation with the profile's correction between its frames, by the relative
+            zoom times the pair's :func:`radial_depth`, so that the correction keeps the
+            first-order flow (the knots' counterpart of motion in image units). A
+            reparametrisation with the same minima that lets the fit take a zoom out of the
+            forward motion a pose net put it in (with exact depth; tested). Off by default:
+            on the benchmark's trained models it did not bring the profile closer (README,
+            "The zoom profile: the forward motion took it").
     """
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
@@ -840,16 +840,19 @@ def calibrate_video(
         ),
     }
 
-    compensated = zoom_knots > 0 and zoom_flow_compensation
+    compensated = check_flag(zoom_flow_compensation, "zoom_flow_compensation")
+    if compensated and zoom_knots == 0:
+        raise ValueError("zoom_flow_compensation=True needs a zoom profile: zoom_knots >= 2")
     if compensated:
         # A change d of a pair's relative zoom log(f_source / f_target) scales the source image
         # about the centre as a forward translation of d times the depth does (to first
         # order, (u - c)(1 + d)(1 - t_z / Z)). So t_z moves with the profile's correction, by
-        # d times the pair's depth in the least-squares sense of that radial flow
-        # (radial_depth): a move of the knots at fixed motion keeps the first-order flow, and
+        # d times the pair's radial depth (the depth in the least-squares sense of that
+        # radial flow): a move of the knots at fixed motion keeps the first-order flow, and
         # their gradient carries only what tells a zoom from a forward motion, the depth's
-        # variation.
-        pair_depth = radial_depth(depths[first])
+        # variation. Of the depth as the networks give it, also with fit_depth_contrast: any
+        # fixed value per pair is a reparametrisation with the same minima.
+        radial_depths = radial_depth(depths[first])
 
     def geometry(log_focal: Tensor, scale: float) -> tuple[Tensor, Tensor, Tensor]:
         K = K_of(log_focal, scale).expand(len(fitted), 3, 3)
@@ -860,7 +863,7 @@ def calibrate_video(
         if compensated:
             correction = zoom - head_zoom
             translation = zoom_compensated_translation(
-                translation, correction[second] - correction[first], pair_depth
+                translation, correction[second] - correction[first], radial_depths
             )
         return pose_from_axis_angle(rot * r_scale, translation), K_t, K_s
 

@@ -277,19 +277,26 @@ def calibrate_trajectory(
     unexplained = check_unexplained_fraction(
         ev.calibration.get("unexplained_fraction", 0.0), "eval.calibration.unexplained_fraction"
     )
-    refine_motion = check_flag(
-        ev.calibration.get("refine_motion", False), "eval.calibration.refine_motion"
-    )
+    flags = {
+        key: check_flag(ev.calibration.get(key, False), f"eval.calibration.{key}")
+        for key in (
+            "fit_depth_contrast",
+            "compose_motion",
+            "refine_motion",
+            "zoom_flow_compensation",
+        )
+    }
     fit = calibrate_video(
         model,
         frames,
         start,
         gaps=gaps,
         zoom_knots=ev.calibration.get("zoom_knots", 0),
-        fit_depth_contrast=bool(ev.calibration.get("fit_depth_contrast", False)),
-        compose_motion=bool(ev.calibration.get("compose_motion", False)),
+        fit_depth_contrast=flags["fit_depth_contrast"],
+        compose_motion=flags["compose_motion"],
         unexplained_fraction=unexplained,
-        refinement=MOTION_REFINEMENT if refine_motion else None,
+        refinement=MOTION_REFINEMENT if flags["refine_motion"] else None,
+        zoom_flow_compensation=flags["zoom_flow_compensation"],
     )
     return fit, start
 
