@@ -409,19 +409,26 @@ def test_a_zoom_with_its_compensating_forward_translation_moves_no_pixel_to_firs
         assert left < 2 * zoom * float(moved), (zoom, float(left), float(moved))
 
 
-def _zooming_fit(motion: str, zoom_knots: int):
-    """A zooming colon video, exact depth and motion, and no zoom from the networks:
-    its per-frame focal as calibrated with ``zoom_knots``, and the truth."""
+def _zooming_fit(motion: str, zoom_knots: int, pose_net=ObservedMotion, **fit_options):
+    """A zooming colon video, exact depth, ``pose_net``'s motion (the true one by default)
+    and no zoom from the networks: its per-frame focal as calibrated with ``zoom_knots``
+    (and ``fit_options``), and the truth."""
     sequence = render_clean("colon", motion, seed=3, intrinsics="zoom", supersampling=3)
     focal = sequence.intrinsics[:, 0, 0]
     start = 0.8 * float(focal.mean()) / 80
     model = SfMLitModule(
         GroundTruthDepth(sequence),
-        ObservedMotion(sequence, start),
+        pose_net(sequence, start),
         objective=Objective({"photometric": PhotometricReprojection()}),
     ).eval()
     fit = calibrate_video(
-        model, sequence.images, start, gaps=[1, 3], max_pairs=16, zoom_knots=zoom_knots
+        model,
+        sequence.images,
+        start,
+        gaps=[1, 3],
+        max_pairs=16,
+        zoom_knots=zoom_knots,
+        **fit_options,
     )
     return fit.focal_per_frame, focal
 
@@ -443,39 +450,22 @@ def test_moving_t_z_with_the_zoom_profile_takes_the_zoom_out_of_a_forward_motion
     """A pose net that explained each pair's zoom by forward motion, and the exact depth. The
     fit that moves t_z with the profile finds the zoom (measured r 0.998, relative profile
     error 0.05 %); the plain fit stays nearer the motion it started from (r -0.96, 0.67 %;
-    on three more exact-geometry videos 0.99-2.6 % against 0.07-0.29 %, README). The option
-    needs a profile to move with."""
-    sequence = render_clean("colon", "rotating", seed=3, intrinsics="zoom", supersampling=3)
-    true = sequence.intrinsics[:, 0, 0].double()
-    start = 0.8 * float(true.mean()) / 80
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        ZoomAsForwardMotion(sequence, start),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    on three more exact-geometry videos 0.99-2.6 % against 0.07-0.29 %, README)."""
     r, profile_error = {}, {}
     for compensation in (False, True):
-        fit = calibrate_video(
-            model,
-            sequence.images,
-            start,
-            gaps=[1, 3],
-            max_pairs=16,
-            zoom_knots=4,
-            zoom_flow_compensation=compensation,
+        tracked, true = _zooming_fit(
+            "rotating", 4, ZoomAsForwardMotion, zoom_flow_compensation=compensation
         )
-        tracked = fit.focal_per_frame.double()
+        tracked, true = tracked.double(), true.double()
         r[compensation] = float(torch.corrcoef(torch.stack([tracked, true]))[0, 1])
         profile = (tracked / tracked.mean()) / (true / true.mean()) - 1
         profile_error[compensation] = float(profile.abs().mean())
     assert r[True] > 0.99, r
     assert profile_error[True] < 0.003, profile_error
     assert profile_error[False] > 3 * profile_error[True], profile_error
-    with pytest.raises(ValueError, match="zoom_flow_compensation=True needs a zoom profile"):
-        calibrate_video(model, sequence.images, start, zoom_flow_compensation=True)
 
 
-def test_a_zoom_profile_of_one_knot_or_a_gap_the_video_cannot_hold_is_refused():
+def test_a_zoom_profile_of_one_knot_a_gap_the_video_cannot_hold_or_nothing_to_move_is_refused():
     sequence = render_clean("colon", "rotating", seed=5, frames=4)
     model = SfMLitModule(
         GroundTruthDepth(sequence),
@@ -488,6 +478,9 @@ def test_a_zoom_profile_of_one_knot_or_a_gap_the_video_cannot_hold_is_refused():
         ValueError, match=re.escape("4 frames: too few for frame pairs at gaps [1, 4]")
     ):
         calibrate_video(model, sequence.images, 0.8, gaps=[1, 4])
+    # moving t_z with the zoom profile needs a profile to move with
+    with pytest.raises(ValueError, match="zoom_flow_compensation=True needs a zoom profile"):
+        calibrate_video(model, sequence.images, 0.8, zoom_flow_compensation=True)
 
 
 def test_frame_gaps_are_integers_of_at_least_one_sorted_and_each_once():

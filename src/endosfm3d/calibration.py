@@ -765,6 +765,8 @@ def calibrate_video(
         raise ValueError(f"the video has {n} frames: too few for frame pairs at gaps {gaps}")
     check_zoom_knots(zoom_knots, "zoom_knots", n)
     unexplained_fraction = check_unexplained_fraction(unexplained_fraction, "unexplained_fraction")
+    if check_flag(zoom_flow_compensation, "zoom_flow_compensation") and zoom_knots == 0:
+        raise ValueError("zoom_flow_compensation=True needs a zoom profile: zoom_knots >= 2")
     if len(fitted) > max_pairs:
         picks = torch.linspace(0, len(fitted) - 1, max_pairs).round().long().unique().tolist()
         fitted = [fitted[k] for k in picks]
@@ -840,10 +842,7 @@ def calibrate_video(
         ),
     }
 
-    compensated = check_flag(zoom_flow_compensation, "zoom_flow_compensation")
-    if compensated and zoom_knots == 0:
-        raise ValueError("zoom_flow_compensation=True needs a zoom profile: zoom_knots >= 2")
-    if compensated:
+    if zoom_flow_compensation:
         # A change d of a pair's relative zoom log(f_source / f_target) scales the source image
         # about the centre as a forward translation of d times the depth does (to first
         # order, (u - c)(1 + d)(1 - t_z / Z)). So t_z moves with the profile's correction, by
@@ -860,7 +859,7 @@ def calibrate_video(
         K_t, K_s = zoom_intrinsics(K, zoom[first]), zoom_intrinsics(K, zoom[second])
         r_scale, t_scale = image_unit_factors(K_t, start_focal * scale)
         translation = trans * t_scale
-        if compensated:
+        if zoom_flow_compensation:
             correction = zoom - head_zoom
             translation = zoom_compensated_translation(
                 translation, correction[second] - correction[first], radial_depths
