@@ -83,6 +83,33 @@ def _global_model(tmp_path, *overrides):
     return instantiate(cfg.model, _convert_="partial"), batch
 
 
+def test_a_zooming_camera_scales_each_frame_s_focal_by_its_own_zoom():
+    camera = PinholeCamera(initial_focal=0.5, num_cameras=2, lr=None, zoom_frames=6)
+    assert camera.frame_log_zoom.shape == (2, 6) and bool((camera.frame_log_zoom == 0).all())
+    with torch.no_grad():
+        camera.frame_log_zoom[1, 4] = math.log(1.2)
+    K = camera(64, 80, torch.tensor([1, 1, 0, -1]), torch.tensor([4, 3, 4, 4]))
+    # camera 1's frame 4 zooms; its frame 3, camera 0's frame 4 and an unseen camera do not
+    torch.testing.assert_close(K[:, 0, 0], torch.tensor([48.0, 40.0, 40.0, 40.0]))
+    torch.testing.assert_close(K[:, 1, 1], K[:, 0, 0])
+    torch.testing.assert_close(K[:, :2, 2], torch.tensor([[40.0, 32.0]]).expand(4, 2))
+    # without frame numbers: the camera's focal
+    torch.testing.assert_close(camera(64, 80, torch.tensor([1]))[:, 0, 0], torch.tensor([40.0]))
+    with pytest.raises(ValueError, match="model.camera.zoom_frames"):
+        camera(64, 80, torch.tensor([1]), torch.tensor([6]))
+    # an unseen camera's longer video has no zoom either
+    torch.testing.assert_close(
+        camera(64, 80, torch.tensor([-1]), torch.tensor([60]))[:, 0, 0], torch.tensor([40.0])
+    )
+    # the table is a buffer, saved with the camera, and only a zooming camera has it, so
+    # checkpoints of a camera that does not zoom keep their keys
+    assert "frame_log_zoom" in camera.state_dict()
+    assert "frame_log_zoom" not in PinholeCamera(lr=None).state_dict()
+    assert not any(p is camera.frame_log_zoom for p in camera.parameters())
+    with pytest.raises(ValueError, match="zoom_frames"):
+        PinholeCamera(zoom_frames=-1)
+
+
 def test_the_camera_gets_its_gradient_only_through_the_warp(tmp_path):
     model, batch = _global_model(tmp_path)
     terms, _, _ = model.losses(batch)
@@ -200,11 +227,9 @@ def test_identifiability_is_larger_with_rotation_than_for_pure_forward_motion():
     assert zero.residual_px < 1e-5
 
 
-def test_the_fixed_row_warps_a_zooming_pair_with_each_frame_s_own_K():
-    """With the dataset's K, a batch that carries every frame's K (``K_frames``) warps the
-    source with its own: at the true depth and motion the warped source matches the target
-    at the renderer's floor; the same batch without ``K_frames`` (one K per pair, what the
-    fixed row did before) warps measurably worse."""
+def _zooming_pair():
+    """A zooming abdomen video's frame pair (t, t + 3) of the largest zoom, as a batch with
+    every frame's K (``K_frames``), camera 0 and the frames' numbers, and the video."""
     sequence = render_clean(
         "abdomen", "default", seed=3, frames=24, intrinsics="zoom", supersampling=3
     )
@@ -223,8 +248,15 @@ def test_the_fixed_row_warps_a_zooming_pair_with_each_frame_s_own_K():
         K_frames=sequence.intrinsics[[t, t + 3]][None],
         depth_gt=sequence.depths[t][None],
         pose_gt=sequence.poses[[t, t + 3]][None],
+        camera=torch.tensor([0]),
+        frame=torch.tensor([[t, t + 3]]),
     )
     assert bool((batch.depth_gt > 0).all())  # the true unit of the oracle is exact
+    return sequence, t, batch
+
+
+def _true_geometry_warp_error(sequence, batch, **model_options) -> float:
+    """The photometric error of the pair's warp at the true depth and motion."""
     model = SfMLitModule(
         GroundTruthDepth(sequence),
         NoMotion(),
@@ -234,19 +266,43 @@ def test_the_fixed_row_warps_a_zooming_pair_with_each_frame_s_own_K():
         channels_last=False,
         ground_truth_motion=True,
         objective=Objective({"photometric": PhotometricReprojection()}),
+        **model_options,
     )
     model.train()
+    out = model(batch)
+    valid = out.extras[("valid", 3, 0)]
+    return float(masked_mean(photometric_error(out.warped[(3, 0)], batch.frames[:, 0]), valid))
 
-    def error():
-        out = model(batch)
-        valid = out.extras[("valid", 3, 0)]
-        return float(masked_mean(photometric_error(out.warped[(3, 0)], frames[:, 0]), valid))
 
-    own_K = error()
+def test_the_fixed_row_warps_a_zooming_pair_with_each_frame_s_own_K():
+    """With the dataset's K, a batch that carries every frame's K (``K_frames``) warps the
+    source with its own: at the true depth and motion the warped source matches the target
+    at the renderer's floor; the same batch without ``K_frames`` (one K per pair, what the
+    fixed row did before) warps measurably worse."""
+    sequence, _, batch = _zooming_pair()
+    own_K = _true_geometry_warp_error(sequence, batch)
     batch.K_frames = None
-    one_K = error()
+    one_K = _true_geometry_warp_error(sequence, batch)
     assert own_K < 0.03
     assert one_K > 1.5 * own_K, (own_K, one_K)
+
+
+def test_a_zooming_learnable_camera_warps_each_frame_of_a_pair_with_its_own_focal():
+    """The uncalibrated row's camera with a per-frame zoom (``zoom_frames``): a batch that
+    carries its frames' numbers (``frame``) warps the source with the source frame's focal.
+    With the true profile in the camera the warp at the true depth and motion matches the
+    target at the renderer's floor; with the profile at zero (one focal for the video) it
+    does measurably worse."""
+    sequence, t, batch = _zooming_pair()
+    focal = sequence.intrinsics[:, 0, 0]
+    camera = PinholeCamera(initial_focal=float(focal[t]) / 80, lr=None, zoom_frames=24)
+    options = dict(intrinsics="global", camera=camera)
+    one_focal = _true_geometry_warp_error(sequence, batch, **options)
+    with torch.no_grad():
+        camera.frame_log_zoom[0] = (focal / focal[t]).log()
+    own_focal = _true_geometry_warp_error(sequence, batch, **options)
+    assert own_focal < 0.03
+    assert one_focal > 1.5 * own_focal, (own_focal, one_focal)
 
 
 def test_frame_zoom_integrates_consecutive_pairs_about_a_zero_mean():
@@ -626,19 +682,25 @@ def test_profile_minima_finds_the_vertex_between_grid_points_and_flags_the_edges
 
 
 class _CameraVideos:
-    """A datamodule stand-in: one camera filming one video, with its true K."""
+    """A datamodule stand-in: one camera filming one video (``clips`` times), with its true K
+    and per-frame focal."""
 
-    def __init__(self, sequence):
-        self.sequence = sequence
+    def __init__(self, sequence, clips: int = 1):
+        self.sequence, self.clips = sequence, clips
 
     def camera_videos(self):
-        return {0: [self.sequence.images]}
+        return {0: [self.sequence.images] * self.clips}
 
     def camera_intrinsics(self):
         return {0: self.sequence.intrinsics[0]}
 
+    def camera_frame_focals(self):
+        return {0: self.sequence.intrinsics[:, 0, 0]}
 
-def _calibration_round(tmp_path, depth_net, sequence, start: float, **options):
+
+def _calibration_round(
+    tmp_path, depth_net, sequence, start: float, zoom_frames: int = 0, clips: int = 1, **options
+):
     from types import SimpleNamespace
 
     from endosfm3d.callbacks.calibration import CameraCalibration
@@ -647,14 +709,14 @@ def _calibration_round(tmp_path, depth_net, sequence, start: float, **options):
         depth_net,
         ObservedMotion(sequence, start),
         intrinsics="global",
-        camera=PinholeCamera(initial_focal=start, lr=None),
+        camera=PinholeCamera(initial_focal=start, lr=None, zoom_frames=zoom_frames),
         objective=Objective({"photometric": PhotometricReprojection()}),
     )
     trainer = SimpleNamespace(
         current_epoch=0,
         max_epochs=1,
         global_step=10,
-        datamodule=_CameraVideos(sequence),
+        datamodule=_CameraVideos(sequence, clips),
         log_dir=str(tmp_path),
         default_root_dir=str(tmp_path),
     )
@@ -701,6 +763,47 @@ def test_a_calibration_round_keeps_a_camera_whose_fit_is_not_a_measurement(tmp_p
     assert ratio != pytest.approx(1.0, abs=1e-4)
     assert 1 / 1.1 - 1e-6 <= ratio <= 1.1 + 1e-6
     assert ratio == pytest.approx(min(1.1, max(1 / 1.1, entry["fits"][0] / start)), rel=1e-5)
+
+
+def test_a_round_with_zoom_knots_puts_the_video_s_zoom_profile_into_its_camera(tmp_path):
+    """``zoom_knots``: a round also sets the camera's per-frame zoom to its video's fitted
+    profile (exact depth and motion: the true relative focal to within 1.5 %), scored in
+    ``calibration.json`` against the true profile."""
+    sequence = render_clean("colon", "default", seed=3, intrinsics="zoom", supersampling=3)
+    focal = sequence.intrinsics[:, 0, 0].double()
+    start = 0.8 * float(focal.mean()) / 80
+    model, rounds = _calibration_round(
+        tmp_path, GroundTruthDepth(sequence), sequence, start, zoom_frames=20, zoom_knots=4
+    )
+    entry = rounds[0]["cameras"]["0"]
+    table = model.camera.frame_log_zoom[0].double()
+    true = focal.log() - focal.log().mean()
+    assert float((table[:16] - true).abs().max()) < 0.015
+    assert float(table[:16].mean()) == pytest.approx(0.0, abs=1e-6)
+    assert bool((table[16:] == 0).all())
+    assert entry["zoom_r"] > 0.99
+    manual = 100 * float((table[:16] - true).exp().sub(1).abs().mean())
+    assert entry["zoom_error_percent"] == pytest.approx(manual, rel=1e-4)
+    assert entry["zoom_percent"] == pytest.approx((100 * (table[:16].exp() - 1)).tolist(), abs=1e-4)
+
+
+def test_a_round_with_zoom_knots_refuses_a_camera_that_cannot_hold_its_video_s_zoom(tmp_path):
+    sequence = render_clean("colon", "default", seed=3, frames=8, intrinsics="zoom")
+    start = float(sequence.intrinsics[0, 0, 0]) / 80
+    cases = [
+        (dict(zoom_frames=0), "set model.camera.zoom_frames"),
+        (dict(zoom_frames=6), "has 8 frames, more than model.camera.zoom_frames=6"),
+        (dict(zoom_frames=8, clips=2), "camera 0 filmed 2 videos"),
+    ]
+    for case, message in cases:
+        with pytest.raises(ValueError, match=re.escape(message)):
+            _calibration_round(
+                tmp_path, GroundTruthDepth(sequence), sequence, start, zoom_knots=2, **case
+            )
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    with pytest.raises(ValueError, match="zoom_knots=1"):
+        CameraCalibration(zoom_knots=1)
 
 
 def test_a_round_moves_only_determined_fits_unless_told_to_use_every_identifiable_one():

@@ -130,3 +130,46 @@ def test_the_benchmark_s_uncalibrated_row_calibrates_after_every_epoch_from_the_
     epochs = cfg.trainer.max_epochs
     assert [e for e in range(1, epochs + 1) if rounds.due(e, epochs)] == [1, 2, 3, 4]
     assert (rounds.update, rounds.undetermined, rounds.max_change) == ("identifiable", "pool", 1.25)
+
+
+def test_a_zoom_tracking_training_round_fills_each_camera_s_per_frame_zoom(tmp_path):
+    """``model.calibration.zoom_knots`` with ``model.camera.zoom_frames``: the training's
+    calibration round fits each training video's zoom profile into its camera, records it in
+    ``calibration.json``, and the checkpoint keeps it; without the table the round refuses."""
+    overrides = [
+        "model/intrinsics=uncalibrated",
+        "data.cameras=per_sequence",
+        "data.intrinsics=zoom",
+        "data.frames_per_sequence=8",
+        "model.camera.zoom_frames=10",
+        "model.calibration.zoom_knots=2",
+        "model.calibration.start=0",
+        "+model.calibration.max_pairs=4",
+        "trainer.max_epochs=1",
+        "trainer.limit_train_batches=1",
+        "trainer.limit_val_batches=0",
+        "validate_before_training=false",
+        "~callbacks.images",
+    ]
+    torch.manual_seed(0)
+    train(compose_train(overrides, tmp_path))
+    (path,) = tmp_path.rglob("calibration.json")
+    cameras = json.loads(path.read_text())[0]["cameras"]
+    model, _ = load_model(tmp_path / "checkpoints" / "last.ckpt")
+    table = model.camera.frame_log_zoom
+    assert table.shape == (2, 10)
+    for camera_id in (0, 1):
+        percent = torch.tensor(cameras[str(camera_id)]["zoom_percent"])
+        assert len(percent) == 8 and bool(torch.isfinite(percent).all())
+        torch.testing.assert_close(table[camera_id, :8], torch.log1p(percent / 100))
+        assert bool((table[camera_id, 8:] == 0).all())
+        assert "zoom_error_percent" in cameras[str(camera_id)]
+    assert bool(table[:, :8].abs().sum() > 0)
+    refused = compose_train(
+        [o for o in overrides if not o.startswith("model.camera.zoom_frames")],
+        tmp_path / "refused",
+    )
+    with pytest.raises(ValueError, match="set model.camera.zoom_frames"):
+        train(refused)
+    # before any training
+    assert not (tmp_path / "refused" / "checkpoints").exists()

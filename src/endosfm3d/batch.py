@@ -37,6 +37,9 @@ pose_gt    (F, 4, 4)              optional: GT camera-to-world pose of every fra
 index      ()                     position of the sample in its split
 camera     ()                     optional: which learnable camera (``model.camera``)
                                   filmed the sample; -1 or absent = an unseen camera
+frame      (F,)                   optional: every frame's number in its video, in
+                                  ``frame_ids`` order (a zooming camera's per-frame
+                                  zoom, ``model.camera.zoom_frames``, is looked up by it)
 ========== ====================== =====================================================
 """
 
@@ -55,6 +58,7 @@ DEPTH_GT = "depth_gt"
 POSE_GT = "pose_gt"
 INDEX = "index"
 CAMERA = "camera"
+FRAME = "frame"
 
 REQUIRED_KEYS = (FRAMES, FRAMES_AUG, K, INV_K, INDEX)
 
@@ -72,6 +76,7 @@ class Batch:
     depth_gt: Tensor | None = None
     pose_gt: Tensor | None = None
     camera: Tensor | None = None
+    frame: Tensor | None = None
 
     @classmethod
     def from_dict(cls, sample: dict) -> Batch:
@@ -88,6 +93,7 @@ class Batch:
             depth_gt=sample.get(DEPTH_GT),
             pose_gt=sample.get(POSE_GT),
             camera=sample.get(CAMERA),
+            frame=sample.get(FRAME),
         )
 
 

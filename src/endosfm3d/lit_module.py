@@ -473,13 +473,15 @@ class SfMLitModule(L.LightningModule):
         height: int,
         width: int,
         camera: Tensor | None = None,
+        frame: Tensor | None = None,
     ) -> Tensor:
         """The K (B, 3, 3) that warps a target frame: the dataset's, the head's or the camera's
-        (``camera``: (B,) camera ids, see :mod:`endosfm3d.batch`)."""
+        (``camera``: (B,) camera ids, ``frame``: (B,) frame numbers for a zooming camera's
+        per-frame focal; see :mod:`endosfm3d.batch`)."""
         if self.intrinsics == "predicted":
             return K_head
         if self.intrinsics == "global":
-            return self.camera(height, width, camera).expand_as(K_head)
+            return self.camera(height, width, camera, frame).expand_as(K_head)
         if K_given is None:
             raise ValueError(
                 "this model warps with the dataset's K (model.intrinsics=fixed) and its pose net "
@@ -495,13 +497,17 @@ class SfMLitModule(L.LightningModule):
         K: Tensor | None = None,
         camera: Tensor | None = None,
         K_sources: Sequence[Tensor] | None = None,
+        frames: Tensor | None = None,
     ) -> list[PairMotion]:
         """The motion and intrinsics of every (target, source) pair in one batched pose-net
         call (see :meth:`predict_motion`).
 
         ``K_sources``: per source, the dataset's K (B, 3, 3) of that frame (a zooming camera's
         differs from the target's). With the dataset's K (``intrinsics="fixed"``) each source
-        is projected with its own; a model that estimates K ignores them.
+        is projected with its own; a model that estimates K ignores them. ``frames``: (B, 1 +
+        sources) the frame numbers of the target and of each source (the batch's ``frame``):
+        with a zooming learnable camera (``model.camera.zoom_frames``) each frame of a pair
+        is warped with its own focal.
 
         One call of batch ``len(sources) * B`` instead of one per source: fewer, larger
         convolutions; in training mode the pose net's batch-norm statistics are then taken over
@@ -516,7 +522,14 @@ class SfMLitModule(L.LightningModule):
         height, width = target.shape[-2:]
         K_given = None if K is None else K.repeat(n, 1, 1)
         cameras = None if camera is None else camera.repeat(n)
-        K_target = self.intrinsics_of(out.K, K_given, height, width, cameras)
+        zooming = (
+            self.intrinsics == "global"
+            and frames is not None
+            and cameras is not None
+            and self.camera.zoom_frames > 0
+        )
+        target_frames = frames[:, 0].repeat(n) if zooming else None
+        K_target = self.intrinsics_of(out.K, K_given, height, width, cameras, target_frames)
         axis_angle, translation = out.axis_angle, out.translation
         if getattr(self.pose, "motion_in_image_units", False):
             axis_angle, translation = self.pose.metric_motion(
@@ -529,6 +542,8 @@ class SfMLitModule(L.LightningModule):
             K_s = K_t
             if self.intrinsics == "fixed" and K_sources is not None:
                 K_s = K_sources[i].to(K_t)
+            elif zooming:
+                K_s = self.intrinsics_of(out.K[rows], None, height, width, camera, frames[:, 1 + i])
             log_zoom = None
             if out.log_zoom is not None:
                 # the head gives log(f_second / f_first); the source comes first for offset < 0;
@@ -551,6 +566,7 @@ class SfMLitModule(L.LightningModule):
             batch.K[:, 0],
             batch.camera,
             None if batch.K_frames is None else batch.K_frames[:, 1:].unbind(1),
+            batch.frame,
         )
         oracle = self.ground_truth_motion and self.training
         refine = self.motion_refinement is not None and self.training and not oracle

@@ -13,6 +13,10 @@ camera:
   learn_principal_point: false
   lr: 1.0e-3
   freeze_steps: 0
+  # 0: the camera does not zoom; else the most frames a training video has, and each camera
+  # holds a per-frame zoom that calibration rounds set (model.calibration.zoom_knots, the
+  # uncalibrated row) and the training warp uses for each frame of a pair
+  zoom_frames: 0
 pose:
   motion_in_image_units: true
   # image-unit motion is the plain motion at the camera's initial focal

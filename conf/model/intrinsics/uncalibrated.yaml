@@ -37,3 +37,10 @@ calibration:
   every_n_epochs: 1
   update: identifiable
   undetermined: pool
+  # 0: one focal per video in training; K >= 2: each round also fits every training video's
+  # zoom profile (K knots) into its camera's per-frame zoom (needs model.camera.zoom_frames).
+  # Off: on the benchmark (seed 1, 4 knots) the rounds' profiles were further from the truth
+  # than no zoom at all (mean error 7.24, 6.29, 4.22, 2.85 % after rounds 1-4, against 2.05 %
+  # flat), and even the true zoom in the warp (the fixed row) left the pose net taking the
+  # test videos' zoom as forward motion (README, "Each frame's own focal in the training warp")
+  zoom_knots: 0

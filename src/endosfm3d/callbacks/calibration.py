@@ -31,6 +31,7 @@ from endosfm3d.calibration import (
     IdentifiabilityReport,
     calibrate_video,
     check_unexplained_fraction,
+    check_zoom_knots,
 )
 from endosfm3d.metrics import intrinsics_parameters
 
@@ -55,6 +56,11 @@ class CameraCalibration(L.Callback):
         max_change: a round changes a camera's focal by at most this factor (either way),
             so that one poor fit early in training cannot throw the camera far off.
         dirpath: where ``calibration.json`` goes (None: the trainer's log folder).
+        zoom_knots: 0 (the cameras do not zoom), or the knots of each video's zoom profile
+            (see :func:`~endosfm3d.calibration.calibrate_video`): every round then also sets
+            each camera's per-frame zoom (``model.camera.zoom_frames``, one video per camera)
+            to its video's fitted profile, so that the next epochs warp each frame with its
+            own focal length.
 
         update: which fits move their camera. ``"determined"``: only a fit reported
             determined, whose video's geometry fixes f (see
@@ -86,6 +92,7 @@ class CameraCalibration(L.Callback):
         update: str = "determined",
         undetermined: str = "keep",
         dirpath: str | None = None,
+        zoom_knots: int = 0,
     ):
         if not 0 <= start < 1 or every_n_epochs < 1:
             raise ValueError(
@@ -109,6 +116,10 @@ class CameraCalibration(L.Callback):
                 unexplained_fraction, "unexplained_fraction"
             ),
         )
+        check_zoom_knots(zoom_knots, "zoom_knots")
+        if zoom_knots:
+            self.options["zoom_knots"] = zoom_knots
+        self.zoom_knots = zoom_knots
         self.max_change = max_change
         self.dirpath = dirpath
 
@@ -165,6 +176,35 @@ class CameraCalibration(L.Callback):
                     decisions[camera_id] = (moved(focal, pooled), "pooled")
         return decisions
 
+    def check_zooming_camera(self, camera, videos: dict[int, list]) -> None:
+        """Refuse ``zoom_knots`` where no per-frame zoom can be held: a camera without the
+        table, a video longer than it, or a camera with several videos (each its own zoom)."""
+        if camera.zoom_frames == 0:
+            raise ValueError(
+                "model.calibration.zoom_knots needs a camera with a per-frame zoom: set "
+                "model.camera.zoom_frames to the most frames a training video has"
+            )
+        for camera_id, clips in videos.items():
+            if len(clips) != 1:
+                raise ValueError(
+                    f"model.calibration.zoom_knots: camera {camera_id} filmed {len(clips)} "
+                    "videos, each with its own zoom; use one camera per video "
+                    "(data.cameras=per_sequence)"
+                )
+            if len(clips[0]) > camera.zoom_frames:
+                raise ValueError(
+                    f"model.calibration.zoom_knots: camera {camera_id}'s video has "
+                    f"{len(clips[0])} frames, more than model.camera.zoom_frames="
+                    f"{camera.zoom_frames}"
+                )
+
+    def on_fit_start(self, trainer, pl_module) -> None:
+        # a camera that cannot hold the zoom is refused before any training, not after an epoch
+        camera = getattr(pl_module, "camera", None)
+        datamodule = getattr(trainer, "datamodule", None)
+        if self.zoom_knots and camera is not None and hasattr(datamodule, "camera_videos"):
+            self.check_zooming_camera(camera, datamodule.camera_videos())
+
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         camera = getattr(pl_module, "camera", None)
         epochs_done = trainer.current_epoch + 1
@@ -179,12 +219,21 @@ class CameraCalibration(L.Callback):
         started = time.perf_counter()
         videos = datamodule.camera_videos()
         truths = datamodule.camera_intrinsics() if hasattr(datamodule, "camera_intrinsics") else {}
+        if self.zoom_knots:
+            self.check_zooming_camera(camera, videos)
+        true_zooms = (
+            datamodule.camera_frame_focals()
+            if self.zoom_knots and hasattr(datamodule, "camera_frame_focals")
+            else {}
+        )
         was_training = pl_module.training
         pl_module.eval()
         width = next(iter(videos.values()))[0].shape[-1]
         current = {c: float(camera.log_focal[c].exp()) for c in videos}
         # f / W of each fit, with its report
         fits = {}
+        # each zooming camera's fitted per-frame log zoom (N,), zero mean
+        profiles = {}
         for camera_id, clips in videos.items():
             fits[camera_id] = []
             for clip in clips:
@@ -193,6 +242,9 @@ class CameraCalibration(L.Callback):
                 )
                 focal = float(intrinsics_parameters(fit.K)[0]) / width
                 fits[camera_id].append((focal, fit.identifiability))
+                if self.zoom_knots:
+                    log_zoom = (fit.focal_per_frame.double() / float(fit.K[0, 0])).log()
+                    profiles[camera_id] = (log_zoom - log_zoom.mean()).float()
         decisions = self.decide(current, fits)
         num_measured = sum(how == "measured" for _, how in decisions.values())
         entries = {}
@@ -254,12 +306,36 @@ class CameraCalibration(L.Callback):
                 true = float(intrinsics_parameters(truths[camera_id])[0]) / width
                 entry["true"] = true
                 entry["error_percent"] = 100.0 * (entry["after"] / true - 1.0)
+            if camera_id in profiles:
+                profile = profiles[camera_id]
+                with torch.no_grad():
+                    camera.frame_log_zoom[camera_id] = 0.0
+                    camera.frame_log_zoom[camera_id, : len(profile)] = profile.to(
+                        camera.frame_log_zoom
+                    )
+                entry["zoom_percent"] = [100.0 * float(z.exp() - 1) for z in profile]
+                if camera_id in true_zooms:
+                    entry.update(profile_scores(profile, true_zooms[camera_id]))
             entries[str(camera_id)] = entry
         pl_module.train(was_training)
         seconds = time.perf_counter() - started
         errors = [abs(e["error_percent"]) for e in entries.values() if "error_percent" in e]
         if errors:
             pl_module.log("train/camera_focal_err", sum(errors) / len(errors), on_epoch=True)
+        zoom_errors = [e["zoom_error_percent"] for e in entries.values() if "zoom_r" in e]
+        zoom_rs = [e["zoom_r"] for e in entries.values() if e.get("zoom_r") is not None]
+        if zoom_errors:
+            mean_zoom_error = sum(zoom_errors) / len(zoom_errors)
+            pl_module.log("train/camera_zoom_err", mean_zoom_error, on_epoch=True)
+            log.info(
+                "zoom profiles: mean |error| of the relative per-frame focal %.2f %% over %d "
+                "videos%s",
+                mean_zoom_error,
+                len(zoom_errors),
+                f", mean r {sum(zoom_rs) / len(zoom_rs):+.2f} over the {len(zoom_rs)} zooming"
+                if zoom_rs
+                else "",
+            )
         log.info(
             "calibration round after epoch %d: %d cameras in %.0f s%s",
             epochs_done,
@@ -280,3 +356,15 @@ class CameraCalibration(L.Callback):
             }
         )
         path.write_text(json.dumps(rounds, indent=2) + "\n")
+
+
+def profile_scores(log_zoom: torch.Tensor, true_focal: torch.Tensor) -> dict[str, float]:
+    """A fitted per-frame log zoom (N,) against the true per-frame focal (N,): Pearson r
+    (None for a camera that does not zoom) and the mean |error| (%) of the relative profile
+    (each over its own geometric mean)."""
+    fitted = log_zoom.double()
+    true = true_focal.double().log()
+    true = true - true.mean()
+    r = float(torch.corrcoef(torch.stack([fitted, true]))[0, 1]) if true.std() > 0 else None
+    error = 100.0 * float((fitted - true).exp().sub(1).abs().mean())
+    return {"zoom_r": r, "zoom_error_percent": error}

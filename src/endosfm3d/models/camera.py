@@ -52,6 +52,13 @@ class PinholeCamera(nn.Module):
         freeze_steps: the camera stays fixed for this many optimiser steps, while the depth
             and pose nets leave their random start (the caller skips its update; see
             :meth:`frozen_at`).
+        zoom_frames: 0 (a camera that does not zoom), or the most frames a camera's video
+            has: then each camera also holds a per-frame log zoom ``frame_log_zoom``
+            (num_cameras, zoom_frames), zero at the start and not learned by gradient, which
+            self-calibration rounds set from each video's fitted zoom profile
+            (``model.calibration.zoom_knots``), so that the training warp projects each frame
+            with its own focal length instead of leaving the pose net to explain a zoom as
+            forward motion.
     """
 
     def __init__(
@@ -62,12 +69,13 @@ class PinholeCamera(nn.Module):
         learn_principal_point: bool = False,
         lr: float | None = 1e-3,
         freeze_steps: int = 0,
+        zoom_frames: int = 0,
     ):
         super().__init__()
-        if initial_focal <= 0 or num_cameras < 1 or freeze_steps < 0:
+        if initial_focal <= 0 or num_cameras < 1 or freeze_steps < 0 or zoom_frames < 0:
             raise ValueError(
-                "need initial_focal > 0, num_cameras >= 1 and freeze_steps >= 0, got "
-                f"{initial_focal}, {num_cameras}, {freeze_steps}"
+                "need initial_focal > 0, num_cameras >= 1, freeze_steps >= 0 and zoom_frames "
+                f">= 0, got {initial_focal}, {num_cameras}, {freeze_steps}, {zoom_frames}"
             )
         self.initial_focal = float(initial_focal)
         self.lr = lr
@@ -81,16 +89,30 @@ class PinholeCamera(nn.Module):
         self.principal_offset = nn.Parameter(
             torch.zeros(num_cameras, 2), requires_grad=learn_principal_point and lr is not None
         )
+        # only a zooming camera has the table (a None buffer is not in the state dict), so
+        # checkpoints of the others keep their keys
+        table = torch.zeros(num_cameras, zoom_frames) if zoom_frames else None
+        self.register_buffer("frame_log_zoom", table)
 
     @property
     def num_cameras(self) -> int:
         return self.log_focal.shape[0]
 
+    @property
+    def zoom_frames(self) -> int:
+        return 0 if self.frame_log_zoom is None else self.frame_log_zoom.shape[1]
+
     def frozen_at(self, step: int) -> bool:
         """Whether the camera must not change at optimiser step ``step``."""
         return step < self.freeze_steps
 
-    def forward(self, height: int, width: int, camera_ids: Tensor | None = None) -> Tensor:
+    def forward(
+        self,
+        height: int,
+        width: int,
+        camera_ids: Tensor | None = None,
+        frames: Tensor | None = None,
+    ) -> Tensor:
         """K (B, 3, 3) in pixels of an H x W image for each sample's camera.
 
         Args:
@@ -98,6 +120,9 @@ class PinholeCamera(nn.Module):
             camera_ids: (B,) camera of each sample; -1 is an unseen camera, which gets the
                 mean of the learned cameras' parameters (log focal, log aspect, principal
                 point) as its prior. None: (1, 3, 3) for an unseen camera.
+            frames: (B,) each sample's frame number in its video, for a zooming camera
+                (``zoom_frames``): its focal is times ``exp(frame_log_zoom)`` of that frame
+                (an unseen camera has no zoom). None, or a camera without the table: no zoom.
         """
         ids = torch.full((1,), -1, dtype=torch.long, device=self.log_focal.device)
         if camera_ids is not None:
@@ -114,6 +139,20 @@ class PinholeCamera(nn.Module):
         # index -1 picks the appended mean row
         log_focal, log_aspect, offset_x, offset_y = table[ids].unbind(-1)
         offset = torch.stack([offset_x, offset_y], -1)
+        if frames is not None and self.frame_log_zoom is not None and camera_ids is not None:
+            frames = frames.long().to(ids.device)
+            # an unseen camera has no zoom, whatever its video's length
+            seen = ids >= 0
+            numbers = frames[seen]
+            if numbers.numel() and (
+                int(numbers.min()) < 0 or int(numbers.max()) >= self.zoom_frames
+            ):
+                raise ValueError(
+                    f"frame numbers {int(numbers.min())}..{int(numbers.max())} outside the "
+                    f"{self.zoom_frames} frames of model.camera.zoom_frames"
+                )
+            zoom = self.frame_log_zoom[ids.clamp(min=0), frames.clamp(0, self.zoom_frames - 1)]
+            log_focal = log_focal + torch.where(seen, zoom, torch.zeros_like(zoom))
         focal = log_focal.exp() * width
         half_aspect = 0.5 * log_aspect
         return make_intrinsics(

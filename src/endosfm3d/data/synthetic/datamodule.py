@@ -105,6 +105,7 @@ class SyntheticDataset(FrameSequenceDataset):
         sample = super().__getitem__(index)
         if self.cameras is not None:
             sample[keys.CAMERA] = torch.tensor(self.cameras[self.samples[index][0]])
+        sample[keys.FRAME] = torch.tensor([self._frame(index, o)[1] for o in self.frame_ids])
         return sample
 
     def _frame(self, index: int, offset: int) -> tuple[int, int]:
@@ -324,6 +325,16 @@ class SyntheticDataModule(SfMDataModule):
             root = ensure_sequence(config, self.cache_dir)
             truths.setdefault(camera, read_intrinsics(root / INTRINSICS_FILE)[0])
         return truths
+
+    def camera_frame_focals(self, split: str = "train") -> dict[int, Tensor]:
+        """The true focal fx (N,) of every frame of each camera's video of ``split`` (the
+        first, with shared cameras), for scoring the zoom profiles of calibration rounds."""
+        focals: dict[int, Tensor] = {}
+        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
+        for camera, config in zip(ids, self._configs(split)):
+            root = ensure_sequence(config, self.cache_dir)
+            focals.setdefault(camera, read_intrinsics(root / INTRINSICS_FILE)[:, 0, 0])
+        return focals
 
     def camera_ids(self, split: str) -> list[int] | None:
         """The camera id of every sequence of ``split`` (None with shared cameras)."""
