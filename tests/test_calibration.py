@@ -249,7 +249,7 @@ def _zooming_pair():
         depth_gt=sequence.depths[t][None],
         pose_gt=sequence.poses[[t, t + 3]][None],
         camera=torch.tensor([0]),
-        frame=torch.tensor([[t, t + 3]]),
+        frame_number=torch.tensor([[t, t + 3]]),
     )
     assert bool((batch.depth_gt > 0).all())  # the true unit of the oracle is exact
     return sequence, t, batch
@@ -294,15 +294,22 @@ def test_a_zooming_learnable_camera_warps_each_frame_of_a_pair_with_its_own_foca
     target at the renderer's floor; with the profile at zero (one focal for the video) it
     does measurably worse."""
     sequence, t, batch = _zooming_pair()
-    focal = sequence.intrinsics[:, 0, 0]
-    camera = PinholeCamera(initial_focal=float(focal[t]) / 80, lr=None, zoom_frames=24)
+    log_focal = sequence.intrinsics[:, 0, 0].log()
+    # the camera at the video's geometric-mean focal, so that the target's zoom counts too
+    mean_focal = float(log_focal.mean().exp()) / 80
+    camera = PinholeCamera(initial_focal=float(log_focal[t].exp()) / 80, lr=None, zoom_frames=24)
     options = dict(intrinsics="global", camera=camera)
     one_focal = _true_geometry_warp_error(sequence, batch, **options)
+    camera = PinholeCamera(initial_focal=mean_focal, lr=None, zoom_frames=24)
     with torch.no_grad():
-        camera.frame_log_zoom[0] = (focal / focal[t]).log()
-    own_focal = _true_geometry_warp_error(sequence, batch, **options)
+        camera.frame_log_zoom[0] = log_focal - log_focal.mean()
+    own_focal = _true_geometry_warp_error(sequence, batch, intrinsics="global", camera=camera)
+    with torch.no_grad():
+        camera.frame_log_zoom[0, t] = 0.0  # the target's zoom left out
+    no_target_zoom = _true_geometry_warp_error(sequence, batch, intrinsics="global", camera=camera)
     assert own_focal < 0.03
     assert one_focal > 1.5 * own_focal, (own_focal, one_focal)
+    assert no_target_zoom > 1.5 * own_focal, (own_focal, no_target_zoom)
 
 
 def test_frame_zoom_integrates_consecutive_pairs_about_a_zero_mean():
@@ -697,13 +704,13 @@ class _CameraVideos:
     def camera_frame_focals(self):
         return {0: self.sequence.intrinsics[:, 0, 0]}
 
+    def camera_ids(self, split):
+        return [0]
 
-def _calibration_round(
-    tmp_path, depth_net, sequence, start: float, zoom_frames: int = 0, clips: int = 1, **options
-):
+
+def _round_set_up(tmp_path, depth_net, sequence, start, zoom_frames: int = 0, clips: int = 1):
+    """A model with one learnable camera and a trainer stand-in for a calibration round."""
     from types import SimpleNamespace
-
-    from endosfm3d.callbacks.calibration import CameraCalibration
 
     model = SfMLitModule(
         depth_net,
@@ -720,7 +727,18 @@ def _calibration_round(
         log_dir=str(tmp_path),
         default_root_dir=str(tmp_path),
     )
-    CameraCalibration(start=0.0, **options).on_train_epoch_end(trainer, model)
+    return model, trainer
+
+
+def _calibration_round(
+    tmp_path, depth_net, sequence, start: float, zoom_frames: int = 0, clips: int = 1, **options
+):
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    model, trainer = _round_set_up(tmp_path, depth_net, sequence, start, zoom_frames, clips)
+    callback = CameraCalibration(start=0.0, **options)
+    callback.on_fit_start(trainer, model)
+    callback.on_train_epoch_end(trainer, model)
     rounds = json.loads((tmp_path / "calibration.json").read_text())
     return model, rounds
 
@@ -787,20 +805,37 @@ def test_a_round_with_zoom_knots_puts_the_video_s_zoom_profile_into_its_camera(t
     assert entry["zoom_percent"] == pytest.approx((100 * (table[:16].exp() - 1)).tolist(), abs=1e-4)
 
 
-def test_a_round_with_zoom_knots_refuses_a_camera_that_cannot_hold_its_video_s_zoom(tmp_path):
+def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_used(tmp_path):
+    """Refused before any training (``on_fit_start``): a camera without the table, a video
+    longer than it or shorter than the knots, a camera of several videos, samples without
+    camera ids, and a zoom head (whose zoom the fitted profile already holds)."""
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
     sequence = render_clean("colon", "default", seed=3, frames=8, intrinsics="zoom")
     start = float(sequence.intrinsics[0, 0, 0]) / 80
     cases = [
-        (dict(zoom_frames=0), "set model.camera.zoom_frames"),
-        (dict(zoom_frames=6), "has 8 frames, more than model.camera.zoom_frames=6"),
-        (dict(zoom_frames=8, clips=2), "camera 0 filmed 2 videos"),
+        (dict(zoom_frames=0), 2, "set model.camera.zoom_frames"),
+        (dict(zoom_frames=6), 2, "has 8 frames, more than model.camera.zoom_frames=6"),
+        (dict(zoom_frames=12), 9, "model.calibration.zoom_knots=9"),
+        (dict(zoom_frames=8, clips=2), 2, "camera 0 filmed 2 videos"),
     ]
-    for case, message in cases:
+    for case, knots, message in cases:
+        model, trainer = _round_set_up(
+            tmp_path, GroundTruthDepth(sequence), sequence, start, **case
+        )
         with pytest.raises(ValueError, match=re.escape(message)):
-            _calibration_round(
-                tmp_path, GroundTruthDepth(sequence), sequence, start, zoom_knots=2, **case
-            )
-    from endosfm3d.callbacks.calibration import CameraCalibration
+            CameraCalibration(zoom_knots=knots).on_fit_start(trainer, model)
+    model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
+    trainer.datamodule.camera_ids = lambda split: None
+    with pytest.raises(ValueError, match=re.escape("data.cameras=per_sequence")):
+        CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
+    model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
+    model.pose.predict_zoom = True
+    with pytest.raises(ValueError, match=re.escape("model.pose.predict_zoom=true")):
+        CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
+    # the same set-up without either passes
+    model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
+    CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
 
     with pytest.raises(ValueError, match="zoom_knots=1"):
         CameraCalibration(zoom_knots=1)

@@ -227,7 +227,8 @@ def test_detach_depth_scale_keeps_the_forward_and_drops_the_gradient_through_the
 
 
 class _ZoomingPose(torch.nn.Module):
-    """A pose 'net' with a zoom head: no motion, a known K and log zoom for every pair."""
+    """A pose 'net' with a zoom head: no motion, a known K and log zoom for every pair
+    (None: no zoom head)."""
 
     def __init__(self, K, log_zoom):
         super().__init__()
@@ -235,7 +236,7 @@ class _ZoomingPose(torch.nn.Module):
 
     def forward(self, a, b):
         zeros = a.new_zeros(a.shape[0], 3)
-        log_zoom = torch.full((a.shape[0],), self.log_zoom)
+        log_zoom = None if self.log_zoom is None else torch.full((a.shape[0],), self.log_zoom)
         return PoseIntrinsicsOutput(zeros, zeros, self.K.expand(a.shape[0], 3, 3), log_zoom)
 
 
@@ -269,3 +270,33 @@ def test_the_dataset_s_source_K_is_used_with_fixed_intrinsics_only(intrinsics):
         own = base if intrinsics == "fixed" else target
         torch.testing.assert_close(pair.K_target.detach(), target.expand(1, 3, 3))
         torch.testing.assert_close(pair.K_source, zoom_intrinsics(own, pair.log_zoom))
+
+
+def test_a_zooming_camera_gives_every_frame_of_every_pair_its_own_focal():
+    """A batch of two samples (cameras 2 and 0) with two sources each: in the one batched
+    pose-net call, every pair's target and source K are the camera's at that frame's own
+    number."""
+    head_K = torch.tensor([[50.0, 0, 40], [0, 50, 32], [0, 0, 1]])
+    camera = PinholeCamera(initial_focal=0.7, num_cameras=3, lr=None, zoom_frames=10)
+    with torch.no_grad():
+        camera.log_focal.copy_(torch.tensor([0.6, 0.7, 0.8]).log())
+        camera.frame_log_zoom.copy_(0.01 * torch.arange(30.0).reshape(3, 10))
+    model = SfMLitModule(
+        torch.nn.Identity(),
+        _ZoomingPose(head_K, None),
+        intrinsics="global",
+        camera=camera,
+        channels_last=False,
+    )
+    images = torch.rand(3, 2, 3, 16, 20)
+    cameras = torch.tensor([2, 0])
+    numbers = torch.tensor([[5, 4, 6], [1, 0, 2]])  # (B, target and sources)
+    pairs = model.predict_motions(
+        images[0], [images[1], images[2]], [-1, 1], camera=cameras, frame_numbers=numbers
+    )
+    for i, pair in enumerate(pairs, start=1):
+        torch.testing.assert_close(pair.K_target, camera(16, 20, cameras, numbers[:, 0]))
+        torch.testing.assert_close(pair.K_source, camera(16, 20, cameras, numbers[:, i]))
+    # camera 2's frame 4 (the first pair's source) is zoomed 0.01 less than its frame 5
+    ratio = pairs[0].K_source[0, 0, 0] / pairs[0].K_target[0, 0, 0]
+    torch.testing.assert_close(ratio, torch.tensor(-0.01).exp())

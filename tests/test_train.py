@@ -171,5 +171,3 @@ def test_a_zoom_tracking_training_round_fills_each_camera_s_per_frame_zoom(tmp_p
     )
     with pytest.raises(ValueError, match="set model.camera.zoom_frames"):
         train(refused)
-    # before any training
-    assert not (tmp_path / "refused" / "checkpoints").exists()

@@ -21,26 +21,26 @@ Image and camera conventions used everywhere in endosfm3d:
 
 Sample keys (F = number of frame ids, S = number of scales):
 
-========== ====================== =====================================================
-key        shape                  meaning
-========== ====================== =====================================================
-frames     (F, 3, H, W)           frames in ``frame_ids`` order (target first), for losses
-frames_aug (F, 3, H, W)           the same with colour augmentation, network input
-K          (S, 3, 3)              intrinsics at each scale (scale s = resolution / 2**s)
-inv_K      (S, 3, 3)              their inverses
-K_frames   (F, 3, 3)              optional: every frame's own K at scale 0, in
-                                  ``frame_ids`` order (row 0 = ``K[0]``); it differs
-                                  from ``K[0]`` only for a camera that zooms, where the
-                                  dataset's K warps each source with its own K
-depth_gt   (1, H, W)              optional: GT depth of the target frame (0 = invalid)
-pose_gt    (F, 4, 4)              optional: GT camera-to-world pose of every frame
-index      ()                     position of the sample in its split
-camera     ()                     optional: which learnable camera (``model.camera``)
-                                  filmed the sample; -1 or absent = an unseen camera
-frame      (F,)                   optional: every frame's number in its video, in
-                                  ``frame_ids`` order (a zooming camera's per-frame
-                                  zoom, ``model.camera.zoom_frames``, is looked up by it)
-========== ====================== =====================================================
+============ ====================== =====================================================
+key          shape                  meaning
+============ ====================== =====================================================
+frames       (F, 3, H, W)           frames in ``frame_ids`` order (target first), for losses
+frames_aug   (F, 3, H, W)           the same with colour augmentation, network input
+K            (S, 3, 3)              intrinsics at each scale (scale s = resolution / 2**s)
+inv_K        (S, 3, 3)              their inverses
+K_frames     (F, 3, 3)              optional: every frame's own K at scale 0, in
+                                    ``frame_ids`` order (row 0 = ``K[0]``); it differs
+                                    from ``K[0]`` only for a camera that zooms, where the
+                                    dataset's K warps each source with its own K
+depth_gt     (1, H, W)              optional: GT depth of the target frame (0 = invalid)
+pose_gt      (F, 4, 4)              optional: GT camera-to-world pose of every frame
+index        ()                     position of the sample in its split
+camera       ()                     optional: which learnable camera (``model.camera``)
+                                    filmed the sample; -1 or absent = an unseen camera
+frame_number (F,)                   optional: every frame's number in its video, in
+                                    ``frame_ids`` order (a zooming camera's per-frame
+                                    zoom, ``model.camera.zoom_frames``, is looked up by it)
+============ ====================== =====================================================
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ DEPTH_GT = "depth_gt"
 POSE_GT = "pose_gt"
 INDEX = "index"
 CAMERA = "camera"
-FRAME = "frame"
+FRAME_NUMBER = "frame_number"
 
 REQUIRED_KEYS = (FRAMES, FRAMES_AUG, K, INV_K, INDEX)
 
@@ -76,7 +76,7 @@ class Batch:
     depth_gt: Tensor | None = None
     pose_gt: Tensor | None = None
     camera: Tensor | None = None
-    frame: Tensor | None = None
+    frame_number: Tensor | None = None
 
     @classmethod
     def from_dict(cls, sample: dict) -> Batch:
@@ -93,7 +93,7 @@ class Batch:
             depth_gt=sample.get(DEPTH_GT),
             pose_gt=sample.get(POSE_GT),
             camera=sample.get(CAMERA),
-            frame=sample.get(FRAME),
+            frame_number=sample.get(FRAME_NUMBER),
         )
 
 

@@ -473,15 +473,15 @@ class SfMLitModule(L.LightningModule):
         height: int,
         width: int,
         camera: Tensor | None = None,
-        frame: Tensor | None = None,
+        frame_numbers: Tensor | None = None,
     ) -> Tensor:
         """The K (B, 3, 3) that warps a target frame: the dataset's, the head's or the camera's
-        (``camera``: (B,) camera ids, ``frame``: (B,) frame numbers for a zooming camera's
+        (``camera``: (B,) camera ids, ``frame_numbers``: (B,) for a zooming camera's
         per-frame focal; see :mod:`endosfm3d.batch`)."""
         if self.intrinsics == "predicted":
             return K_head
         if self.intrinsics == "global":
-            return self.camera(height, width, camera, frame).expand_as(K_head)
+            return self.camera(height, width, camera, frame_numbers).expand_as(K_head)
         if K_given is None:
             raise ValueError(
                 "this model warps with the dataset's K (model.intrinsics=fixed) and its pose net "
@@ -497,15 +497,16 @@ class SfMLitModule(L.LightningModule):
         K: Tensor | None = None,
         camera: Tensor | None = None,
         K_sources: Sequence[Tensor] | None = None,
-        frames: Tensor | None = None,
+        frame_numbers: Tensor | None = None,
     ) -> list[PairMotion]:
         """The motion and intrinsics of every (target, source) pair in one batched pose-net
         call (see :meth:`predict_motion`).
 
         ``K_sources``: per source, the dataset's K (B, 3, 3) of that frame (a zooming camera's
         differs from the target's). With the dataset's K (``intrinsics="fixed"``) each source
-        is projected with its own; a model that estimates K ignores them. ``frames``: (B, 1 +
-        sources) the frame numbers of the target and of each source (the batch's ``frame``):
+        is projected with its own; a model that estimates K ignores them. ``frame_numbers``:
+        (B, 1 + sources) the numbers in their video of the target and of each source frame
+        (the batch's ``frame_number``):
         with a zooming learnable camera (``model.camera.zoom_frames``) each frame of a pair
         is warped with its own focal.
 
@@ -524,12 +525,12 @@ class SfMLitModule(L.LightningModule):
         cameras = None if camera is None else camera.repeat(n)
         zooming = (
             self.intrinsics == "global"
-            and frames is not None
+            and frame_numbers is not None
             and cameras is not None
             and self.camera.zoom_frames > 0
         )
-        target_frames = frames[:, 0].repeat(n) if zooming else None
-        K_target = self.intrinsics_of(out.K, K_given, height, width, cameras, target_frames)
+        target_numbers = frame_numbers[:, 0].repeat(n) if zooming else None
+        K_target = self.intrinsics_of(out.K, K_given, height, width, cameras, target_numbers)
         axis_angle, translation = out.axis_angle, out.translation
         if getattr(self.pose, "motion_in_image_units", False):
             axis_angle, translation = self.pose.metric_motion(
@@ -543,7 +544,9 @@ class SfMLitModule(L.LightningModule):
             if self.intrinsics == "fixed" and K_sources is not None:
                 K_s = K_sources[i].to(K_t)
             elif zooming:
-                K_s = self.intrinsics_of(out.K[rows], None, height, width, camera, frames[:, 1 + i])
+                K_s = self.intrinsics_of(
+                    out.K[rows], None, height, width, camera, frame_numbers[:, 1 + i]
+                )
             log_zoom = None
             if out.log_zoom is not None:
                 # the head gives log(f_second / f_first); the source comes first for offset < 0;
@@ -566,7 +569,7 @@ class SfMLitModule(L.LightningModule):
             batch.K[:, 0],
             batch.camera,
             None if batch.K_frames is None else batch.K_frames[:, 1:].unbind(1),
-            batch.frame,
+            batch.frame_number,
         )
         oracle = self.ground_truth_motion and self.training
         refine = self.motion_refinement is not None and self.training and not oracle

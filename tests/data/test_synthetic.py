@@ -216,7 +216,7 @@ def test_a_zooming_sample_carries_every_frame_s_own_K(tmp_path):
     torch.testing.assert_close(sample[keys.K_FRAMES][0], sample[keys.K][0])
     assert float(expected[1, 0, 0] / expected[2, 0, 0]) != pytest.approx(1.0, abs=1e-4)
     # and every frame's number in its video, for a zooming learnable camera's per-frame zoom
-    assert sample[keys.FRAME].tolist() == [5, 3, 6]
+    assert sample[keys.FRAME_NUMBER].tolist() == [5, 3, 6]
     flipped = SyntheticDataset(
         [root], 6, 8, (0, -2, 1), 2, augment=True, flip_prob=1.0, jitter=(0, 0, 0, 0)
     )[3][keys.K_FRAMES]

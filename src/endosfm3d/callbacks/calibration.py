@@ -178,7 +178,8 @@ class CameraCalibration(L.Callback):
 
     def check_zooming_camera(self, camera, videos: dict[int, list]) -> None:
         """Refuse ``zoom_knots`` where no per-frame zoom can be held: a camera without the
-        table, a video longer than it, or a camera with several videos (each its own zoom)."""
+        table, a video longer than it or shorter than the knots, or a camera with several
+        videos (each its own zoom)."""
         if camera.zoom_frames == 0:
             raise ValueError(
                 "model.calibration.zoom_knots needs a camera with a per-frame zoom: set "
@@ -197,12 +198,29 @@ class CameraCalibration(L.Callback):
                     f"{len(clips[0])} frames, more than model.camera.zoom_frames="
                     f"{camera.zoom_frames}"
                 )
+            check_zoom_knots(self.zoom_knots, "model.calibration.zoom_knots", len(clips[0]))
 
     def on_fit_start(self, trainer, pl_module) -> None:
-        # a camera that cannot hold the zoom is refused before any training, not after an epoch
+        # what cannot hold or use the zoom is refused before any training, not after an epoch
         camera = getattr(pl_module, "camera", None)
+        if not self.zoom_knots or camera is None:
+            return
+        if getattr(pl_module.pose, "predict_zoom", False):
+            raise ValueError(
+                "model.calibration.zoom_knots with a zoom head (model.pose.predict_zoom=true) "
+                "would apply the head's zoom twice: the fitted profile already holds it"
+            )
         datamodule = getattr(trainer, "datamodule", None)
-        if self.zoom_knots and camera is not None and hasattr(datamodule, "camera_videos"):
+        # the warp finds a frame's zoom by its camera id and frame number: a datamodule that
+        # gives its training samples neither would fit profiles that nothing uses
+        camera_ids = getattr(datamodule, "camera_ids", None)
+        if camera_ids is None or camera_ids("train") is None:
+            raise ValueError(
+                "model.calibration.zoom_knots needs training samples that carry their camera "
+                "and frame numbers: one camera per training video (data.cameras=per_sequence "
+                f"on synthetic data); {type(datamodule).__name__} gives none"
+            )
+        if hasattr(datamodule, "camera_videos"):
             self.check_zooming_camera(camera, datamodule.camera_videos())
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
@@ -244,7 +262,13 @@ class CameraCalibration(L.Callback):
                 fits[camera_id].append((focal, fit.identifiability))
                 if self.zoom_knots:
                     log_zoom = (fit.focal_per_frame.double() / float(fit.K[0, 0])).log()
-                    profiles[camera_id] = (log_zoom - log_zoom.mean()).float()
+                    # a fit that diverged leaves the camera's profile as it was, like its focal
+                    if bool(torch.isfinite(log_zoom).all()):
+                        profiles[camera_id] = (log_zoom - log_zoom.mean()).float()
+                    else:
+                        log.warning(
+                            "camera %s: its zoom profile diverged, kept as it was", camera_id
+                        )
         decisions = self.decide(current, fits)
         num_measured = sum(how == "measured" for _, how in decisions.values())
         entries = {}

@@ -111,7 +111,7 @@ class PinholeCamera(nn.Module):
         height: int,
         width: int,
         camera_ids: Tensor | None = None,
-        frames: Tensor | None = None,
+        frame_numbers: Tensor | None = None,
     ) -> Tensor:
         """K (B, 3, 3) in pixels of an H x W image for each sample's camera.
 
@@ -120,7 +120,7 @@ class PinholeCamera(nn.Module):
             camera_ids: (B,) camera of each sample; -1 is an unseen camera, which gets the
                 mean of the learned cameras' parameters (log focal, log aspect, principal
                 point) as its prior. None: (1, 3, 3) for an unseen camera.
-            frames: (B,) each sample's frame number in its video, for a zooming camera
+            frame_numbers: (B,) each sample's frame number in its video, for a zooming camera
                 (``zoom_frames``): its focal is times ``exp(frame_log_zoom)`` of that frame
                 (an unseen camera has no zoom). None, or a camera without the table: no zoom.
         """
@@ -139,11 +139,11 @@ class PinholeCamera(nn.Module):
         # index -1 picks the appended mean row
         log_focal, log_aspect, offset_x, offset_y = table[ids].unbind(-1)
         offset = torch.stack([offset_x, offset_y], -1)
-        if frames is not None and self.frame_log_zoom is not None and camera_ids is not None:
-            frames = frames.long().to(ids.device)
+        if frame_numbers is not None and self.frame_log_zoom is not None and camera_ids is not None:
+            frame_numbers = frame_numbers.long().to(ids.device)
             # an unseen camera has no zoom, whatever its video's length
             seen = ids >= 0
-            numbers = frames[seen]
+            numbers = frame_numbers[seen]
             if numbers.numel() and (
                 int(numbers.min()) < 0 or int(numbers.max()) >= self.zoom_frames
             ):
@@ -151,7 +151,9 @@ class PinholeCamera(nn.Module):
                     f"frame numbers {int(numbers.min())}..{int(numbers.max())} outside the "
                     f"{self.zoom_frames} frames of model.camera.zoom_frames"
                 )
-            zoom = self.frame_log_zoom[ids.clamp(min=0), frames.clamp(0, self.zoom_frames - 1)]
+            zoom = self.frame_log_zoom[
+                ids.clamp(min=0), frame_numbers.clamp(0, self.zoom_frames - 1)
+            ]
             log_focal = log_focal + torch.where(seen, zoom, torch.zeros_like(zoom))
         focal = log_focal.exp() * width
         half_aspect = 0.5 * log_aspect

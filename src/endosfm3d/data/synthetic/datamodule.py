@@ -105,7 +105,7 @@ class SyntheticDataset(FrameSequenceDataset):
         sample = super().__getitem__(index)
         if self.cameras is not None:
             sample[keys.CAMERA] = torch.tensor(self.cameras[self.samples[index][0]])
-        sample[keys.FRAME] = torch.tensor([self._frame(index, o)[1] for o in self.frame_ids])
+        sample[keys.FRAME_NUMBER] = torch.tensor([self._frame(index, o)[1] for o in self.frame_ids])
         return sample
 
     def _frame(self, index: int, offset: int) -> tuple[int, int]:
