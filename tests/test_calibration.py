@@ -1085,3 +1085,46 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             calibrate_trajectory(None, frames, ev)
         ev.calibration[key] = saved
     assert len(calls) == 4
+
+
+def test_a_diverged_zoom_profile_leaves_the_camera_s_zoom_as_it_was(tmp_path, monkeypatch, caplog):
+    from types import SimpleNamespace
+
+    import endosfm3d.callbacks.calibration as rounds_module
+
+    report = _geometry_report().with_pair_fits([1.0, 1.01], pairs_at_edge=0)
+    K = torch.tensor([[56.0, 0.0, 40.0], [0.0, 56.0, 32.0], [0.0, 0.0, 1.0]])
+    # camera 0's fit diverged, camera 1's did not
+    profiles = {
+        0: torch.tensor([56.0, float("nan"), 56.0, 56.0]),
+        1: 56.0 * torch.tensor([0.9, 1.0, 1.0, 1.1]),
+    }
+
+    def fake_calibration(model, frames, initial_focal, **options):
+        return SimpleNamespace(
+            K=K, identifiability=report, focal_per_frame=profiles[int(frames[0, 0, 0, 0])]
+        )
+
+    monkeypatch.setattr(rounds_module, "calibrate_video", fake_calibration)
+    model = torch.nn.Module()
+    model.camera = PinholeCamera(initial_focal=0.7, num_cameras=2, lr=None, zoom_frames=4)
+    model.device = torch.device("cpu")
+    model.log = lambda *args, **kwargs: None
+    with torch.no_grad():
+        model.camera.frame_log_zoom.fill_(0.05)
+    videos = {c: [torch.full((4, 3, 64, 80), float(c))] for c in (0, 1)}
+    trainer = SimpleNamespace(
+        current_epoch=0,
+        max_epochs=1,
+        global_step=3,
+        datamodule=SimpleNamespace(camera_videos=lambda: videos),
+        log_dir=str(tmp_path),
+        default_root_dir=str(tmp_path),
+    )
+    callback = rounds_module.CameraCalibration(start=0.0, zoom_knots=2)
+    with caplog.at_level("WARNING", logger=rounds_module.__name__):
+        callback.on_train_epoch_end(trainer, model)
+    torch.testing.assert_close(model.camera.frame_log_zoom[0], torch.full((4,), 0.05))
+    expected = profiles[1].log() - profiles[1].log().mean()
+    torch.testing.assert_close(model.camera.frame_log_zoom[1], expected)
+    assert "camera 0: its zoom profile diverged" in caplog.text
