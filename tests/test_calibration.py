@@ -289,7 +289,7 @@ def test_the_fixed_row_warps_a_zooming_pair_with_each_frame_s_own_K():
 
 def test_a_zooming_learnable_camera_warps_each_frame_of_a_pair_with_its_own_focal():
     """The uncalibrated row's camera with a per-frame zoom (``zoom_frames``): a batch that
-    carries its frames' numbers (``frame``) warps the source with the source frame's focal.
+    carries its frames' numbers (``frame_number``) warps the source with the source frame's focal.
     With the true profile in the camera the warp at the true depth and motion matches the
     target at the renderer's floor; with the profile at zero (one focal for the video) it
     does measurably worse."""
