@@ -237,8 +237,6 @@ class CameraCalibration(L.Callback):
         started = time.perf_counter()
         videos = datamodule.camera_videos()
         truths = datamodule.camera_intrinsics() if hasattr(datamodule, "camera_intrinsics") else {}
-        if self.zoom_knots:
-            self.check_zooming_camera(camera, videos)
         true_zooms = (
             datamodule.camera_frame_focals()
             if self.zoom_knots and hasattr(datamodule, "camera_frame_focals")
