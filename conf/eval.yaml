@@ -44,8 +44,9 @@ eval:
     compose_motion: false
     # leave out of the fit, per frame pair, this fraction of its pixels: those that no focal
     # of the profile search explains (calibrate_video(unexplained_fraction=); README, "Pixels
-    # no focal explains")
-    unexplained_fraction: 0.0
+    # no focal explains", measured there; endosfm3d.calibration.TEST_TIME_UNEXPLAINED_FRACTION).
+    # 0 keeps every pixel, as the README's tables before that section were scored
+    unexplained_fraction: 0.3
     # refine every frame pair's motion by direct alignment before the fit
     # (calibrate_video(refinement=MOTION_REFINEMENT); README, "The zoom profile: the forward
     # motion took it")

@@ -156,6 +156,21 @@ def zoom_knots_count(text: str) -> int:
     return int(text)
 
 
+def unexplained_fraction(text: str) -> float | None:
+    """``UNEXPLAINED``: empty (the eval's default) or a fraction in [0, 1)."""
+    if text == "":
+        return None
+    try:
+        fraction = float(text)
+    except ValueError:
+        fraction = -1.0
+    if not 0.0 <= fraction < 1.0:
+        raise argparse.ArgumentTypeError(
+            f"UNEXPLAINED: empty (the eval's default) or a fraction in [0, 1), got {text!r}"
+        )
+    return fraction
+
+
 def positive_count(text: str) -> int:
     """``JOBS``: a whole number of at least 1."""
     if not text.isdigit() or int(text) < 1:
@@ -179,13 +194,16 @@ def has_camera(run: Path) -> bool:
     return overrides.get("model/intrinsics") in CAMERA_ROWS
 
 
-def eval_commands(out: Path, zoom_knots: int) -> list[tuple[list[str], Path]]:
+def eval_commands(
+    out: Path, zoom_knots: int, unexplained: float | None = None
+) -> list[tuple[list[str], Path]]:
     """The ``endosfm3d.eval`` command lines still to run, each with the directory it writes:
     every run's test protocol (a learnable camera calibrated on each test video from the
     training's own wrong initial focal), and for a run with a camera, with ``zoom_knots`` > 0,
     the same with a fitted zoom profile, whose per-frame focal the table's zoom columns report
-    (one focal per video has no correlation with the truth). Runs already evaluated are left
-    out."""
+    (one focal per video has no correlation with the truth). ``unexplained``, when given, is
+    the calibration's ``eval.calibration.unexplained_fraction`` (else the eval's default).
+    Runs already evaluated are left out."""
     commands = []
     for run in trained_runs(out):
         base = [
@@ -195,6 +213,8 @@ def eval_commands(out: Path, zoom_knots: int) -> list[tuple[list[str], Path]]:
             f"ckpt_path='{run}/checkpoints/last.ckpt'",
             "eval.calibration.initial_focal=prior",
         ]
+        if unexplained is not None:
+            base.append(f"eval.calibration.unexplained_fraction={unexplained}")
         if not (run / "eval" / "metrics.json").is_file():
             commands.append(([*base, f"hydra.run.dir='{run}/eval'"], run / "eval"))
         profiled = zoom_eval(run / "eval" / "metrics.json").is_file()
@@ -272,16 +292,16 @@ def summarise_run(results: dict) -> dict:
     return flat
 
 
-def zoom_eval_knots(eval_dir: Path) -> int | None:
-    """``eval.calibration.zoom_knots`` of the eval written to ``eval_dir`` (its resolved Hydra
-    config), or None when it has none."""
+def eval_setting(eval_dir: Path, key: str, absent=None):
+    """``eval.calibration.<key>`` of the eval written to ``eval_dir`` (its resolved Hydra
+    config); ``absent`` when the config does not name it (an eval from before the option), and
+    None without a config."""
     from omegaconf import OmegaConf
 
     config_file = eval_dir / ".hydra" / "config.yaml"
     if not config_file.is_file():
         return None
-    knots = OmegaConf.select(OmegaConf.load(config_file), "eval.calibration.zoom_knots")
-    return None if knots is None else int(knots)
+    return OmegaConf.select(OmegaConf.load(config_file), f"eval.calibration.{key}", default=absent)
 
 
 def zoom_eval(eval_path: Path) -> Path:
@@ -308,13 +328,47 @@ def run_summaries(out: Path) -> dict[str, list[dict]]:
         runs[label] = []
         for path in evals:
             flat = summarise_run(json.loads(path.read_text()))
+            # evals from before the option kept every pixel
+            flat["unexplained_fraction"] = eval_setting(path.parent, "unexplained_fraction", 0.0)
             if profiled:
                 zoom = summarise_run(json.loads(zoom_eval(path).read_text()))
                 flat = {k: v for k, v in flat.items() if "/zoom/" not in k}
                 flat |= {k: v for k, v in zoom.items() if "/zoom/" in k}
-                flat["zoom_knots"] = zoom_eval_knots(zoom_eval(path).parent)
+                flat["zoom_knots"] = eval_setting(zoom_eval(path).parent, "zoom_knots")
             runs[label].append(flat)
     return runs
+
+
+def setting_notes(runs: dict[str, list[dict]]) -> list[str]:
+    """The lines under the intrinsics table that say how its learnable rows were calibrated at
+    test time: the zoom profile's knots of their zoom columns, and the fraction of pixels left
+    out of the fit (``eval.calibration.unexplained_fraction``; it changes every focal)."""
+    notes = []
+    knots = sorted(
+        {str(r["zoom_knots"] or "?") for rs in runs.values() for r in rs if "zoom_knots" in r}
+    )
+    if knots:
+        notes.append(
+            "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
+            f"profile (`eval.calibration.zoom_knots={','.join(knots)}`, each run's "
+            "`eval_zoom`)."
+        )
+    # the fraction only matters where a camera is calibrated at test time
+    fractions = sorted(
+        {
+            str(r.get("unexplained_fraction"))
+            for label, rs in runs.items()
+            if label.split(",")[0] in CAMERA_ROWS
+            for r in rs
+        }
+    )
+    if fractions:
+        notes.append(
+            "Test-time calibration of the learnable rows with "
+            f"`eval.calibration.unexplained_fraction={','.join(fractions)}`"
+            + (" (None: an eval without its config)." if "None" in fractions else ".")
+        )
+    return [line for note in notes for line in ("", note)]  # a paragraph each
 
 
 def write_tables(out: Path, experiment: str) -> None:
@@ -370,16 +424,7 @@ def write_tables(out: Path, experiment: str) -> None:
                 "zoom_fx_corr": column("fx_corr", "zoom"),
                 "zoom_fx_err": column("fx_err", "zoom"),
             }
-    knots = sorted(
-        {str(r["zoom_knots"] or "?") for rs in runs.values() for r in rs if "zoom_knots" in r}
-    )
-    if knots:
-        lines.append("")
-        lines.append(
-            "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
-            f"profile (`eval.calibration.zoom_knots={','.join(knots)}`, each run's "
-            "`eval_zoom`)."
-        )
+    lines += setting_notes(runs)
     (out / "table_intrinsics.md").write_text("\n".join(lines) + "\n")
     (out / "table_intrinsics.json").write_text(json.dumps(summary, indent=2) + "\n")
     (out / "table_depth.json").write_text(json.dumps(runs, indent=2) + "\n")
@@ -547,6 +592,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rows", default=",".join(ROWS), help="the intrinsics rows to train")
     parser.add_argument("--zoom-knots", type=zoom_knots_count, default=4)
     parser.add_argument("--jobs", type=positive_count, default=1, help="evals side by side")
+    parser.add_argument(
+        "--unexplained-fraction",
+        type=unexplained_fraction,
+        default=None,
+        help="eval.calibration.unexplained_fraction of the evals (empty: the eval's default)",
+    )
     args = parser.parse_args(argv)
     try:
         inits = [float(v) for v in args.inits.split(",") if v]
@@ -561,7 +612,7 @@ def main(argv: list[str] | None = None) -> None:
             parser.exit(2, f"{error}\n")
         print("\n".join(" ".join(training) for training in trainings))
     elif args.command == "evaluate":
-        run_evals(eval_commands(args.out, args.zoom_knots), args.jobs)
+        run_evals(eval_commands(args.out, args.zoom_knots, args.unexplained_fraction), args.jobs)
     elif args.command == "render":
         benchmark_data(args.experiment)[0].prepare_data()
     elif args.command == "colmap":

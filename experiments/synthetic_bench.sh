@@ -9,7 +9,8 @@
 # 1.25x the true 0.82; 0.533 with QUICK=1), QUICK (1: the 64x80 quick variant), JOBS (2
 # trainings, then 2 evals, side by side, one thread each), ROWS (uncalibrated,global,fixed,
 # predicted: which intrinsics rows to train), ZOOM_KNOTS (4: the learnable rows' second eval,
-# with a fitted zoom profile; 0 for none), PYTHON (python).
+# with a fitted zoom profile; 0 for none), UNEXPLAINED (the evals'
+# eval.calibration.unexplained_fraction; empty: the eval's default, 0.3), PYTHON (python).
 # A re-launch trains only what is missing (skip_finished=true) and resumes unfinished runs
 # (ckpt_path=auto); runs already evaluated are not evaluated again.
 set -euo pipefail
@@ -28,17 +29,19 @@ OUT=${OUT:-runs/$EXPERIMENT}
 JOBS=${JOBS:-2}
 ROWS=${ROWS:-uncalibrated,global,fixed,predicted}
 ZOOM_KNOTS=${ZOOM_KNOTS:-4}
+UNEXPLAINED=${UNEXPLAINED:-}
 PYTHON=${PYTHON:-python}
 # spinning OpenMP threads slow every step badly on shared cores
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
 bench() { "$PYTHON" experiments/synthetic_bench.py "$@"; }
 
 # one training per row, seed and initial focal (synthetic_bench.py says which rows have a
-# camera to start from each initial focal, and refuses a bad ROWS, INITS, ZOOM_KNOTS or JOBS
-# before any training); the rows run in JOBS parallel lanes (row i in lane i mod JOBS), each a
+# camera to start from each initial focal, and refuses a bad ROWS, INITS, ZOOM_KNOTS, JOBS or
+# UNEXPLAINED before any training); the rows run in JOBS parallel lanes (row i in lane i mod JOBS), each a
 # Hydra multirun over the seeds with one torch thread (at these image sizes one process cannot
 # keep two cores busy)
-listed=$(bench rows --rows "$ROWS" --inits "$INITS" --zoom-knots "$ZOOM_KNOTS" --jobs "$JOBS")
+listed=$(bench rows --rows "$ROWS" --inits "$INITS" --zoom-knots "$ZOOM_KNOTS" --jobs "$JOBS" \
+  --unexplained-fraction "$UNEXPLAINED")
 mapfile -t rows <<< "$listed"
 train_rows() {  # train_rows ROW...: the rows one after the other
   local row
@@ -68,7 +71,8 @@ fi
 
 # the test protocol for every run not yet evaluated, and for a row with a camera the same with
 # a fitted zoom profile of ZOOM_KNOTS knots (see synthetic_bench.py evaluate), JOBS side by side
-bench evaluate "$OUT" --zoom-knots "$ZOOM_KNOTS" --jobs "$JOBS"
+bench evaluate "$OUT" --zoom-knots "$ZOOM_KNOTS" --jobs "$JOBS" \
+  --unexplained-fraction "$UNEXPLAINED"
 
 bench colmap "$OUT" --experiment "$EXPERIMENT" --inits "$INITS"
 bench table "$OUT" --experiment "$EXPERIMENT"

@@ -27,6 +27,7 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 from endosfm3d.batch import Batch
 from endosfm3d.calibration import (
     MOTION_REFINEMENT,
+    TEST_TIME_UNEXPLAINED_FRACTION,
     IdentifiabilityReport,
     calibrate_video,
     chain_motions,
@@ -991,6 +992,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
 
     import endosfm3d.calibration as calibration_module
     from endosfm3d.eval import calibrate_trajectory
+    from endosfm3d.recon import ReconstructOptions
     from endosfm3d.recon.predictor import NetworkPredictor
     from endosfm3d.reconstruct import ReconstructConfig, options_from_config
 
@@ -1042,7 +1044,13 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     # the eval config's defaults, and reconstruct's options by their names on the command line
     defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
     assert defaults.fit_depth_contrast is False and defaults.compose_motion is False
-    assert defaults.gaps is None and defaults.unexplained_fraction == 0.0
+    assert defaults.gaps is None
+    # the measured test-time default, one value for eval, its fallback and reconstruct
+    assert defaults.unexplained_fraction == TEST_TIME_UNEXPLAINED_FRACTION == 0.3
+    assert ReconstructOptions().calibration_unexplained_fraction == TEST_TIME_UNEXPLAINED_FRACTION
+    del ev.calibration.unexplained_fraction
+    calibrate_trajectory(None, frames, ev)
+    assert calls[-1][1]["unexplained_fraction"] == TEST_TIME_UNEXPLAINED_FRACTION
     assert defaults.refine_motion is False and defaults.zoom_flow_compensation is False
     cfg = OmegaConf.merge(
         OmegaConf.structured(ReconstructConfig),
@@ -1054,7 +1062,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                 "calibration_fit_depth_contrast=true",
                 "calibration_gaps=[1,3]",
                 "calibration_compose_motion=true",
-                "calibration_unexplained_fraction=0.3",
+                "calibration_unexplained_fraction=0.15",
                 "calibration_refine_motion=true",
             ]
         ),
@@ -1062,7 +1070,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     options = options_from_config(cfg, None)
     assert options.calibration_fit_depth_contrast is True
     assert list(options.calibration_gaps) == [1, 3] and options.calibration_compose_motion
-    assert options.calibration_unexplained_fraction == 0.3
+    assert options.calibration_unexplained_fraction == 0.15
     assert options.calibration_refine_motion is True
     # a gap below 1 is refused with the option named, before any fit
     ev.calibration.gaps = [0, 3]
@@ -1084,7 +1092,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
         with pytest.raises(ValueError, match=re.escape(f"eval.calibration.{key}='false'")):
             calibrate_trajectory(None, frames, ev)
         ev.calibration[key] = saved
-    assert len(calls) == 4
+    assert len(calls) == 5  # the refusals never reached the fit
 
 
 def test_a_diverged_zoom_profile_leaves_the_camera_s_zoom_as_it_was(tmp_path, monkeypatch, caplog):

@@ -47,14 +47,17 @@ def test_without_learned_rows_the_table_has_only_the_geometry_columns(tmp_path):
     assert len(header) == len(rule) == len(colon) == 4 and all(header)
 
 
-def _eval(directory: Path, intrinsics: dict, zoom_knots: int | None = None) -> None:
+def _eval(directory: Path, intrinsics: dict, zoom_knots: int | None = None, **setting) -> None:
+    """An eval's metrics, and with ``zoom_knots`` (or any other ``eval.calibration`` setting)
+    its resolved config."""
     directory.mkdir(parents=True)
     (directory / "metrics.json").write_text(json.dumps({"intrinsics": intrinsics}))
     if zoom_knots is not None:
+        setting["zoom_knots"] = zoom_knots
+    if setting:
         (directory / ".hydra").mkdir()
-        (directory / ".hydra" / "config.yaml").write_text(
-            f"eval:\n  calibration:\n    zoom_knots: {zoom_knots}\n"
-        )
+        lines = "".join(f"    {key}: {value}\n" for key, value in setting.items())
+        (directory / ".hydra" / "config.yaml").write_text(f"eval:\n  calibration:\n{lines}")
 
 
 def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path):
@@ -70,7 +73,10 @@ def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path
         (run / "metrics.json").write_text(
             json.dumps({"config": {"overrides": [*overrides, f"seed={seed}"]}})
         )
-        _eval(run / "eval", {"test0_colon_fixed": fixed_video, "test3_colon_zoom": flat_zoom})
+        # seed 0's eval with a fraction of pixels left out; seed 1's from before the option
+        setting = {"unexplained_fraction": 0.3} if seed == 0 else {"zoom_knots": 0}
+        plain = {"test0_colon_fixed": fixed_video, "test3_colon_zoom": flat_zoom}
+        _eval(run / "eval", plain, **setting)
         profiled = {"fx_corr": corr, "fx_err": 4.0, "focal_tolerance": 20.0}
         fixed_refit = {"fx_err": 7.0}
         _eval(
@@ -82,6 +88,19 @@ def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path
     assert (first["colon/zoom/fx_corr"], second["colon/zoom/fx_corr"]) == (0.8, 0.6)
     assert first["colon/zoom/fx_err"] == 4.0 and first["colon/zoom/focal_tolerance"] == 20.0
     assert first["colon/fixed/fx_err"] == 2.0 and first["zoom_knots"] == 4
+    assert (first["unexplained_fraction"], second["unexplained_fraction"]) == (0.3, 0.0)
+    runs = run_summaries(tmp_path)
+    assert synthetic_bench.setting_notes(runs) == [
+        "",
+        "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
+        "profile (`eval.calibration.zoom_knots=4`, each run's `eval_zoom`).",
+        "",
+        "Test-time calibration of the learnable rows with "
+        "`eval.calibration.unexplained_fraction=0.0,0.3`.",
+    ]
+    # a fixed-K row calibrates nothing at test time: no fraction noted
+    fixed_notes = synthetic_bench.setting_notes({"fixed": runs.popitem()[1]})
+    assert fixed_notes and not any("unexplained_fraction" in note for note in fixed_notes)
     (tmp_path / "uncal" / "1" / "eval_zoom" / "metrics.json").unlink()
     ((first, second),) = run_summaries(tmp_path).values()
     assert first["colon/zoom/fx_err"] == second["colon/zoom/fx_err"] == 9.0
@@ -168,6 +187,10 @@ def test_every_run_is_evaluated_once_and_a_camera_row_again_with_a_zoom_profile(
     _eval(uncalibrated / "eval_zoom", {}, zoom_knots=4)
     assert synthetic_bench.eval_commands(tmp_path, 4) == commands[:1]
     assert synthetic_bench.eval_commands(tmp_path, zoom_knots=0) == commands[:1]
+    # no fraction of pixels named: the eval's own default; one named: every eval gets it
+    assert not any("unexplained_fraction" in part for part in plain + zoom)
+    (named, _), *_ = synthetic_bench.eval_commands(tmp_path, 4, unexplained=0.0)
+    assert named == [*plain[:-1], "eval.calibration.unexplained_fraction=0.0", plain[-1]]
 
 
 def test_side_by_side_evals_all_run_and_the_failed_ones_are_named(tmp_path):
@@ -195,14 +218,17 @@ def test_side_by_side_evals_all_run_and_the_failed_ones_are_named(tmp_path):
 
 
 def test_the_benchmark_script_refuses_a_bad_plan_before_any_training(tmp_path):
-    """An unknown row, a one-knot zoom profile, no lanes or an initial focal that is not a
-    number stop the script at once, with the reason, before it renders or trains anything."""
+    """An unknown row, a one-knot zoom profile, no lanes, an initial focal that is not a
+    number or a fraction of pixels outside [0, 1) stop the script at once, with the reason,
+    before it renders or trains anything."""
     script = Path(__file__).resolve().parents[1] / "experiments" / "synthetic_bench.sh"
     for bad, reason in (
         ({"ROWS": "fixed,zoomed"}, "unknown row(s) ['zoomed']"),
         ({"ZOOM_KNOTS": "1"}, "at least 2 knots, got '1'"),
         ({"JOBS": "0"}, "JOBS: a whole number of at least 1, got '0'"),
         ({"INITS": "0.5x"}, "INITS: comma-separated initial f / W, got '0.5x'"),
+        ({"UNEXPLAINED": "1"}, "UNEXPLAINED: empty (the eval's default) or a fraction"),
+        ({"UNEXPLAINED": "all"}, "in [0, 1), got 'all'"),
     ):
         out = tmp_path / "_".join(bad)
         env = {**os.environ, "OUT": str(out), "PYTHON": sys.executable, **bad}

@@ -265,6 +265,7 @@ def calibrate_trajectory(
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
     from endosfm3d.calibration import (
         MOTION_REFINEMENT,
+        TEST_TIME_UNEXPLAINED_FRACTION,
         calibrate_video,
         check_flag,
         check_unexplained_fraction,
@@ -275,7 +276,8 @@ def calibrate_trajectory(
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
     gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")
     unexplained = check_unexplained_fraction(
-        ev.calibration.get("unexplained_fraction", 0.0), "eval.calibration.unexplained_fraction"
+        ev.calibration.get("unexplained_fraction", TEST_TIME_UNEXPLAINED_FRACTION),
+        "eval.calibration.unexplained_fraction",
     )
     flags = {
         key: check_flag(ev.calibration.get(key, False), f"eval.calibration.{key}")

@@ -65,6 +65,7 @@ from torch import Tensor
 
 from endosfm3d.calibration import (
     MOTION_REFINEMENT,
+    TEST_TIME_UNEXPLAINED_FRACTION,
     IdentifiabilityReport,
     check_flag,
     check_unexplained_fraction,
@@ -162,7 +163,7 @@ class ReconstructOptions:
             consecutive pairs' motions (``calibrate_video(compose_motion=)``).
         calibration_unexplained_fraction: leave out of the fit, per frame pair, this fraction
             of its pixels, those no focal of the search explains
-            (``calibrate_video(unexplained_fraction=)``).
+            (``calibrate_video(unexplained_fraction=)``; 0 keeps every pixel).
         calibration_refine_motion: refine every frame pair's motion by direct alignment before
             the fit (``calibrate_video(refinement=MOTION_REFINEMENT)``).
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
@@ -210,7 +211,7 @@ class ReconstructOptions:
     calibration_fit_depth_contrast: bool = False
     calibration_gaps: Sequence[int] | None = None
     calibration_compose_motion: bool = False
-    calibration_unexplained_fraction: float = 0.0
+    calibration_unexplained_fraction: float = TEST_TIME_UNEXPLAINED_FRACTION
     calibration_refine_motion: bool = False
     identifiability_gap: int = 3
     viewer: bool = False
