@@ -837,6 +837,11 @@ def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_us
     # the same set-up without either passes
     model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
     CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
+    # a datamodule that counts its videos' frames is asked for the counts, not the frames
+    trainer.datamodule.camera_video_lengths = lambda: {0: [50]}
+    trainer.datamodule.camera_videos = None  # not called
+    with pytest.raises(ValueError, match=re.escape("has 50 frames, more than")):
+        CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
 
     with pytest.raises(ValueError, match="zoom_knots=1"):
         CameraCalibration(zoom_knots=1)

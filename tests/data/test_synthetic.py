@@ -447,3 +447,15 @@ def test_datamodule_passes_the_shared_arguments_to_the_base(tmp_path):
     arguments = module.sample_arguments("train")
     assert arguments["flip_prob"] == 0.25 and arguments["jitter"] == (0.1, 0.1, 0.1, 0.0)
     assert module.sample_arguments("val")["augment"] is False
+
+
+@pytest.mark.parametrize("cameras", ["per_sequence", "shared"])
+def test_the_video_lengths_by_camera_are_the_counted_videos(tmp_path, cameras):
+    """``camera_video_lengths`` (what the checks at fit start read, without the frames) is the
+    frame count of every video ``camera_videos`` gives, camera by camera."""
+    module = _fresh_module(tmp_path, fresh_train_sequences=False, cameras=cameras)
+    module.prepare_data()
+    videos = module.camera_videos()
+    counted = {camera: [len(clip) for clip in clips] for camera, clips in videos.items()}
+    assert module.camera_video_lengths() == counted
+    assert counted == ({0: [4], 1: [4]} if cameras == "per_sequence" else {0: [4, 4]})

@@ -13,7 +13,9 @@ frozen and every frame pair's motion re-fitted, so that pose-net errors no longe
 The datamodule provides the videos: ``datamodule.camera_videos()`` -> ``{camera id: [frames
 (N, 3, H, W), ...]}`` (and optionally ``camera_intrinsics()`` -> ``{camera id: (3, 3) true
 K}`` on synthetic data, for logging the error). Every round is appended to
-``calibration.json`` in ``dirpath``.
+``calibration.json`` in ``dirpath``. With ``zoom_knots`` the checks at fit start need only
+each video's frame count: ``camera_video_lengths()`` -> ``{camera id: [frames, ...]}`` where
+the datamodule has it (else the videos of ``camera_videos()`` are counted).
 """
 
 from __future__ import annotations
@@ -176,29 +178,29 @@ class CameraCalibration(L.Callback):
                     decisions[camera_id] = (moved(focal, pooled), "pooled")
         return decisions
 
-    def check_zooming_camera(self, camera, videos: dict[int, list]) -> None:
+    def check_zooming_camera(self, camera, lengths: dict[int, list[int]]) -> None:
         """Refuse ``zoom_knots`` where no per-frame zoom can be held: a camera without the
         table, a video longer than it or shorter than the knots, or a camera with several
-        videos (each its own zoom)."""
+        videos (each its own zoom). ``lengths``: every camera's videos' frame counts."""
         if camera.zoom_frames == 0:
             raise ValueError(
                 "model.calibration.zoom_knots needs a camera with a per-frame zoom: set "
                 "model.camera.zoom_frames to the most frames a training video has"
             )
-        for camera_id, clips in videos.items():
-            if len(clips) != 1:
+        for camera_id, frame_counts in lengths.items():
+            if len(frame_counts) != 1:
                 raise ValueError(
-                    f"model.calibration.zoom_knots: camera {camera_id} filmed {len(clips)} "
-                    "videos, each with its own zoom; use one camera per video "
-                    "(data.cameras=per_sequence)"
+                    f"model.calibration.zoom_knots: camera {camera_id} filmed "
+                    f"{len(frame_counts)} videos, each with its own zoom; use one camera per "
+                    "video (data.cameras=per_sequence)"
                 )
-            if len(clips[0]) > camera.zoom_frames:
+            (frames,) = frame_counts
+            if frames > camera.zoom_frames:
                 raise ValueError(
                     f"model.calibration.zoom_knots: camera {camera_id}'s video has "
-                    f"{len(clips[0])} frames, more than model.camera.zoom_frames="
-                    f"{camera.zoom_frames}"
+                    f"{frames} frames, more than model.camera.zoom_frames={camera.zoom_frames}"
                 )
-            check_zoom_knots(self.zoom_knots, "model.calibration.zoom_knots", len(clips[0]))
+            check_zoom_knots(self.zoom_knots, "model.calibration.zoom_knots", frames)
 
     def on_fit_start(self, trainer, pl_module) -> None:
         # what cannot hold or use the zoom is refused before any training, not after an epoch
@@ -220,8 +222,13 @@ class CameraCalibration(L.Callback):
                 "and frame numbers: one camera per training video (data.cameras=per_sequence "
                 f"on synthetic data); {type(datamodule).__name__} gives none"
             )
-        if hasattr(datamodule, "camera_videos"):
-            self.check_zooming_camera(camera, datamodule.camera_videos())
+        if hasattr(datamodule, "camera_video_lengths"):
+            self.check_zooming_camera(camera, datamodule.camera_video_lengths())
+        elif hasattr(datamodule, "camera_videos"):
+            videos = datamodule.camera_videos()
+            self.check_zooming_camera(
+                camera, {c: [len(clip) for clip in clips] for c, clips in videos.items()}
+            )
 
     def on_train_epoch_end(self, trainer, pl_module) -> None:
         camera = getattr(pl_module, "camera", None)

@@ -316,6 +316,16 @@ class SyntheticDataModule(SfMDataModule):
             videos.setdefault(camera, []).append(frames)
         return videos
 
+    def camera_video_lengths(self, split: str = "train") -> dict[int, list[int]]:
+        """The frame count of every video of ``split`` by its camera, as in
+        :meth:`camera_videos`, without reading the frames (the checks at fit start need only
+        the counts)."""
+        lengths: dict[int, list[int]] = {}
+        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
+        for camera, config in zip(ids, self._configs(split)):
+            lengths.setdefault(camera, []).append(config.num_frames)
+        return lengths
+
     def camera_intrinsics(self, split: str = "train") -> dict[int, Tensor]:
         """The true K (3, 3) of the first frame of each camera's first video of ``split``
         (the current epoch's training videos)."""
