@@ -616,6 +616,8 @@ def test_leaving_unexplained_pixels_out_keeps_the_exact_geometry_s_focal():
         error = float(fit.K[0, 0]) / (true * 80) - 1
         assert abs(error) < 0.03, f"from {factor}x: focal {100 * error:+.1f} % off"
         assert fit.identifiability.determined, fit.identifiability.message
+        # the result says which pixels it was fitted on
+        assert fit.to_dict()["unexplained_fraction"] == 0.3
     with pytest.raises(ValueError, match=re.escape("unexplained_fraction=1.0: expected")):
         calibrate_video(model, sequence.images, true, unexplained_fraction=1.0)
 

@@ -398,6 +398,9 @@ class VideoCalibration:
         depth_contrast: with ``fit_depth_contrast``, the exponent fitted on the depth about
             its median (1: the network's depth as it is; 2: its log contrast doubled); 1.0
             without.
+        unexplained_fraction: the fraction of each pair's pixels left out of the fit as
+            explained by no focal (0: every pixel), recorded with the result because it moves
+            the focal.
     """
 
     K: Tensor
@@ -411,6 +414,7 @@ class VideoCalibration:
     pair_focals: list[float]
     pair_gaps: list[int] = field(default_factory=list)
     depth_contrast: float = 1.0
+    unexplained_fraction: float = 0.0
 
     def to_dict(self) -> dict:
         return {
@@ -424,6 +428,7 @@ class VideoCalibration:
             "pair_focals": list(self.pair_focals),
             "pair_gaps": list(self.pair_gaps),
             "depth_contrast": self.depth_contrast,
+            "unexplained_fraction": self.unexplained_fraction,
             "identifiability": self.identifiability.to_dict(),
         }
 
@@ -1028,4 +1033,5 @@ def calibrate_video(
         pair_focals=(pair_log_focal.exp() * width).tolist(),
         pair_gaps=[b - a for a, b in fitted],
         depth_contrast=float(log_contrast.detach().exp()),
+        unexplained_fraction=unexplained_fraction,
     )

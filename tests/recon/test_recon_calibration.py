@@ -18,6 +18,7 @@ import torch
 from calibration_oracles import GroundTruthDepth, ObservedMotion, render_clean
 from conftest import write_video
 
+from endosfm3d.calibration import TEST_TIME_UNEXPLAINED_FRACTION
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.models.camera import PinholeCamera
@@ -63,6 +64,8 @@ def test_reconstruct_calibrates_a_camera_30_percent_off_and_reports_its_uncertai
     intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
     assert intrinsics["source"] == "calibrated"
     assert intrinsics["calibration"]["initial_focal"] == pytest.approx(learned * 80)
+    # fitted, by default, without the pixels no focal explains, and recorded so
+    assert intrinsics["calibration"]["unexplained_fraction"] == TEST_TIME_UNEXPLAINED_FRACTION
     # a looser bound than the benchmark's 2 %: 16 decoded 64x80 frames
     assert intrinsics["K"]["fx"] == pytest.approx(true, rel=0.03)
     report = intrinsics["identifiability"]
