@@ -803,6 +803,11 @@ def test_a_round_with_zoom_knots_puts_the_video_s_zoom_profile_into_its_camera(t
     assert float(table[:16].mean()) == pytest.approx(0.0, abs=1e-6)
     assert bool((table[16:] == 0).all())
     assert entry["zoom_r"] > 0.99
+    # its one focal is scored against the video's geometric-mean focal, not the first frame's
+    geometric_mean = float(focal.log().mean().exp()) / 80
+    assert entry["true"] == pytest.approx(geometric_mean)
+    assert entry["error_percent"] == pytest.approx(100 * (entry["after"] / geometric_mean - 1))
+    assert abs(entry["error_percent"]) < 1.5 < abs(100 * (entry["after"] * 80 / focal[0] - 1))
     manual = 100 * float((table[:16] - true).exp().sub(1).abs().mean())
     assert entry["zoom_error_percent"] == pytest.approx(manual, rel=1e-4)
     assert entry["zoom_percent"] == pytest.approx((100 * (table[:16].exp() - 1)).tolist(), abs=1e-4)
@@ -1102,32 +1107,41 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     assert len(calls) == 5  # the refusals never reached the fit
 
 
-def test_a_diverged_zoom_profile_leaves_the_camera_s_zoom_as_it_was(tmp_path, monkeypatch, caplog):
+def test_a_diverged_or_unmeasured_zoom_profile_leaves_the_camera_s_zoom_as_it_was(
+    tmp_path, monkeypatch, caplog
+):
+    """Only a fit that moves its camera's focal as a measurement sets its zoom: camera 0's
+    profile diverged, camera 2's fit is not a measurement (not determined), camera 1's is
+    both finite and measured."""
     from types import SimpleNamespace
 
     import endosfm3d.callbacks.calibration as rounds_module
 
-    report = _geometry_report().with_pair_fits([1.0, 1.01], pairs_at_edge=0)
+    agreeing = _geometry_report().with_pair_fits([1.0, 1.01], pairs_at_edge=0)
+    undetermined = _geometry_report(determined=False)
+    assert agreeing.determined and not undetermined.determined
+    reports = {0: agreeing, 1: agreeing, 2: undetermined}
     K = torch.tensor([[56.0, 0.0, 40.0], [0.0, 56.0, 32.0], [0.0, 0.0, 1.0]])
-    # camera 0's fit diverged, camera 1's did not
     profiles = {
         0: torch.tensor([56.0, float("nan"), 56.0, 56.0]),
         1: 56.0 * torch.tensor([0.9, 1.0, 1.0, 1.1]),
+        2: 56.0 * torch.tensor([0.8, 1.0, 1.0, 1.2]),
     }
 
     def fake_calibration(model, frames, initial_focal, **options):
+        camera_id = int(frames[0, 0, 0, 0])
         return SimpleNamespace(
-            K=K, identifiability=report, focal_per_frame=profiles[int(frames[0, 0, 0, 0])]
+            K=K, identifiability=reports[camera_id], focal_per_frame=profiles[camera_id]
         )
 
     monkeypatch.setattr(rounds_module, "calibrate_video", fake_calibration)
     model = torch.nn.Module()
-    model.camera = PinholeCamera(initial_focal=0.7, num_cameras=2, lr=None, zoom_frames=4)
+    model.camera = PinholeCamera(initial_focal=0.7, num_cameras=3, lr=None, zoom_frames=4)
     model.device = torch.device("cpu")
     model.log = lambda *args, **kwargs: None
     with torch.no_grad():
         model.camera.frame_log_zoom.fill_(0.05)
-    videos = {c: [torch.full((4, 3, 64, 80), float(c))] for c in (0, 1)}
+    videos = {c: [torch.full((4, 3, 64, 80), float(c))] for c in (0, 1, 2)}
     trainer = SimpleNamespace(
         current_epoch=0,
         max_epochs=1,
@@ -1143,3 +1157,5 @@ def test_a_diverged_zoom_profile_leaves_the_camera_s_zoom_as_it_was(tmp_path, mo
     expected = profiles[1].log() - profiles[1].log().mean()
     torch.testing.assert_close(model.camera.frame_log_zoom[1], expected)
     assert "camera 0: its zoom profile diverged" in caplog.text
+    torch.testing.assert_close(model.camera.frame_log_zoom[2], torch.full((4,), 0.05))
+    assert "camera 2: its zoom profile kept as it was, its fit not a measurement" in caplog.text

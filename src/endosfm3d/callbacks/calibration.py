@@ -11,8 +11,10 @@ held, and at chosen epoch ends every camera is re-fitted by
 frozen and every frame pair's motion re-fitted, so that pose-net errors no longer pass into f.
 
 The datamodule provides the videos: ``datamodule.camera_videos()`` -> ``{camera id: [frames
-(N, 3, H, W), ...]}`` (and optionally ``camera_intrinsics()`` -> ``{camera id: (3, 3) true
-K}`` on synthetic data, for logging the error). Every round is appended to
+(N, 3, H, W), ...]}`` (and optionally, on synthetic data, for logging the error:
+``camera_frame_focals()`` -> ``{camera id: (N,) true fx of every frame}``, whose geometric
+mean a camera's one focal is scored against, else ``camera_intrinsics()`` -> ``{camera id:
+(3, 3) true K}`` of the first frame). Every round is appended to
 ``calibration.json`` in ``dirpath``. With ``zoom_knots`` the checks at fit start need only
 each video's frame count: ``camera_video_lengths()`` -> ``{camera id: [frames, ...]}`` where
 the datamodule has it (else the videos of ``camera_videos()`` are counted).
@@ -62,7 +64,8 @@ class CameraCalibration(L.Callback):
             (see :func:`~endosfm3d.calibration.calibrate_video`): every round then also sets
             each camera's per-frame zoom (``model.camera.zoom_frames``, one video per camera)
             to its video's fitted profile, so that the next epochs warp each frame with its
-            own focal length.
+            own focal length. Only a fit that moves its camera's focal as a measurement
+            (``update``) sets the profile; a kept or pooled camera keeps its zoom as it was.
 
         update: which fits move their camera. ``"determined"``: only a fit reported
             determined, whose video's geometry fixes f (see
@@ -244,10 +247,11 @@ class CameraCalibration(L.Callback):
         started = time.perf_counter()
         videos = datamodule.camera_videos()
         truths = datamodule.camera_intrinsics() if hasattr(datamodule, "camera_intrinsics") else {}
-        true_zooms = (
-            datamodule.camera_frame_focals()
-            if self.zoom_knots and hasattr(datamodule, "camera_frame_focals")
-            else {}
+        # every frame's true focal, where the datamodule knows it: a zooming video's one focal
+        # is scored against the video's geometric mean (what one focal per video estimates,
+        # and the camera's focal under its zero-mean zoom profile), not its first frame's
+        true_frame_focals = (
+            datamodule.camera_frame_focals() if hasattr(datamodule, "camera_frame_focals") else {}
         )
         was_training = pl_module.training
         pl_module.eval()
@@ -331,11 +335,23 @@ class CameraCalibration(L.Callback):
                     current[camera_id],
                     reports[0].message,
                 )
-            if camera_id in truths:
+            if camera_id in true_frame_focals:
+                true = float(true_frame_focals[camera_id].double().log().mean().exp()) / width
+            elif camera_id in truths:
                 true = float(intrinsics_parameters(truths[camera_id])[0]) / width
+            else:
+                true = None
+            if true is not None:
                 entry["true"] = true
                 entry["error_percent"] = 100.0 * (entry["after"] / true - 1.0)
-            if camera_id in profiles:
+            # the profile follows its fit's focal: one that is not a measurement (kept or
+            # pooled) leaves the camera's zoom as it was, as it leaves its focal
+            if camera_id in profiles and how != "measured":
+                log.warning(
+                    "camera %s: its zoom profile kept as it was, its fit not a measurement",
+                    camera_id,
+                )
+            elif camera_id in profiles:
                 profile = profiles[camera_id]
                 with torch.no_grad():
                     camera.frame_log_zoom[camera_id] = 0.0
@@ -343,8 +359,8 @@ class CameraCalibration(L.Callback):
                         camera.frame_log_zoom
                     )
                 entry["zoom_percent"] = [100.0 * float(z.exp() - 1) for z in profile]
-                if camera_id in true_zooms:
-                    entry.update(profile_scores(profile, true_zooms[camera_id]))
+                if camera_id in true_frame_focals:
+                    entry.update(profile_scores(profile, true_frame_focals[camera_id]))
             entries[str(camera_id)] = entry
         pl_module.train(was_training)
         seconds = time.perf_counter() - started
