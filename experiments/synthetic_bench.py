@@ -203,7 +203,24 @@ def eval_commands(
     the same with a fitted zoom profile, whose per-frame focal the table's zoom columns report
     (one focal per video has no correlation with the truth). ``unexplained``, when given, is
     the calibration's ``eval.calibration.unexplained_fraction`` (else the eval's default).
-    Runs already evaluated are left out."""
+    Runs already evaluated are left out; with ``unexplained`` given, an eval of a row with a
+    camera already scored with another fraction is refused (SystemExit naming it): its
+    figures would be mixed into the same table."""
+    if unexplained is not None:
+        scored = [
+            (directory, eval_setting(directory, "unexplained_fraction", 0.0))
+            for run in trained_runs(out)
+            if has_camera(run)  # a fixed-K row calibrates nothing at test time
+            for directory in (run / "eval", run / "eval_zoom")
+            if (directory / "metrics.json").is_file()
+        ]
+        other = [f"{d} ({q})" for d, q in scored if q is None or float(q) != unexplained]
+        if other:
+            sys.exit(
+                f"error: UNEXPLAINED={unexplained}, but these evals were scored with another "
+                f"eval.calibration.unexplained_fraction (None: no config): {', '.join(other)}; "
+                "use another OUT for a table at this fraction (nothing is deleted)"
+            )
     commands = []
     for run in trained_runs(out):
         base = [
@@ -331,6 +348,9 @@ def run_summaries(out: Path) -> dict[str, list[dict]]:
             # evals from before the option kept every pixel
             flat["unexplained_fraction"] = eval_setting(path.parent, "unexplained_fraction", 0.0)
             if profiled:
+                flat["zoom_unexplained_fraction"] = eval_setting(
+                    zoom_eval(path).parent, "unexplained_fraction", 0.0
+                )
                 zoom = summarise_run(json.loads(zoom_eval(path).read_text()))
                 flat = {k: v for k, v in flat.items() if "/zoom/" not in k}
                 flat |= {k: v for k, v in zoom.items() if "/zoom/" in k}
@@ -353,20 +373,29 @@ def setting_notes(runs: dict[str, list[dict]]) -> list[str]:
             f"profile (`eval.calibration.zoom_knots={','.join(knots)}`, each run's "
             "`eval_zoom`)."
         )
-    # the fraction only matters where a camera is calibrated at test time
-    fractions = sorted(
-        {
-            str(r.get("unexplained_fraction"))
-            for label, rs in runs.items()
-            if label.split(",")[0] in CAMERA_ROWS
-            for r in rs
-        }
-    )
-    if fractions:
+    # the fraction only matters where a camera is calibrated at test time; each label's
+    # fixed-K columns come from its plain evals, its zoom columns from the zoom evals if any
+    fractions = {}
+    for label, rs in sorted(runs.items()):
+        if label.split(",")[0] not in CAMERA_ROWS:
+            continue
+        plain = sorted({str(r.get("unexplained_fraction")) for r in rs})
+        zoom = sorted({str(r["zoom_unexplained_fraction"]) for r in rs if "zoom_knots" in r})
+        fractions[label] = ",".join(plain) + (
+            f" (zoom columns {','.join(zoom)})" if zoom and zoom != plain else ""
+        )
+    if len(set(fractions.values())) == 1:
         notes.append(
             "Test-time calibration of the learnable rows with "
-            f"`eval.calibration.unexplained_fraction={','.join(fractions)}`"
-            + (" (None: an eval without its config)." if "None" in fractions else ".")
+            f"`eval.calibration.unexplained_fraction` {next(iter(fractions.values()))} (a comma: "
+            "the runs differ)."
+        )
+    elif fractions:
+        notes.append(
+            "Test-time calibration with different `eval.calibration.unexplained_fraction` "
+            "(a comma: the row's runs differ; None: an eval without its config): "
+            + "; ".join(f"{label}: {value}" for label, value in fractions.items())
+            + "."
         )
     return [line for note in notes for line in ("", note)]  # a paragraph each
 

@@ -90,14 +90,24 @@ def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path
     assert first["colon/fixed/fx_err"] == 2.0 and first["zoom_knots"] == 4
     assert (first["unexplained_fraction"], second["unexplained_fraction"]) == (0.3, 0.0)
     runs = run_summaries(tmp_path)
+    (label,) = runs
     assert synthetic_bench.setting_notes(runs) == [
         "",
         "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
         "profile (`eval.calibration.zoom_knots=4`, each run's `eval_zoom`).",
         "",
         "Test-time calibration of the learnable rows with "
-        "`eval.calibration.unexplained_fraction=0.0,0.3`.",
+        "`eval.calibration.unexplained_fraction` 0.0,0.3 (zoom columns 0.0) (a comma: the runs "
+        "differ).",
     ]
+    # two rows at different fractions: each is named with its own
+    other = [
+        {**r, "unexplained_fraction": 0.3, "zoom_unexplained_fraction": 0.3} for r in runs[label]
+    ]
+    notes = synthetic_bench.setting_notes({**runs, "global, 0.533": other})
+    assert notes[-1].endswith(
+        "global, 0.533: 0.3; uncalibrated, 0.533: 0.0,0.3 (zoom columns 0.0)."
+    )
     # a fixed-K row calibrates nothing at test time: no fraction noted
     fixed_notes = synthetic_bench.setting_notes({"fixed": runs.popitem()[1]})
     assert fixed_notes and not any("unexplained_fraction" in note for note in fixed_notes)
@@ -191,6 +201,24 @@ def test_every_run_is_evaluated_once_and_a_camera_row_again_with_a_zoom_profile(
     assert not any("unexplained_fraction" in part for part in plain + zoom)
     (named, _), *_ = synthetic_bench.eval_commands(tmp_path, 4, unexplained=0.0)
     assert named == [*plain[:-1], "eval.calibration.unexplained_fraction=0.0", plain[-1]]
+    # an eval scored at another fraction than the one asked for is refused, with its name
+    _eval(uncalibrated / "eval", {}, unexplained_fraction=0.3)
+    try:
+        synthetic_bench.eval_commands(tmp_path, 4, unexplained=0.0)
+    except SystemExit as refusal:
+        assert f"{uncalibrated / 'eval'} (0.3)" in str(refusal)
+        assert f"{fixed / 'eval'}" not in str(refusal)  # no camera, no calibration
+    else:
+        raise AssertionError("an eval at another fraction was accepted")
+    # at 0.3 the plain eval is fine, the zoom eval (its config names no fraction: every pixel)
+    # is not
+    try:
+        synthetic_bench.eval_commands(tmp_path, 4, unexplained=0.3)
+    except SystemExit as refusal:
+        assert f"{uncalibrated / 'eval_zoom'} (0.0)" in str(refusal)
+        assert f"{uncalibrated / 'eval'} " not in str(refusal)
+    else:
+        raise AssertionError("a zoom eval at another fraction was accepted")
 
 
 def test_side_by_side_evals_all_run_and_the_failed_ones_are_named(tmp_path):
