@@ -132,10 +132,20 @@ def test_the_benchmark_s_uncalibrated_row_calibrates_after_every_epoch_from_the_
     assert (rounds.update, rounds.undetermined, rounds.max_change) == ("identifiable", "pool", 1.25)
 
 
-def test_a_zoom_tracking_training_round_fills_each_camera_s_per_frame_zoom(tmp_path):
+def test_a_zoom_tracking_training_round_fills_each_camera_s_per_frame_zoom(tmp_path, monkeypatch):
     """``model.calibration.zoom_knots`` with ``model.camera.zoom_frames``: the training's
     calibration round fits each training video's zoom profile into its camera, records it in
-    ``calibration.json``, and the checkpoint keeps it; without the table the round refuses."""
+    ``calibration.json``, and the checkpoint keeps it; without the table the round refuses.
+
+    A one-step model's fits are no measurements, and only a measured fit sets a zoom (tested
+    in tests/test_calibration.py), so here every fit counts as one, its focal unchanged."""
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    monkeypatch.setattr(
+        CameraCalibration,
+        "decide",
+        lambda self, current, fits: {c: (focal, "measured") for c, focal in current.items()},
+    )
     overrides = [
         "model/intrinsics=uncalibrated",
         "data.cameras=per_sequence",
