@@ -813,7 +813,9 @@ def test_a_round_with_zoom_knots_puts_the_video_s_zoom_profile_into_its_camera(t
     assert entry["zoom_percent"] == pytest.approx((100 * (table[:16].exp() - 1)).tolist(), abs=1e-4)
 
 
-def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_used(tmp_path):
+def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_used(
+    tmp_path, caplog
+):
     """Refused before any training (``on_fit_start``): a camera without the table, a video
     longer than it or shorter than the knots, a camera of several videos, samples without
     camera ids, and a zoom head (whose zoom the fitted profile already holds)."""
@@ -844,6 +846,10 @@ def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_us
     # the same set-up without either passes
     model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
     CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
+    # a table that no round fills is said to be inert
+    with caplog.at_level("WARNING", logger="endosfm3d.callbacks.calibration"):
+        CameraCalibration(zoom_knots=0).on_fit_start(trainer, model)
+    assert "model.camera.zoom_frames=8 but model.calibration.zoom_knots=0" in caplog.text
     # a datamodule that counts its videos' frames is asked for the counts, not the frames
     trainer.datamodule.camera_video_lengths = lambda: {0: [50]}
     trainer.datamodule.camera_videos = None  # not called

@@ -208,6 +208,12 @@ class CameraCalibration(L.Callback):
     def on_fit_start(self, trainer, pl_module) -> None:
         # what cannot hold or use the zoom is refused before any training, not after an epoch
         camera = getattr(pl_module, "camera", None)
+        if camera is not None and not self.zoom_knots and getattr(camera, "zoom_frames", 0):
+            log.warning(
+                "model.camera.zoom_frames=%d but model.calibration.zoom_knots=0: nothing fills "
+                "the per-frame zoom, so every frame keeps its camera's one focal",
+                camera.zoom_frames,
+            )
         if not self.zoom_knots or camera is None:
             return
         if getattr(pl_module.pose, "predict_zoom", False):
