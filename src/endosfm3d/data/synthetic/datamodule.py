@@ -274,6 +274,12 @@ class SyntheticDataModule(SfMDataModule):
         """The sequences ``split`` serves now: the current epoch's for training."""
         return self.sequence_configs(split, self._train_epoch if split == "train" else 0)
 
+    def _camera_configs(self, split: str) -> list[tuple[int, SequenceConfig]]:
+        """(camera id, sequence) of every sequence ``split`` serves now (camera 0 for all with
+        shared cameras): what the per-camera views below iterate over."""
+        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
+        return list(zip(ids, self._configs(split)))
+
     def prepare_data(self) -> None:
         for split in SPLITS:
             for config in self._configs(split):
@@ -307,8 +313,7 @@ class SyntheticDataModule(SfMDataModule):
         (camera 0 for all with shared cameras), for self-calibration rounds; the training
         videos are the current epoch's."""
         videos: dict[int, list[Tensor]] = {}
-        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
-        for camera, config in zip(ids, self._configs(split)):
+        for camera, config in self._camera_configs(split):
             root = ensure_sequence(config, self.cache_dir)
             frames = torch.stack(
                 [read_image(root / "images" / frame_name(i)) for i in range(config.num_frames)]
@@ -321,8 +326,7 @@ class SyntheticDataModule(SfMDataModule):
         :meth:`camera_videos`, without reading the frames (the checks at fit start need only
         the counts)."""
         lengths: dict[int, list[int]] = {}
-        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
-        for camera, config in zip(ids, self._configs(split)):
+        for camera, config in self._camera_configs(split):
             lengths.setdefault(camera, []).append(config.num_frames)
         return lengths
 
@@ -330,8 +334,7 @@ class SyntheticDataModule(SfMDataModule):
         """The true K (3, 3) of the first frame of each camera's first video of ``split``
         (the current epoch's training videos)."""
         truths: dict[int, Tensor] = {}
-        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
-        for camera, config in zip(ids, self._configs(split)):
+        for camera, config in self._camera_configs(split):
             root = ensure_sequence(config, self.cache_dir)
             truths.setdefault(camera, read_intrinsics(root / INTRINSICS_FILE)[0])
         return truths
@@ -340,8 +343,7 @@ class SyntheticDataModule(SfMDataModule):
         """The true focal fx (N,) of every frame of each camera's video of ``split`` (the
         first, with shared cameras), for scoring the zoom profiles of calibration rounds."""
         focals: dict[int, Tensor] = {}
-        ids = self.camera_ids(split) or [0] * self.num_sequences[split]
-        for camera, config in zip(ids, self._configs(split)):
+        for camera, config in self._camera_configs(split):
             root = ensure_sequence(config, self.cache_dir)
             focals.setdefault(camera, read_intrinsics(root / INTRINSICS_FILE)[:, 0, 0])
         return focals
