@@ -206,23 +206,15 @@ def eval_commands(
     Runs already evaluated are left out; with ``unexplained`` given, an eval of a row with a
     camera already scored with another fraction is refused (SystemExit naming it): its
     figures would be mixed into the same table."""
-    if unexplained is not None:
-        scored = [
-            (directory, eval_setting(directory, "unexplained_fraction", 0.0))
-            for run in trained_runs(out)
-            if has_camera(run)  # a fixed-K row calibrates nothing at test time
-            for directory in (run / "eval", run / "eval_zoom")
-            if (directory / "metrics.json").is_file()
-        ]
-        other = [f"{d} ({q})" for d, q in scored if q is None or float(q) != unexplained]
-        if other:
-            sys.exit(
-                f"error: UNEXPLAINED={unexplained}, but these evals were scored with another "
-                f"eval.calibration.unexplained_fraction (None: no config): {', '.join(other)}; "
-                "use another OUT for a table at this fraction (nothing is deleted)"
-            )
-    commands = []
+    commands, other = [], []
     for run in trained_runs(out):
+        camera = has_camera(run)
+        if unexplained is not None and camera:  # a fixed-K row calibrates nothing at test time
+            for directory in (run / "eval", run / "eval_zoom"):
+                if (directory / "metrics.json").is_file():
+                    q = eval_setting(directory, "unexplained_fraction", 0.0)
+                    if q is None or float(q) != unexplained:
+                        other.append(f"{directory} ({q})")
         base = [
             sys.executable,
             "-m",
@@ -235,9 +227,15 @@ def eval_commands(
         if not (run / "eval" / "metrics.json").is_file():
             commands.append(([*base, f"hydra.run.dir='{run}/eval'"], run / "eval"))
         profiled = zoom_eval(run / "eval" / "metrics.json").is_file()
-        if zoom_knots and has_camera(run) and not profiled:
+        if zoom_knots and camera and not profiled:
             zoom = [f"eval.calibration.zoom_knots={zoom_knots}", f"hydra.run.dir='{run}/eval_zoom'"]
             commands.append(([*base, *zoom], run / "eval_zoom"))
+    if other:
+        sys.exit(
+            f"error: UNEXPLAINED={unexplained}, but these evals were scored with another "
+            f"eval.calibration.unexplained_fraction (None: no config): {', '.join(other)}; "
+            "use another OUT for a table at this fraction (nothing is deleted)"
+        )
     return commands
 
 

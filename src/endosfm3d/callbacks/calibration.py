@@ -252,12 +252,17 @@ class CameraCalibration(L.Callback):
             )
         started = time.perf_counter()
         videos = datamodule.camera_videos()
-        truths = datamodule.camera_intrinsics() if hasattr(datamodule, "camera_intrinsics") else {}
         # every frame's true focal, where the datamodule knows it: a zooming video's one focal
         # is scored against the video's geometric mean (what one focal per video estimates,
-        # and the camera's focal under its zero-mean zoom profile), not its first frame's
+        # and the camera's focal under its zero-mean zoom profile), not its first frame's;
+        # else the first frame's K (read only then: both come from the same files)
         true_frame_focals = (
             datamodule.camera_frame_focals() if hasattr(datamodule, "camera_frame_focals") else {}
+        )
+        truths = (
+            datamodule.camera_intrinsics()
+            if not true_frame_focals and hasattr(datamodule, "camera_intrinsics")
+            else {}
         )
         was_training = pl_module.training
         pl_module.eval()
