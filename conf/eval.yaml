@@ -55,6 +55,10 @@ eval:
     # profile keeps the first-order flow (calibrate_video(zoom_flow_compensation=); same README
     # section)
     zoom_flow_compensation: false
+    # run the fit this many times, each pass from the focal the one before ended at, so that
+    # the result does not depend on initial_focal (calibrate_video(passes=); README, "A second
+    # pass: the fit no longer depends on its start")
+    passes: 1
   # which K turns the pose net's motion into the scored trajectory (a pose net in image units
   # needs one): "model", the model's own (the dataset's with fixed intrinsics, the head's, or
   # a learnable camera's for an unseen video: the mean of its training cameras); "calibrated",

@@ -360,6 +360,33 @@ def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_
     assert mean_rotation(3) > 2.5 * mean_rotation(1)
 
 
+def test_a_second_pass_is_the_fit_restarted_from_the_first_pass_s_focal():
+    """``passes=2`` is two fits, the second from where the first ended, with every other option
+    passed on; the result is the second's, its start and first loss the first's."""
+    sequence = render_clean("colon", "rotating", seed=5, frames=6)
+    true = float(sequence.intrinsics[0, 0, 0]) / 80
+    model = SfMLitModule(
+        GroundTruthDepth(sequence),
+        ObservedMotion(sequence, true * 0.8),
+        objective=Objective({"photometric": PhotometricReprojection()}),
+    ).eval()
+    options = dict(max_pairs=4, motion_steps=4, search_steps=2, steps=4, unexplained_fraction=0.3)
+    first = calibrate_video(model, sequence.images, true * 0.8, **options)
+    second = calibrate_video(model, sequence.images, float(first.K[0, 0]) / 80, **options)
+    both = calibrate_video(model, sequence.images, true * 0.8, passes=2, **options)
+    torch.testing.assert_close(both.K, second.K, rtol=0, atol=0)
+    assert both.pass_focals == [float(first.K[0, 0]), float(second.K[0, 0])]
+    assert first.pass_focals == [float(first.K[0, 0])]
+    assert both.initial_focal == first.initial_focal == pytest.approx(true * 0.8 * 80)
+    assert both.loss_first == first.loss_first and both.loss_last == second.loss_last
+    assert both.steps == first.steps + second.steps
+    assert both.unexplained_fraction == 0.3
+    assert both.to_dict()["pass_focals"] == both.pass_focals
+    for bad in (0, 1.5, True, "2"):
+        with pytest.raises(ValueError, match=re.escape(f"passes={bad!r}")):
+            calibrate_video(model, sequence.images, true, passes=bad)
+
+
 @pytest.mark.parametrize("factor", [0.7, 1.3])
 def test_direct_alignment_rescues_the_calibration_from_a_pose_net_that_learned_nothing(factor):
     """Exact depth, no motion from the pose net: the Adam steps alone cannot reach the pairs'
@@ -818,7 +845,8 @@ def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_us
 ):
     """Refused before any training (``on_fit_start``): a camera without the table, a video
     longer than it or shorter than the knots, a camera of several videos, samples without
-    camera ids, and a zoom head (whose zoom the fitted profile already holds)."""
+    camera ids or without frame numbers, and a zoom head (whose zoom the fitted profile
+    already holds)."""
     from endosfm3d.callbacks.calibration import CameraCalibration
 
     sequence = render_clean("colon", "default", seed=3, frames=8, intrinsics="zoom")
@@ -839,6 +867,14 @@ def test_zoom_knots_are_refused_at_fit_start_where_the_zoom_cannot_be_held_or_us
     trainer.datamodule.camera_ids = lambda split: None
     with pytest.raises(ValueError, match=re.escape("data.cameras=per_sequence")):
         CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
+    # camera ids without frame numbers: the fitted zoom would never reach the warp
+    model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
+    sample = {"camera": torch.tensor(0)}
+    trainer.datamodule.dataset = lambda split: [sample]
+    with pytest.raises(ValueError, match=re.escape("no frame numbers")):
+        CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
+    sample["frame_number"] = torch.tensor([0, 1, 2])
+    CameraCalibration(zoom_knots=2).on_fit_start(trainer, model)
     model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, start, 8)
     model.pose.predict_zoom = True
     with pytest.raises(ValueError, match=re.escape("model.pose.predict_zoom=true")):
@@ -1024,9 +1060,9 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     frames = torch.zeros(4, 3, 8, 10)
     predictor = NetworkPredictor.__new__(NetworkPredictor)
     predictor.model, predictor.device = None, torch.device("cpu")
-    for contrast, gaps, compose, unexplained, refine in (
-        (False, None, False, 0.0, False),
-        (True, [1, 3], True, 0.3, True),
+    for contrast, gaps, compose, unexplained, refine, passes in (
+        (False, None, False, 0.0, False, 1),
+        (True, [1, 3], True, 0.3, True, 2),
     ):
         compensation = refine
         ev = OmegaConf.create(
@@ -1040,6 +1076,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                     "unexplained_fraction": unexplained,
                     "refine_motion": refine,
                     "zoom_flow_compensation": compensation,
+                    "passes": passes,
                 }
             }
         )
@@ -1058,6 +1095,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             assert options["unexplained_fraction"] == unexplained
             assert options["refinement"] is (MOTION_REFINEMENT if refine else None)
         assert calls[-2][1]["zoom_flow_compensation"] is compensation  # the eval's call
+        assert calls[-2][1]["passes"] == passes
     assert len(calls) == 4
     # the eval config's defaults, and reconstruct's options by their names on the command line
     defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
@@ -1070,6 +1108,10 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     calibrate_trajectory(None, frames, ev)
     assert calls[-1][1]["unexplained_fraction"] == TEST_TIME_UNEXPLAINED_FRACTION
     assert defaults.refine_motion is False and defaults.zoom_flow_compensation is False
+    assert defaults.passes == ReconstructOptions().calibration_passes == 1
+    del ev.calibration.passes
+    calibrate_trajectory(None, frames, ev)
+    assert calls[-1][1]["passes"] == 1
     cfg = OmegaConf.merge(
         OmegaConf.structured(ReconstructConfig),
         OmegaConf.from_dotlist(
@@ -1082,6 +1124,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
                 "calibration_compose_motion=true",
                 "calibration_unexplained_fraction=0.15",
                 "calibration_refine_motion=true",
+                "calibration_passes=3",
             ]
         ),
     )
@@ -1090,6 +1133,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     assert list(options.calibration_gaps) == [1, 3] and options.calibration_compose_motion
     assert options.calibration_unexplained_fraction == 0.15
     assert options.calibration_refine_motion is True
+    assert options.calibration_passes == 3
     # a gap below 1 is refused with the option named, before any fit
     ev.calibration.gaps = [0, 3]
     with pytest.raises(ValueError, match=re.escape("eval.calibration.gaps=[0, 3]")):
@@ -1102,6 +1146,13 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
             ValueError, match=re.escape(f"eval.calibration.unexplained_fraction={bad!r}")
         ):
             calibrate_trajectory(None, frames, ev)
+    # and a pass count that is not an integer of at least 1
+    ev.calibration.unexplained_fraction = 0.0
+    for bad in (0, 1.5):
+        ev.calibration.passes = bad
+        with pytest.raises(ValueError, match=re.escape(f"eval.calibration.passes={bad!r}")):
+            calibrate_trajectory(None, frames, ev)
+    del ev.calibration.passes
     # and a flag that is not true or false (the string "false" would be true)
     ev.calibration.unexplained_fraction = 0.0
     for key in ("fit_depth_contrast", "compose_motion", "refine_motion", "zoom_flow_compensation"):
@@ -1110,7 +1161,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
         with pytest.raises(ValueError, match=re.escape(f"eval.calibration.{key}='false'")):
             calibrate_trajectory(None, frames, ev)
         ev.calibration[key] = saved
-    assert len(calls) == 5  # the refusals never reached the fit
+    assert len(calls) == 6  # the refusals never reached the fit
 
 
 def test_a_diverged_or_unmeasured_zoom_profile_leaves_the_camera_s_zoom_as_it_was(

@@ -22,6 +22,7 @@ tolerance exceeds ``max_tolerance`` (%).
 
 from __future__ import annotations
 
+import inspect
 import math
 import operator
 from collections.abc import Sequence
@@ -37,7 +38,7 @@ from endosfm3d.models.pose import image_unit_factors
 # A focal error whose re-fitted reprojection error stays below this many pixels counts as
 # undetectable: a fraction of the sub-pixel precision of dense photometric matching.
 DEFAULT_THRESHOLD_PX = 0.05
-# focal tolerances above this (%) are reported as "not determined by this video"
+# focal tolerances above this (%) are reported as "not determined by this video's frame pairs"
 DEFAULT_MAX_TOLERANCE = 25.0
 # A calibration whose frame pairs disagree by more than this (robust standard deviation of
 # their focal estimates, %) or whose search edge holds the minimum of more than this fraction
@@ -348,18 +349,20 @@ def focal_identifiability(
     rotation_deg = sum(rotations) / len(rotations)
     if determined:
         message = (
-            f"focal length determined to about +-{tolerance:.1f} % by this video (a "
+            f"focal length determined to about +-{tolerance:.1f} % by this video's frame pairs (a "
             f"{100 * relative_change:.0f} % focal error leaves {residual:.3f} px of reprojection "
             f"error after re-fitting motion and depth tilt; mean rotation {rotation_deg:.2f} deg "
             "per pair)"
         )
     else:
         message = (
-            f"focal length NOT determined by this video: a {100 * relative_change:.0f} % focal "
-            f"error leaves only {residual:.4f} px of reprojection error after re-fitting motion "
-            f"and depth tilt (detectable: {threshold_px} px; mean rotation {rotation_deg:.2f} deg "
-            "per pair). The reported focal length is the prior / initial value, not a "
-            "measurement: the camera needs to rotate (pitch, yaw) for f to be observable."
+            f"focal length NOT determined by this video's frame pairs: a "
+            f"{100 * relative_change:.0f} % focal error leaves only {residual:.4f} px of "
+            f"reprojection error after re-fitting motion and depth tilt (detectable: "
+            f"{threshold_px} px; mean rotation {rotation_deg:.2f} deg per pair). The reported "
+            "focal length is the prior / initial value, not a measurement: f shows only through "
+            "the rotation (pitch, yaw) between the frames compared, and frames further apart "
+            "than these pairs (long feature tracks, as COLMAP's) may still determine it."
         )
     return IdentifiabilityReport(
         relative_change=relative_change,
@@ -401,6 +404,8 @@ class VideoCalibration:
         unexplained_fraction: the fraction of each pair's pixels left out of the fit as
             explained by no focal (0: every pixel), recorded with the result because it moves
             the focal.
+        pass_focals: the focal length (pixels) each pass of the fit ended at (``passes`` of
+            :func:`calibrate_video`; one entry for one pass): the last is ``K``'s.
     """
 
     K: Tensor
@@ -415,6 +420,7 @@ class VideoCalibration:
     pair_gaps: list[int] = field(default_factory=list)
     depth_contrast: float = 1.0
     unexplained_fraction: float = 0.0
+    pass_focals: list[float] = field(default_factory=list)
 
     def to_dict(self) -> dict:
         return {
@@ -429,6 +435,7 @@ class VideoCalibration:
             "pair_gaps": list(self.pair_gaps),
             "depth_contrast": self.depth_contrast,
             "unexplained_fraction": self.unexplained_fraction,
+            "pass_focals": list(self.pass_focals),
             "identifiability": self.identifiability.to_dict(),
         }
 
@@ -531,6 +538,13 @@ def check_unexplained_fraction(fraction, key: str) -> float:
     if not (number and 0.0 <= fraction < 1.0):
         raise ValueError(f"{key}={fraction!r}: expected a number in [0, 1)")
     return float(fraction)
+
+
+def check_passes(passes, key: str) -> int:
+    """``passes`` of :func:`calibrate_video` as an option gives it: an integer of at least 1."""
+    if isinstance(passes, bool) or not isinstance(passes, int) or passes < 1:
+        raise ValueError(f"{key}={passes!r}; expected an integer of at least 1 (passes of the fit)")
+    return passes
 
 
 def check_flag(value, key: str) -> bool:
@@ -683,6 +697,7 @@ def calibrate_video(
     compose_motion: bool = False,
     unexplained_fraction: float = 0.0,
     zoom_flow_compensation: bool = False,
+    passes: int = 1,
 ) -> VideoCalibration:
     """Fit the focal length of one video with the model's networks frozen.
 
@@ -761,7 +776,30 @@ def calibrate_video(
             forward motion a pose net put it in (with exact depth; tested). Off by default:
             on the benchmark's trained models it did not bring the profile closer (README,
             "The zoom profile: the forward motion took it").
+        passes: run the whole fit this many times, each pass from the focal the one before
+            ended at (its motion re-fitted there, its search centred there), so that the result
+            no longer depends on where the first pass started: a flat valley of the loss
+            stops one pass short of its minimum, on the side it came from. The result is the
+            last pass's (``initial_focal`` and ``loss_first`` the first's, ``steps`` summed,
+            every pass's focal in ``pass_focals``). 1 (default): one pass (README, "A second
+            pass: the fit no longer depends on its start").
     """
+    passes = check_passes(passes, "passes")
+    if passes > 1:
+        # every argument but the start and the pass count, as this call was given them
+        options = {k: v for k, v in locals().items() if k in _FIT_OPTIONS}
+        fits = []
+        focal = initial_focal
+        for _ in range(passes):
+            fits.append(calibrate_video(model, frames, focal, **options))
+            focal = float(intrinsics_parameters(fits[-1].K)[0]) / frames.shape[-1]
+        return replace(
+            fits[-1],
+            initial_focal=fits[0].initial_focal,
+            loss_first=fits[0].loss_first,
+            steps=sum(fit.steps for fit in fits),
+            pass_focals=[float(intrinsics_parameters(fit.K)[0]) for fit in fits],
+        )
     import torch.nn.functional as F
     from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
@@ -1034,4 +1072,14 @@ def calibrate_video(
         pair_gaps=[b - a for a, b in fitted],
         depth_contrast=float(log_contrast.detach().exp()),
         unexplained_fraction=unexplained_fraction,
+        pass_focals=[float(intrinsics_parameters(K)[0])],
     )
+
+
+# what calibrate_video passes on to each of its passes (all its arguments but these three)
+_FIT_OPTIONS = frozenset(inspect.signature(calibrate_video).parameters) - {
+    "model",
+    "frames",
+    "initial_focal",
+    "passes",
+}

@@ -268,6 +268,7 @@ def calibrate_trajectory(
         TEST_TIME_UNEXPLAINED_FRACTION,
         calibrate_video,
         check_flag,
+        check_passes,
         check_unexplained_fraction,
         parse_gaps,
         starting_focal,
@@ -299,6 +300,7 @@ def calibrate_trajectory(
         unexplained_fraction=unexplained,
         refinement=MOTION_REFINEMENT if flags["refine_motion"] else None,
         zoom_flow_compensation=flags["zoom_flow_compensation"],
+        passes=check_passes(ev.calibration.get("passes", 1), "eval.calibration.passes"),
     )
     return fit, start
 

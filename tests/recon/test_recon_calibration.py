@@ -74,6 +74,39 @@ def test_reconstruct_calibrates_a_camera_30_percent_off_and_reports_its_uncertai
         report["focal_tolerance"]
     )
     assert "focal length determined to about" in caplog.text
+    # the fit served this video only: the model's camera is the learned one again, so the
+    # next video reconstructed with this predictor starts from the trained model
+    assert float(predictor.model.camera.log_focal.detach().exp().mean()) == pytest.approx(learned)
+    assert float(predictor.camera_intrinsics(64, 80)[0, 0]) == pytest.approx(learned * 80)
+
+
+def test_the_predictor_s_model_comes_back_as_it_went_in_after_calibration_and_refinement():
+    """``NetworkPredictor.restoring``: the camera (parameters and zoom table) always, the
+    refined weights when asked, each to its value on entry, also after an error."""
+    sequence = render_clean("colon", "rotating", seed=12, frames=4)
+    model = _model(sequence, 0.7)
+    model.camera = PinholeCamera(initial_focal=0.7, zoom_frames=4)
+    weight = torch.nn.Parameter(torch.ones(3))
+    model.pose.extra = torch.nn.ParameterList([weight])  # a trainable pose-net weight
+    predictor = NetworkPredictor(model)
+    camera = predictor.model.camera
+    before = [t.detach().clone() for t in (camera.log_focal, camera.frame_log_zoom, weight)]
+    with pytest.raises(RuntimeError, match="mid-video"):
+        with predictor.restoring(refine=True):
+            with torch.no_grad():
+                camera.log_focal.fill_(0.1)
+                camera.frame_log_zoom.fill_(0.2)
+                weight.mul_(5.0)
+            raise RuntimeError("mid-video")
+    after = (camera.log_focal, camera.frame_log_zoom, weight)
+    for value, saved in zip(after, before, strict=True):
+        torch.testing.assert_close(value, saved, rtol=0, atol=0)
+    # without refinement the weights are the caller's to keep
+    with predictor.restoring(refine=False), torch.no_grad():
+        camera.log_focal.fill_(0.1)
+        weight.mul_(5.0)
+    torch.testing.assert_close(camera.log_focal, before[0], rtol=0, atol=0)
+    torch.testing.assert_close(weight.detach(), before[2] * 5.0)
 
 
 def test_reconstruct_says_when_the_video_does_not_determine_the_focal_length(
@@ -158,6 +191,7 @@ def test_without_calibration_the_model_s_own_camera_is_the_reconstruction_s(
             {"calibration_refine_motion": "false"},
             r"calibration_refine_motion='false'; expected true or false",
         ),
+        ({"calibration_passes": 0}, r"calibration_passes=0; expected an integer of at least 1"),
     ],
 )
 def test_a_bad_calibration_option_is_refused_with_its_name_before_any_work(
@@ -190,12 +224,14 @@ def test_reconstruct_passes_its_calibration_options_to_the_fit(
         calibration_unexplained_fraction=0.3,
         calibration_gaps=[1, 3],
         calibration_compose_motion=True,
+        calibration_passes=2,
     )
     with pytest.raises(RuntimeError, match="recorded"):
         reconstruct(FrameSource(path), predictor, tmp_path / "out", options)
     assert received["refinement"] is (MOTION_REFINEMENT if refine else None)
     assert received["unexplained_fraction"] == 0.3 and received["compose_motion"] is True
     assert list(received["gaps"]) == [1, 3] and received["initial_focal"] == "learned"
+    assert received["passes"] == 2
     assert not (tmp_path / "out").exists()  # nothing left of the failed reconstruction
 
 

@@ -31,6 +31,7 @@ from pathlib import Path
 import lightning as L
 import torch
 
+from endosfm3d.batch import FRAME_NUMBER
 from endosfm3d.calibration import (
     IdentifiabilityReport,
     calibrate_video,
@@ -231,6 +232,16 @@ class CameraCalibration(L.Callback):
                 "and frame numbers: one camera per training video (data.cameras=per_sequence "
                 f"on synthetic data); {type(datamodule).__name__} gives none"
             )
+        if hasattr(datamodule, "dataset"):
+            # camera ids alone are not enough: without frame numbers the warp applies no zoom
+            sample = datamodule.dataset("train")[0]
+            if FRAME_NUMBER not in sample:
+                raise ValueError(
+                    "model.calibration.zoom_knots needs training samples that carry their "
+                    f"frame numbers (batch key {FRAME_NUMBER!r}); {type(datamodule).__name__}'s "
+                    "carry camera ids but no frame numbers, so the fitted zoom would never "
+                    "reach the warp"
+                )
         if hasattr(datamodule, "camera_video_lengths"):
             self.check_zooming_camera(camera, datamodule.camera_video_lengths())
         elif hasattr(datamodule, "camera_videos"):

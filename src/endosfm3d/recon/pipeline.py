@@ -54,6 +54,7 @@ import math
 import os
 import time
 from collections.abc import Sequence
+from contextlib import nullcontext
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
@@ -68,6 +69,7 @@ from endosfm3d.calibration import (
     TEST_TIME_UNEXPLAINED_FRACTION,
     IdentifiabilityReport,
     check_flag,
+    check_passes,
     check_unexplained_fraction,
     check_zoom_knots,
     focal_identifiability,
@@ -166,6 +168,8 @@ class ReconstructOptions:
             (``calibrate_video(unexplained_fraction=)``; 0 keeps every pixel).
         calibration_refine_motion: refine every frame pair's motion by direct alignment before
             the fit (``calibrate_video(refinement=MOTION_REFINEMENT)``).
+        calibration_passes: run the fit this many times, each from the focal the one before
+            ended at (``calibrate_video(passes=)``): a result that does not depend on the start.
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -213,6 +217,7 @@ class ReconstructOptions:
     calibration_compose_motion: bool = False
     calibration_unexplained_fraction: float = TEST_TIME_UNEXPLAINED_FRACTION
     calibration_refine_motion: bool = False
+    calibration_passes: int = 1
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -335,6 +340,7 @@ def check_options(
         options.calibration_unexplained_fraction, "calibration_unexplained_fraction"
     )
     check_flag(options.calibration_refine_motion, "calibration_refine_motion")
+    check_passes(options.calibration_passes, "calibration_passes")
     if options.mesh:
         require_open3d()
 
@@ -347,6 +353,9 @@ def reconstruct(
     protected: Sequence = (),
 ) -> dict:
     """Reconstruct one video into ``out_dir`` (layout in the module docs).
+
+    The predictor's model comes back as it went in (see ``NetworkPredictor.restoring``):
+    the camera this video calibrates and the weights it refines are used for this video only.
 
     Args:
         source: the frames (:class:`FrameSource` or anything with ``path``, ``fps``,
@@ -380,7 +389,11 @@ def reconstruct(
         return resize_image(source[indices[position]], height, width)
 
     summary: dict = {"input": str(source.path), "options": asdict(options)}
-    with staged_output(out_dir, options.overwrite) as stage:
+    # the calibration and refinement below are this video's: the predictor's model is left
+    # as it came (a predictor without the method keeps nothing of one video for the next)
+    restoring = getattr(predictor, "restoring", None)
+    kept = restoring(options.refine_steps > 0) if restoring is not None else nullcontext()
+    with kept, staged_output(out_dir, options.overwrite) as stage:
         if options.refine_steps > 0:
             started = time.perf_counter()
             report = refine(
@@ -418,6 +431,7 @@ def reconstruct(
                 compose_motion=options.calibration_compose_motion,
                 unexplained_fraction=options.calibration_unexplained_fraction,
                 refinement=MOTION_REFINEMENT if options.calibration_refine_motion else None,
+                passes=options.calibration_passes,
             )
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"

@@ -119,11 +119,36 @@ class NetworkPredictor:
         return calibrate_video(self.model, frames.to(self.device), start, **fit_options)
 
     def use_calibration(self, fit, width: int) -> None:
-        """Every camera of the model is set to the fit's focal length (in memory only)."""
+        """Every camera of the model is set to the fit's focal length (in memory only;
+        :func:`~endosfm3d.recon.reconstruct` undoes it when the video is done, through
+        :meth:`restoring`)."""
         with torch.no_grad():
             self.model.camera.log_focal.fill_(
                 math.log(float(intrinsics_parameters(fit.K)[0]) / width)
             )
+
+    @contextmanager
+    def restoring(self, refine: bool) -> Iterator[None]:
+        """After the block, the model is as it was on entry: what one video's reconstruction
+        writes into it (:meth:`use_calibration`'s focal in the camera, and with ``refine``
+        the weights test-time refinement changes) stays that video's, so the next video
+        reconstructed with the same predictor starts from the trained model, not from the
+        last video's camera."""
+        camera = getattr(self.model, "camera", None)
+        tensors = [*camera.parameters(), *camera.buffers()] if camera is not None else []
+        if refine:
+            tensors += self.trainable_parameters()
+        saved, seen = [], set()
+        for tensor in tensors:
+            if id(tensor) not in seen:
+                seen.add(id(tensor))
+                saved.append((tensor, tensor.detach().clone()))
+        try:
+            yield
+        finally:
+            with torch.no_grad():
+                for tensor, value in saved:
+                    tensor.copy_(value)
 
     def trainable_parameters(self) -> list[nn.Parameter]:
         """What test-time refinement optimises: the pose(-intrinsics) net, and the depth
