@@ -319,15 +319,19 @@ def test_frame_zoom_integrates_consecutive_pairs_about_a_zero_mean():
     torch.testing.assert_close(profile, torch.tensor([0.0, 0.1, 0.2, 0.0]) - 0.075)
 
 
+def _photometric_model(depth_net, pose_net) -> SfMLitModule:
+    """Stand-in networks behind a model whose objective is the photometric term alone, in
+    eval mode: what ``calibrate_video`` fits."""
+    return SfMLitModule(
+        depth_net, pose_net, objective=Objective({"photometric": PhotometricReprojection()})
+    ).eval()
+
+
 @pytest.mark.parametrize("factor", [0.7, 1.3])
 def test_test_time_calibration_recovers_the_focal_with_exact_depth_and_observed_motion(factor):
     sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        ObservedMotion(sequence, true * factor),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    model = _photometric_model(GroundTruthDepth(sequence), ObservedMotion(sequence, true * factor))
     fit = calibrate_video(model, sequence.images, true * factor, gaps=[1, 3], max_pairs=16)
     error = float(fit.K[0, 0]) / (true * 80) - 1
     assert abs(error) < 0.02, f"focal {float(fit.K[0, 0]):.2f} px, true {true * 80:.2f} px"
@@ -365,11 +369,7 @@ def test_a_second_pass_is_the_fit_restarted_from_the_first_pass_s_focal():
     passed on; the result is the second's, its start and first loss the first's."""
     sequence = render_clean("colon", "rotating", seed=5, frames=6)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        ObservedMotion(sequence, true * 0.8),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    model = _photometric_model(GroundTruthDepth(sequence), ObservedMotion(sequence, true * 0.8))
     options = dict(max_pairs=4, motion_steps=4, search_steps=2, steps=4, unexplained_fraction=0.3)
     first = calibrate_video(model, sequence.images, true * 0.8, **options)
     second = calibrate_video(model, sequence.images, float(first.K[0, 0]) / 80, **options)
@@ -394,11 +394,7 @@ def test_direct_alignment_rescues_the_calibration_from_a_pose_net_that_learned_n
     direct alignment they do (measured -1.3 / +5.2 %, spread 18 / 10 %)."""
     sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        NoMotion(),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    model = _photometric_model(GroundTruthDepth(sequence), NoMotion())
     fits = {
         refinement is not None: calibrate_video(
             model, sequence.images, true * factor, gaps=[1], max_pairs=15, refinement=refinement
@@ -437,11 +433,9 @@ def test_chained_motion_rescues_a_wide_gap_that_the_pose_net_never_saw():
     # right (+0.9 %) and a measurement
     sequence = render_clean("colon", "rotating", seed=5, frames=16)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        ConsecutiveOnlyMotion(sequence, true * 1.3),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    model = _photometric_model(
+        GroundTruthDepth(sequence), ConsecutiveOnlyMotion(sequence, true * 1.3)
+    )
     errors = {}
     for compose in (False, True):
         fit = calibrate_video(
@@ -507,11 +501,7 @@ def _zooming_fit(motion: str, zoom_knots: int, pose_net=ObservedMotion, **fit_op
     sequence = render_clean("colon", motion, seed=3, intrinsics="zoom", supersampling=3)
     focal = sequence.intrinsics[:, 0, 0]
     start = 0.8 * float(focal.mean()) / 80
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        pose_net(sequence, start),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    model = _photometric_model(GroundTruthDepth(sequence), pose_net(sequence, start))
     fit = calibrate_video(
         model,
         sequence.images,
@@ -558,11 +548,7 @@ def test_moving_t_z_with_the_zoom_profile_takes_the_zoom_out_of_a_forward_motion
 
 def test_a_zoom_profile_of_one_knot_a_gap_the_video_cannot_hold_or_nothing_to_move_is_refused():
     sequence = render_clean("colon", "rotating", seed=5, frames=4)
-    model = SfMLitModule(
-        GroundTruthDepth(sequence),
-        ObservedMotion(sequence, 0.8),
-        objective=Objective({"photometric": PhotometricReprojection()}),
-    ).eval()
+    model = _photometric_model(GroundTruthDepth(sequence), ObservedMotion(sequence, 0.8))
     with pytest.raises(ValueError, match="zoom_knots=1"):
         calibrate_video(model, sequence.images, 0.8, zoom_knots=1)
     with pytest.raises(
@@ -632,11 +618,9 @@ def test_leaving_unexplained_pixels_out_keeps_the_exact_geometry_s_focal():
     paste_sliding_patch(sequence, side=32, speed=2.0)
     true = float(sequence.intrinsics[0, 0, 0]) / 80
     for factor in (0.7, 1.3):
-        model = SfMLitModule(
-            GroundTruthDepth(sequence),
-            ObservedMotion(sequence, true * factor),
-            objective=Objective({"photometric": PhotometricReprojection()}),
-        ).eval()
+        model = _photometric_model(
+            GroundTruthDepth(sequence), ObservedMotion(sequence, true * factor)
+        )
         fit = calibrate_video(
             model, sequence.images, true * factor, max_pairs=16, unexplained_fraction=0.3
         )
