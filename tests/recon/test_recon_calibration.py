@@ -256,3 +256,60 @@ def test_reconstruct_fits_a_zooming_video_s_focal_per_frame_with_zoom_knots(
     assert bool((per_frame[0] == per_frame[0][0]).all())
     r = float(torch.corrcoef(torch.stack([per_frame[4], true]))[0, 1])
     assert r > 0.9, r
+
+
+def _png_video(folder, sequence):
+    """The sequence's frames as a PNG folder (lossless); the stand-in nets see them as read."""
+    import cv2
+
+    folder.mkdir(parents=True)
+    for i, image in enumerate(sequence.images):
+        rgb = (image.permute(1, 2, 0).clamp(0, 1) * 255).round().byte().numpy()
+        cv2.imwrite(str(folder / f"{i:06d}.png"), rgb[..., ::-1].copy())
+    source = FrameSource(folder, fps=10.0)
+    sequence.images = torch.stack([source[i] for i in range(len(source))])
+    return source
+
+
+def test_the_colmap_check_records_colmap_s_focal_beside_the_one_used(tmp_path, caplog):
+    """COLMAP on the same frames at their size finds the true focal; the model's camera,
+    30 % off and not calibrated here, is reported as that far from it, with a warning."""
+    pytest.importorskip("pycolmap", reason='the COLMAP check needs pip install -e ".[colmap]"')
+    sequence = render_clean("colon", "default", seed=12, frames=24, size=(128, 160))
+    source = _png_video(tmp_path / "frames", sequence)
+    true = float(sequence.intrinsics[0, 0, 0])
+    learned = 0.7 * true / 160
+    predictor = NetworkPredictor(_model(sequence, learned))
+    options = _options(calibrate=False, colmap_check=True)
+    with caplog.at_level(logging.INFO, logger="endosfm3d.recon.pipeline"):
+        summary = reconstruct(source, predictor, tmp_path / "out", options)
+    colmap = json.loads((tmp_path / "out" / "intrinsics.json").read_text())["colmap"]
+    assert colmap == summary["colmap"]
+    assert colmap["num_frames"] == 24 and colmap["registered"] >= 12
+    assert colmap["fx"] == pytest.approx(true, rel=0.05)
+    # it started where the reconstruction did: the model's camera
+    assert colmap["initial_focal"] == pytest.approx(learned * 160, rel=1e-5)
+    assert colmap["used_fx"] == pytest.approx(learned * 160, rel=1e-5)
+    assert colmap["difference_percent"] == pytest.approx(
+        100 * (colmap["used_fx"] / colmap["fx"] - 1)
+    )
+    assert colmap["difference_percent"] < -25 and not colmap["within_tolerance"]
+    assert colmap["reconstruction_determined"]  # the stand-ins' exact geometry rotates
+    assert "more than the report's tolerance" in caplog.text
+    assert f"K=[{colmap['fx']:.2f},{colmap['fx']:.2f},80,64]" in caplog.text
+
+
+def test_the_colmap_check_without_pycolmap_is_refused_before_any_work(
+    forward_video, tmp_path, monkeypatch
+):
+    import endosfm3d.baselines.colmap as colmap_module
+
+    def missing():
+        raise ImportError("the COLMAP baseline needs pycolmap")
+
+    monkeypatch.setattr(colmap_module, "import_pycolmap", missing)
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    with pytest.raises(ImportError, match="colmap_check=true: the COLMAP baseline needs pycolmap"):
+        reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(colmap_check=True))
+    assert not (tmp_path / "out").exists()

@@ -170,6 +170,13 @@ class ReconstructOptions:
             the fit (``calibrate_video(refinement=MOTION_REFINEMENT)``).
         calibration_passes: run the fit this many times, each from the focal the one before
             ended at (``calibrate_video(passes=)``): a result that does not depend on the start.
+        colmap_check: also run COLMAP's self-calibration (:mod:`endosfm3d.baselines.colmap`,
+            ``pip install -e ".[colmap]"``) on the calibration's frames at their native size,
+            from the focal the reconstruction started from, and record its focal beside the
+            one used (``intrinsics.json`` ``colmap``), with a warning where they differ by
+            more than the identifiability report's tolerance. COLMAP's feature tracks span
+            many frames, so it can determine f where consecutive pairs cannot (README,
+            "COLMAP at the benchmark's resolution").
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
             (see :func:`endosfm3d.calibration.focal_identifiability`).
         viewer: open the interactive viewer (``endosfm3d.view``) on the result when done.
@@ -218,6 +225,7 @@ class ReconstructOptions:
     calibration_unexplained_fraction: float = TEST_TIME_UNEXPLAINED_FRACTION
     calibration_refine_motion: bool = False
     calibration_passes: int = 1
+    colmap_check: bool = False
     identifiability_gap: int = 3
     viewer: bool = False
     viewer_port: int = 8080
@@ -341,6 +349,13 @@ def check_options(
     )
     check_flag(options.calibration_refine_motion, "calibration_refine_motion")
     check_passes(options.calibration_passes, "calibration_passes")
+    if check_flag(options.colmap_check, "colmap_check"):
+        from endosfm3d.baselines.colmap import import_pycolmap
+
+        try:
+            import_pycolmap()
+        except ImportError as error:
+            raise ImportError(f"colmap_check=true: {error}") from error
     if options.mesh:
         require_open3d()
 
@@ -417,10 +432,13 @@ def reconstruct(
             # the camera the model's motion is metric in, also for the point cloud
             camera_K = predictor.camera_intrinsics(height, width)
             K_native, K_origin = scale_intrinsics(camera_K, 1 / sx, 1 / sy), "model camera"
+        # the calibration's frames (also COLMAP's): at most calibration_frames, centred
+        count = min(len(indices), options.calibration_frames)
+        first = (len(indices) - count) // 2
+        # where the focal starts before this video says anything (COLMAP starts there too)
+        start_fx = float(K_native[0, 0])
         if options.K is None and options.calibrate and learns_camera:
             started = time.perf_counter()
-            count = min(len(indices), options.calibration_frames)
-            first = (len(indices) - count) // 2
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
             calibration = predictor.calibrate(
                 frames,
@@ -433,6 +451,7 @@ def reconstruct(
                 refinement=MOTION_REFINEMENT if options.calibration_refine_motion else None,
                 passes=options.calibration_passes,
             )
+            start_fx = calibration.initial_focal * native_w / width
             used = (
                 calibration.identifiability.determined or options.calibration_undetermined == "use"
             )
@@ -514,6 +533,11 @@ def reconstruct(
             "message": report.message,
         }
         (log.info if report.determined else log.warning)("%s: %s", source.path, report.message)
+        if options.colmap_check:
+            intrinsics["colmap"] = _colmap_check(
+                source, indices[first : first + count], start_fx, K_native, report
+            )
+            summary["colmap"] = intrinsics["colmap"]
         io.write_json(stage / "intrinsics.json", intrinsics)
 
         rel = invert_pose(inference.T_next_from_this.double())
@@ -573,6 +597,83 @@ def reconstruct(
         io.write_json(stage / "reconstruction.json", summary)
     log.info("reconstruction written to %s", out_dir)
     return summary
+
+
+def _colmap_check(
+    source, frame_indices: Sequence[int], start_fx: float, K_used: Tensor, report
+) -> dict:
+    """COLMAP's self-calibration on ``frame_indices`` of ``source`` at its native size, from
+    ``start_fx`` (pixels of the input), beside the focal the reconstruction used
+    (``K_used``, input pixels); logged, and a warning where the two differ by more than the
+    identifiability report's tolerance or COLMAP registered no frame."""
+    from endosfm3d.baselines.colmap import self_calibrate
+
+    frames = [
+        (source[i].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
+        for i in frame_indices
+    ]
+    used = float(K_used[0, 0])
+    try:
+        fit = self_calibrate(frames, start_fx, camera="single")
+    except Exception as error:  # noqa: BLE001 - a failed cross-check must not lose the video
+        log.warning(
+            "%s: COLMAP's cross-check failed (%s); the reconstruction stands", source.path, error
+        )
+        return {"error": f"{type(error).__name__}: {error}", "used_fx": used}
+    result = {
+        "fx": fit.focal,
+        "registered": fit.num_registered,
+        "frames": [frame_indices[0], frame_indices[-1]],
+        "num_frames": fit.num_frames,
+        "initial_focal": start_fx,
+        "seconds": fit.wall_time,
+        "used_fx": used,
+        "difference_percent": None if fit.focal is None else 100 * (used / fit.focal - 1),
+        "units": "pixels of the input frames",
+    }
+    if fit.focal is None:
+        log.warning(
+            "%s: COLMAP registered none of frames %d-%d; no cross-check of the focal length",
+            source.path,
+            *result["frames"],
+        )
+        return result
+    line = (
+        f"COLMAP's self-calibration on frames {result['frames'][0]}-{result['frames'][1]}: fx "
+        f"{fit.focal:.2f} px ({fit.num_registered} of {fit.num_frames} frames registered); the "
+        f"reconstruction's fx {used:.2f} px is {result['difference_percent']:+.1f} % from it"
+    )
+    agrees = abs(result["difference_percent"]) <= report.focal_tolerance
+    result["within_tolerance"] = agrees
+    result["reconstruction_determined"] = report.determined
+    height, width = source.native_size
+    suggestion = f"K=[{fit.focal:.2f},{fit.focal:.2f},{width / 2:g},{height / 2:g}]"
+    if not report.determined:
+        # the case the check is for: the frame pairs left f open, COLMAP's tracks may not
+        log.warning(
+            "%s: %s; the reconstruction's focal length is not determined by its frame pairs, "
+            "COLMAP's comes from tracks over many frames: to reconstruct with it, %s",
+            source.path,
+            line,
+            suggestion,
+        )
+    elif agrees:
+        log.info(
+            "%s: %s, within the report's tolerance (%.1f %%)",
+            source.path,
+            line,
+            report.focal_tolerance,
+        )
+    else:
+        log.warning(
+            "%s: %s, more than the report's tolerance (%.1f %%): one of the two is wrong "
+            "(COLMAP's: %s)",
+            source.path,
+            line,
+            report.focal_tolerance,
+            suggestion,
+        )
+    return result
 
 
 def _identifiability(stage: Path, indices, inference, K_model: Tensor, options: ReconstructOptions):
