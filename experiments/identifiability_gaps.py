@@ -2,7 +2,7 @@
 
 For every fixed-K test video of the synthetic benchmark, the identifiability report
 (``endosfm3d.calibration.focal_identifiability``) at the video's true depth, motion and K, on
-every third frame pair ``gap`` apart (``synthetic_bench.exact_identifiability``, as the
+every third frame pair ``gap`` apart (``synthetic_bench.trajectory_identifiability``, as the
 benchmark's ``identifiability.md`` does at the data's own gap), for each of ``--gaps``: the
 focal tolerance (the focal error that costs 0.05 px) and the rotation per pair. Then each
 scene's mean. No model: this is what the video allows, whatever fits it.
@@ -23,7 +23,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from synthetic_bench import benchmark_data, exact_identifiability, scene_of  # noqa: E402
+from synthetic_bench import benchmark_data, scene_of, trajectory_identifiability  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -43,15 +43,9 @@ def main(argv: list[str] | None = None) -> None:
         scene, kind = scene_of(trajectory.name)
         if kind != "fixed":
             continue
-        dataset = trajectory.dataset
         cells = []
         for gap in gaps:
-            report = exact_identifiability(
-                lambda t, dataset=dataset: dataset.load_depth(t)[0],
-                dataset.poses[0],
-                dataset.intrinsics[0],
-                gap,
-            )
+            report = trajectory_identifiability(trajectory, gap)
             by_scene[scene][gap].append(report)
             cells.append(
                 f"gap {gap}: tolerance {report.focal_tolerance:.1f} %, "

@@ -475,6 +475,15 @@ def exact_identifiability(depth_at, poses: torch.Tensor, intrinsics: torch.Tenso
     )
 
 
+def trajectory_identifiability(trajectory, gap: int):
+    """:func:`exact_identifiability` of a test trajectory of the synthetic datamodule, from
+    its dataset's true depth, poses and per-frame K."""
+    dataset = trajectory.dataset
+    return exact_identifiability(
+        lambda t: dataset.load_depth(t)[0], dataset.poses[0], dataset.intrinsics[0], gap
+    )
+
+
 def identifiability_configuration(experiment: str, cfg) -> dict:
     """What the identifiability figures depend on (the data config: the test split's
     sequences, size and frame gap): a cache of another configuration, or of the older layout
@@ -502,14 +511,7 @@ def write_identifiability(out: Path, experiment: str, summary: dict) -> None:
             scene, kind = scene_of(trajectory.name)
             if kind != "fixed":
                 continue
-            dataset = trajectory.dataset
-            report = exact_identifiability(
-                lambda t, dataset=dataset: dataset.load_depth(t)[0],
-                dataset.poses[0],
-                dataset.intrinsics[0],
-                gap,
-            )
-            by_scene[scene].append(report.to_dict())
+            by_scene[scene].append(trajectory_identifiability(trajectory, gap).to_dict())
         cache.write_text(json.dumps({"configuration": key, "scenes": by_scene}, indent=2) + "\n")
     labels = sorted({k.split(" | ")[0] for k in summary})
     header = [

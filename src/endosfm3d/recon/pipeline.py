@@ -75,6 +75,7 @@ from endosfm3d.calibration import (
     focal_identifiability,
     parse_gaps,
 )
+from endosfm3d.callbacks.images import to_uint8
 from endosfm3d.data.base import resize_image
 from endosfm3d.data.folder import folder_intrinsics
 from endosfm3d.geometry import MAX_DEPTH, MIN_DEPTH, invert_pose, scale_intrinsics
@@ -608,10 +609,7 @@ def _colmap_check(
     identifiability report's tolerance or COLMAP registered no frame."""
     from endosfm3d.baselines.colmap import self_calibrate
 
-    frames = [
-        (source[i].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu().numpy()
-        for i in frame_indices
-    ]
+    frames = [to_uint8(source[i]) for i in frame_indices]
     used = float(K_used[0, 0])
     try:
         fit = self_calibrate(frames, start_fx, camera="single")
@@ -752,8 +750,8 @@ def _infer(
             io.write_depth_png(stage / "depth" / _frame_name(indices[p]), d)
             colour = colorize_depth(d, *limits)
             cv2.imwrite(str(stage / "depth_color" / _frame_name(indices[p])), colour[..., ::-1])
-            rgb = (images[p - start].permute(1, 2, 0).clamp(0, 1) * 255).round().byte().cpu()
-            cv2.imwrite(str(stage / "frames" / f"{indices[p]:06d}.jpg"), rgb.numpy()[..., ::-1])
+            rgb = to_uint8(images[p - start])
+            cv2.imwrite(str(stage / "frames" / f"{indices[p]:06d}.jpg"), rgb[..., ::-1])
             if p in preview:
                 frames_shown.append(images[p - start].cpu())
                 depths_shown.append(d.cpu())
