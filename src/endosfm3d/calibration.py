@@ -422,8 +422,14 @@ class VideoCalibration:
     unexplained_fraction: float = 0.0
     pass_focals: list[float] = field(default_factory=list)
 
+    @property
+    def determined(self) -> bool:
+        """The identifiability report's verdict: whether the fit is a measurement."""
+        return self.identifiability.determined
+
     def to_dict(self) -> dict:
         return {
+            "method": "photometric (frame pairs)",
             "K": intrinsics_dict(self.K),
             "focal_per_frame": [float(f) for f in self.focal_per_frame],
             "initial_focal": self.initial_focal,

@@ -22,7 +22,13 @@ from endosfm3d.calibration import TEST_TIME_UNEXPLAINED_FRACTION
 from endosfm3d.lit_module import SfMLitModule
 from endosfm3d.losses import Objective, PhotometricReprojection
 from endosfm3d.models.camera import PinholeCamera
-from endosfm3d.recon import FrameSource, NetworkPredictor, ReconstructOptions, reconstruct
+from endosfm3d.recon import (
+    FrameSource,
+    NetworkPredictor,
+    ReconstructOptions,
+    check_options,
+    reconstruct,
+)
 
 
 def _video(tmp_path_factory, motion: str):
@@ -313,3 +319,34 @@ def test_the_colmap_check_without_pycolmap_is_refused_before_any_work(
     with pytest.raises(ImportError, match="colmap_check=true: the COLMAP baseline needs pycolmap"):
         reconstruct(FrameSource(path), predictor, tmp_path / "out", _options(colmap_check=True))
     assert not (tmp_path / "out").exists()
+
+
+def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
+    """calibration_method=tracks: the bundle adjustment over the video's tracks, started from
+    the model's depth, gives the focal; its verdict decides that the fit is used. (24 frames,
+    a loose bound: measured +8.0 % from 0.75x on these frames; 40 frames give +2.9 %,
+    tests/test_track_calibration.py, marked slow.)"""
+    sequence = render_clean("colon", "rotating", seed=12, frames=24, size=(128, 160))
+    source = _png_video(tmp_path / "frames", sequence)
+    true = float(sequence.intrinsics[0, 0, 0])
+    learned = 0.75 * true / 160
+    predictor = NetworkPredictor(_model(sequence, learned))
+    options = _options(calibration_method="tracks")
+    with caplog.at_level(logging.INFO, logger="endosfm3d.recon.pipeline"):
+        summary = reconstruct(source, predictor, tmp_path / "out", options)
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    calibration = intrinsics["calibration"]
+    assert calibration["method"].startswith("feature tracks")
+    assert summary["calibration"]["method"] == "tracks" and summary["calibration"]["used"]
+    assert calibration["initial_focal"] == pytest.approx(learned * 160, rel=1e-5)
+    assert calibration["determined"] and intrinsics["source"] == "calibrated"
+    assert intrinsics["K"]["fx"] == pytest.approx(calibration["focal"], rel=1e-5)
+    assert intrinsics["K"]["fx"] == pytest.approx(true, rel=0.1)
+    assert "determined by the video's feature tracks" in caplog.text
+    # the fit served this video only
+    assert float(predictor.model.camera.log_focal.detach().exp().mean()) == pytest.approx(learned)
+
+
+def test_an_unknown_calibration_method_is_refused_before_any_work(tmp_path):
+    with pytest.raises(ValueError, match="calibration_method='bundle'"):
+        check_options(_options(calibration_method="bundle"), (64, 80))

@@ -171,6 +171,13 @@ class ReconstructOptions:
             the fit (``calibrate_video(refinement=MOTION_REFINEMENT)``).
         calibration_passes: run the fit this many times, each from the focal the one before
             ended at (``calibrate_video(passes=)``): a result that does not depend on the start.
+        calibration_method: "photometric" (:func:`endosfm3d.calibration.calibrate_video`,
+            frame pairs, the options above) or "tracks"
+            (:func:`endosfm3d.track_calibration.calibrate_from_tracks`: a bundle adjustment
+            over feature tracks, the network's depth as its start; its own identifiability
+            verdict decides whether the fit is used). The tracks reach what frame pairs
+            cannot (README, "Feature tracks"); the options above that name the photometric
+            fit's stages do not apply to it.
         colmap_check: also run COLMAP's self-calibration (:mod:`endosfm3d.baselines.colmap`,
             ``pip install -e ".[colmap]"``) on the calibration's frames at their native size,
             from the focal the reconstruction started from, and record its focal beside the
@@ -226,6 +233,7 @@ class ReconstructOptions:
     calibration_unexplained_fraction: float = TEST_TIME_UNEXPLAINED_FRACTION
     calibration_refine_motion: bool = False
     calibration_passes: int = 1
+    calibration_method: str = "photometric"
     colmap_check: bool = False
     identifiability_gap: int = 3
     viewer: bool = False
@@ -307,6 +315,7 @@ def with_depth_range(options: ReconstructOptions, predictor) -> ReconstructOptio
 
 
 CALIBRATION_UNDETERMINED = ("keep", "use")
+CALIBRATION_METHODS = ("photometric", "tracks")
 
 
 def check_options(
@@ -350,6 +359,11 @@ def check_options(
     )
     check_flag(options.calibration_refine_motion, "calibration_refine_motion")
     check_passes(options.calibration_passes, "calibration_passes")
+    if options.calibration_method not in CALIBRATION_METHODS:
+        raise ValueError(
+            f"calibration_method={options.calibration_method!r}; expected one of "
+            f"{CALIBRATION_METHODS}"
+        )
     if check_flag(options.colmap_check, "colmap_check"):
         from endosfm3d.baselines.colmap import import_pycolmap
 
@@ -441,21 +455,27 @@ def reconstruct(
         if options.K is None and options.calibrate and learns_camera:
             started = time.perf_counter()
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
-            calibration = predictor.calibrate(
-                frames,
-                options.calibration_initial_focal,
-                zoom_knots=options.calibration_zoom_knots,
-                fit_depth_contrast=options.calibration_fit_depth_contrast,
-                gaps=options.calibration_gaps,
-                compose_motion=options.calibration_compose_motion,
-                unexplained_fraction=options.calibration_unexplained_fraction,
-                refinement=MOTION_REFINEMENT if options.calibration_refine_motion else None,
-                passes=options.calibration_passes,
-            )
+            if options.calibration_method == "tracks":
+                calibration = predictor.calibrate_from_tracks(
+                    frames, options.calibration_initial_focal, options.batch_size
+                )
+                (log.info if calibration.determined else log.warning)(
+                    "%s: %s", source.path, calibration.message
+                )
+            else:
+                calibration = predictor.calibrate(
+                    frames,
+                    options.calibration_initial_focal,
+                    zoom_knots=options.calibration_zoom_knots,
+                    fit_depth_contrast=options.calibration_fit_depth_contrast,
+                    gaps=options.calibration_gaps,
+                    compose_motion=options.calibration_compose_motion,
+                    unexplained_fraction=options.calibration_unexplained_fraction,
+                    refinement=MOTION_REFINEMENT if options.calibration_refine_motion else None,
+                    passes=options.calibration_passes,
+                )
             start_fx = calibration.initial_focal * native_w / width
-            used = (
-                calibration.identifiability.determined or options.calibration_undetermined == "use"
-            )
+            used = calibration.determined or options.calibration_undetermined == "use"
             if used:
                 predictor.use_calibration(calibration, width)
                 K_native = scale_intrinsics(calibration.K, 1 / sx, 1 / sy)
@@ -473,6 +493,7 @@ def reconstruct(
                 )
                 K_origin = "model camera (calibration not determined)"
             summary["calibration"] = {
+                "method": options.calibration_method,
                 "frames": [indices[first], indices[first + count - 1]],
                 "seconds": time.perf_counter() - started,
                 "used": used,
@@ -523,7 +544,9 @@ def reconstruct(
                 "units": "pixels of the network input (model_size)",
                 "focal_per_frame_input_px": [float(f) * scale for f in calibration.focal_per_frame],
             }
-        report = calibration.identifiability if calibration is not None else None
+        # the photometric fit carries the frame pairs' report; the tracks' verdict is their own
+        # (in intrinsics.json "calibration"), beside the pairs' report computed here
+        report = getattr(calibration, "identifiability", None)
         if report is None:
             report = _identifiability(stage, indices, inference, K_model, options)
         intrinsics["identifiability"] = report.to_dict() | {"computed_on": "network input size"}

@@ -118,6 +118,32 @@ class NetworkPredictor:
         start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
         return calibrate_video(self.model, frames.to(self.device), start, **fit_options)
 
+    def calibrate_from_tracks(
+        self, frames: Tensor, initial_focal: str | float = "learned", batch_size: int = 8
+    ):
+        """Fit this video's focal length on feature tracks, the model's depth as the start
+        (:func:`endosfm3d.track_calibration.calibrate_from_tracks`); :meth:`use_calibration`
+        makes the model use it.
+
+        Args:
+            frames: (N, 3, H, W) consecutive frames at the network's input size.
+            initial_focal: as :meth:`calibrate`'s.
+            batch_size: frames per depth-network call.
+
+        Returns:
+            the :class:`~endosfm3d.track_calibration.TrackCalibration`.
+        """
+        from endosfm3d.calibration import starting_focal
+        from endosfm3d.track_calibration import calibrate_from_tracks
+
+        start = starting_focal(self.model, initial_focal, "calibration_initial_focal")
+        frames = frames.to(self.device)
+        with torch.no_grad():
+            depths = torch.cat(
+                [self.depth(frames[i : i + batch_size]) for i in range(0, len(frames), batch_size)]
+            )
+        return calibrate_from_tracks(frames, depths, start * frames.shape[-1])
+
     def use_calibration(self, fit, width: int) -> None:
         """Every camera of the model is set to the fit's focal length (in memory only;
         :func:`~endosfm3d.recon.reconstruct` undoes it when the video is done, through

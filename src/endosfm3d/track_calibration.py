@@ -1,0 +1,810 @@
+"""The focal length from feature tracks: a bundle adjustment over long baselines.
+
+The photometric calibration (:func:`endosfm3d.calibration.calibrate_video`) judges f on
+frame pairs with the network's depth of one frame held (up to an affine correction), and
+consecutive pairs barely determine f even at exact geometry (README, "Where the frame pairs
+stop"). Tracked over many frames, a point's depth is pinned by all its views at once, and
+the same videos determine f to 5-16 % at gaps of 3-10 frames. That is what COLMAP uses, and
+this module does the same without COLMAP's incremental start, from the network's depth:
+
+1. :func:`track_features`: corners tracked frame to frame by pyramidal Lucas-Kanade on
+   images whose illumination is normalised (:func:`normalise_illumination`; an endoscope's
+   light moves with the camera, and on raw frames the tracks of a forward-moving colon were
+   dragged by the fixed light pattern: radially 3.8 % short of the true motion per frame, 0.6 %
+   after normalising), each step checked forward and backward;
+2. :func:`initial_geometry`: every frame's pose by PnP on the tracks seen before it, every new
+   track's point from the network's depth at its first frame (rescaled to the running scale);
+3. :func:`bundle_adjust`: Levenberg-Marquardt on every pose and every track's inverse depth,
+   robust (soft L1) reprojection error, the focal held;
+4. :func:`focal_profile`: the bundle adjustment at every focal of a log grid about the start
+   (cold starts from step 2 at every other focal, and a warm walk outwards from the best of
+   them), the minimum placed by parabolas; :func:`calibrate_from_tracks` runs it twice,
+   first coarsely to find the focal at which the observations more than ``outlier_px`` off
+   are dropped, then on the rest.
+
+The profile's curvature gives the uncertainty: ``focal_tolerance`` is the focal error (%)
+at which the cost rises by ``cost_rise`` of its minimum. A video whose profile has its
+minimum at the grid's edge, or whose tolerance exceeds ``max_tolerance``, does not
+determine f. On the benchmark the tolerance says whether a video determines f, but it is not
+an error bar: some fits came out further off than it (README, "Feature tracks").
+
+Square pixels and the image centre as principal point are assumed, as in the photometric fit.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+import torch
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+from torch import Tensor
+
+from endosfm3d.geometry import make_intrinsics
+
+# The profile's cost rise (fraction of its minimum) that defines the focal tolerance, and the
+# tolerance (%) above which the focal counts as not determined (calibration.py's default).
+DEFAULT_COST_RISE = 0.01
+DEFAULT_MAX_TOLERANCE = 25.0
+# observation residuals (px) above this after the first bundle adjustment are dropped
+DEFAULT_OUTLIER_PX = 2.0
+# the precision of a track (px) below which a profile's minimum cost does not go: measured
+# errors of consecutive-frame tracks against the benchmark's true geometry, median, were 0.09
+# (abdomen) to 0.48 px (colon) after normalising the illumination
+DEFAULT_NOISE_FLOOR_PX = 0.1
+# Tracks end after this many frames: frame-to-frame tracking drifts, and the drift biases f.
+# Measured on the benchmark's colon (test0, the renderer's depth as the start, from 0.65x /
+# 1.25x): tracks as long as the tracker keeps them -14.1 / -15.0 %, cut after 6 frames
+# -4.6 / -6.7 %; on the six fixed-K videos with the network's depth (README, "Feature tracks").
+DEFAULT_MAX_TRACK_LENGTH = 6
+# fewer tracks than this are too few to fit
+MIN_TRACKS = 20
+
+
+@dataclass
+class FeatureTracks:
+    """Observations of tracked points: observation m is track ``track[m]`` seen in frame
+    ``frame[m]`` at pixel ``uv[m]`` (continuous coordinates, pixel centres at integers as
+    OpenCV's). Every track has at least two observations; its first is its reference."""
+
+    track: np.ndarray
+    frame: np.ndarray
+    uv: np.ndarray
+    num_frames: int
+
+    @property
+    def num_tracks(self) -> int:
+        return int(self.track.max()) + 1 if len(self.track) else 0
+
+    def references(self) -> np.ndarray:
+        """(T,) the index of every track's first observation."""
+        first = np.full(self.num_tracks, len(self.track), dtype=np.int64)
+        np.minimum.at(first, self.track, np.arange(len(self.track)))
+        return first
+
+    def subset(self, keep: np.ndarray) -> tuple[FeatureTracks, np.ndarray]:
+        """The observations ``keep`` (bool, (M,)), tracks left with fewer than two dropped,
+        renumbered; also the old index of every remaining track."""
+        track, frame, uv = self.track[keep], self.frame[keep], self.uv[keep]
+        counts = np.bincount(track, minlength=self.num_tracks)
+        enough = counts[track] >= 2
+        old, renumbered = np.unique(track[enough], return_inverse=True)
+        return FeatureTracks(renumbered, frame[enough], uv[enough], self.num_frames), old
+
+
+def normalise_illumination(gray: np.ndarray, sigma: float = 5.0) -> np.ndarray:
+    """(H, W) uint8: the image minus its local mean over its local standard deviation
+    (Gaussian windows of ``sigma`` px), so that a light moving with the camera (the shading,
+    the vignetting) does not pull the tracks."""
+    image = gray.astype(np.float32)
+    mean = cv2.GaussianBlur(image, (0, 0), sigma)
+    spread = np.sqrt(cv2.GaussianBlur((image - mean) ** 2, (0, 0), sigma)) + 2.0
+    return np.clip((image - mean) / spread * 40 + 128, 0, 255).astype(np.uint8)
+
+
+def track_features(
+    gray: list[np.ndarray],
+    max_points: int = 300,
+    quality: float = 0.01,
+    min_distance: int = 5,
+    max_forward_backward_px: float = 0.5,
+    border: int = 3,
+    min_length: int = 3,
+    max_length: int | None = None,
+) -> FeatureTracks:
+    """Corners (Shi-Tomasi) tracked from frame to frame by pyramidal Lucas-Kanade.
+
+    A step is kept when tracking the new position back lands within
+    ``max_forward_backward_px`` of where it started and the point stays ``border`` px inside
+    the image; new corners are detected, at least ``min_distance`` px from the live tracks,
+    to keep ``max_points`` alive. Tracks shorter than ``min_length`` frames are dropped; a
+    track that reaches ``max_length`` frames ends there (None: when the tracker loses it),
+    since frame-to-frame tracking drifts (module docstring).
+
+    Args:
+        gray: N (H, W) uint8 frames.
+    """
+    height, width = gray[0].shape
+    criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+    lk = {"winSize": (15, 15), "maxLevel": 3, "criteria": criteria}
+    points = np.zeros((0, 1, 2), np.float32)
+    ids = np.zeros(0, np.int64)
+    born = np.zeros(0, np.int64)
+    next_id = 0
+    track, frame, uv = [], [], []
+    for k, image in enumerate(gray):
+        if k > 0 and len(points):
+            moved, ok_forward, _ = cv2.calcOpticalFlowPyrLK(gray[k - 1], image, points, None, **lk)
+            back, ok_back, _ = cv2.calcOpticalFlowPyrLK(image, gray[k - 1], moved, None, **lk)
+            u, v = moved[:, 0, 0], moved[:, 0, 1]
+            ok = (
+                (ok_forward[:, 0] == 1)
+                & (ok_back[:, 0] == 1)
+                & (np.linalg.norm((back - points)[:, 0], axis=1) < max_forward_backward_px)
+                & (u >= border)
+                & (v >= border)
+                & (u <= width - 1 - border)
+                & (v <= height - 1 - border)
+            )
+            if max_length is not None:
+                ok &= k - born < max_length
+            points, ids, born = moved[ok], ids[ok], born[ok]
+        if len(points) < max_points:
+            free = np.zeros((height, width), np.uint8)
+            free[border : height - border, border : width - border] = 255
+            for u, v in points[:, 0]:
+                cv2.circle(free, (round(float(u)), round(float(v))), min_distance, 0, -1)
+            corners = cv2.goodFeaturesToTrack(
+                image, max_points - len(points), quality, min_distance, mask=free
+            )
+            if corners is not None:
+                points = np.concatenate([points, corners.astype(np.float32)])
+                ids = np.concatenate([ids, np.arange(next_id, next_id + len(corners))])
+                born = np.concatenate([born, np.full(len(corners), k)])
+                next_id += len(corners)
+        track.append(ids)
+        frame.append(np.full(len(ids), k, np.int64))
+        uv.append(points[:, 0].astype(np.float64))
+    tracks = FeatureTracks(
+        np.concatenate(track), np.concatenate(frame), np.concatenate(uv), len(gray)
+    )
+    if not len(tracks.track):
+        return tracks
+    _, renumbered = np.unique(tracks.track, return_inverse=True)
+    tracks.track = renumbered
+    long_enough = np.bincount(tracks.track)[tracks.track] >= min_length
+    return tracks.subset(long_enough)[0]
+
+
+@dataclass
+class TrackGeometry:
+    """Poses and points of a bundle adjustment: frame k maps world points to its camera by
+    ``R[k] @ X + t[k]`` (frame 0 is the world), and track j's point lies on the ray of its
+    reference observation at depth ``exp(-log_inverse_depth[j])``."""
+
+    R: Tensor
+    t: Tensor
+    log_inverse_depth: Tensor
+
+
+def _sample(depth: Tensor, uv: np.ndarray) -> np.ndarray:
+    """Bilinear samples of an (H, W) map at pixels ``uv`` (M, 2)."""
+    height, width = depth.shape
+    grid = torch.as_tensor(uv, dtype=torch.float64).clone()
+    grid[:, 0] = grid[:, 0] / (width - 1) * 2 - 1
+    grid[:, 1] = grid[:, 1] / (height - 1) * 2 - 1
+    sampled = torch.nn.functional.grid_sample(
+        depth[None, None].double(), grid[None, None], align_corners=True
+    )
+    return sampled[0, 0, 0].numpy()
+
+
+def _camera_matrix(focal: float, centre: tuple[float, float]) -> np.ndarray:
+    return np.array([[focal, 0, centre[0]], [0, focal, centre[1]], [0, 0, 1]], dtype=np.float64)
+
+
+def initial_geometry(
+    tracks: FeatureTracks, depths: Tensor, focal: float, centre: tuple[float, float]
+) -> TrackGeometry:
+    """Poses by PnP on the points the earlier frames gave, points from the network's depth.
+
+    Frame 0 is the world. Frame k's pose is solved (RANSAC PnP, from frame k - 1's pose) on
+    its tracks that already have a point; the network's depth of frame k is scaled to those
+    points (median ratio; a depth net's scale differs from frame to frame) and gives the
+    points of the tracks that start at k. A frame with fewer than six such tracks keeps the
+    pose and scale of the frame before.
+
+    Args:
+        depths: (N, H, W) depth of every frame, at the tracks' resolution.
+    """
+    K = _camera_matrix(focal, centre)
+    K_inv = np.linalg.inv(K)
+    n = tracks.num_frames
+    R = np.repeat(np.eye(3)[None], n, 0)
+    t = np.zeros((n, 3))
+    points = np.full((tracks.num_tracks, 3), np.nan)
+    scale = 1.0
+    for k in range(n):
+        here = np.flatnonzero(tracks.frame == k)
+        if k > 0:
+            R[k], t[k] = R[k - 1], t[k - 1]
+            known = here[~np.isnan(points[tracks.track[here], 0])]
+            if len(known) >= 6:
+                rvec = cv2.Rodrigues(R[k - 1])[0]
+                ok, rvec, tvec, inliers = cv2.solvePnPRansac(
+                    points[tracks.track[known]],
+                    tracks.uv[known],
+                    K,
+                    None,
+                    rvec,
+                    t[k - 1].reshape(3, 1).copy(),
+                    useExtrinsicGuess=True,
+                    reprojectionError=2.0,
+                    iterationsCount=200,
+                )
+                if ok and inliers is not None and len(inliers) >= 6:
+                    R[k], t[k] = cv2.Rodrigues(rvec)[0], tvec[:, 0]
+                    inliers = known[inliers[:, 0]]
+                    z = (points[tracks.track[inliers]] @ R[k].T + t[k])[:, 2]
+                    network = _sample(depths[k], tracks.uv[inliers])
+                    ratio = z / np.maximum(network, 1e-9)
+                    if np.isfinite(ratio).all() and np.median(ratio) > 0:
+                        scale = float(np.median(ratio))
+        new = here[np.isnan(points[tracks.track[here], 0])]
+        if len(new):
+            rays = np.c_[tracks.uv[new], np.ones(len(new))] @ K_inv.T
+            in_camera = rays * (_sample(depths[k], tracks.uv[new]) * scale)[:, None]
+            points[tracks.track[new]] = (in_camera - t[k]) @ R[k]
+    reference = tracks.references()
+    frames = tracks.frame[reference]
+    z = np.einsum("tij,tj->ti", R[frames], points)[:, 2] + t[frames, 2]
+    return TrackGeometry(
+        torch.from_numpy(R),
+        torch.from_numpy(t),
+        torch.from_numpy(-np.log(np.clip(z, 1e-6, None))),
+    )
+
+
+def _rotations(w: Tensor) -> Tensor:
+    """(M, 3) axis-angle vectors -> (M, 3, 3) rotations."""
+    return axis_angle_to_rotation_matrix(w)
+
+
+def _skew(v: Tensor) -> Tensor:
+    """(M, 3) -> (M, 3, 3) cross-product matrices."""
+    zero = torch.zeros_like(v[:, 0])
+    return torch.stack(
+        [
+            torch.stack([zero, -v[:, 2], v[:, 1]], -1),
+            torch.stack([v[:, 2], zero, -v[:, 0]], -1),
+            torch.stack([-v[:, 1], v[:, 0], zero], -1),
+        ],
+        -2,
+    )
+
+
+def observation_residuals(
+    R_obs: Tensor,
+    t_obs: Tensor,
+    R_ref: Tensor,
+    t_ref: Tensor,
+    log_inverse_depth: Tensor,
+    uv_ref: Tensor,
+    uv_obs: Tensor,
+    focal: float,
+    centre: tuple[float, float],
+    jacobian: bool = False,
+):
+    """Reprojection errors (M, 2) of M observations: the point on the ray of ``uv_ref`` in
+    the reference camera (``R_ref``, ``t_ref``) at inverse depth ``exp(log_inverse_depth)``,
+    projected into the observing camera, minus ``uv_obs``. With ``jacobian``, also their
+    derivatives (M, 2, 13) with respect to a left update of the observing pose (axis angle
+    ``exp(w) R``, then ``t + dt``), the same of the reference pose, and the log inverse
+    depth."""
+    cx, cy = centre
+    ray = torch.stack(
+        [(uv_ref[:, 0] - cx) / focal, (uv_ref[:, 1] - cy) / focal, torch.ones_like(uv_ref[:, 0])],
+        -1,
+    )
+    in_ref = ray * torch.exp(-log_inverse_depth)[:, None]
+    offset = in_ref - t_ref
+    world = torch.einsum("mji,mj->mi", R_ref, offset)  # R_ref^T (X_ref - t_ref)
+    rotated = torch.einsum("mij,mj->mi", R_obs, world)
+    seen = rotated + t_obs
+    z = seen[:, 2]
+    residuals = torch.stack(
+        [focal * seen[:, 0] / z + cx - uv_obs[:, 0], focal * seen[:, 1] / z + cy - uv_obs[:, 1]],
+        -1,
+    )
+    if not jacobian:
+        return residuals
+    zero = torch.zeros_like(z)
+    # d(pixel) / d(point in the observing camera)
+    projection = focal * torch.stack(
+        [
+            torch.stack([1 / z, zero, -seen[:, 0] / z**2], -1),
+            torch.stack([zero, 1 / z, -seen[:, 1] / z**2], -1),
+        ],
+        -2,
+    )
+    # d exp(w) y / dw = -[y]x at w = 0
+    d_obs = torch.cat([-_skew(rotated), torch.eye(3, dtype=z.dtype).expand(len(z), 3, 3)], -1)
+    # world = R_ref^T exp(-w) (X_ref - t_ref - dt): d/dw = R_ref^T [X_ref - t_ref]x
+    R_obs_ref_T = R_obs @ R_ref.transpose(1, 2)
+    d_ref = torch.cat([R_obs_ref_T @ _skew(offset), -R_obs_ref_T], -1)
+    d_depth = -(R_obs_ref_T @ in_ref[:, :, None])
+    jac = projection @ torch.cat([d_obs, d_ref, d_depth], -1)
+    return residuals, jac
+
+
+@dataclass
+class BundleFit:
+    """A bundle adjustment at one focal: its geometry, its robust cost (sum over the
+    non-reference observations) and every such observation's reprojection error (px)."""
+
+    geometry: TrackGeometry
+    cost: float
+    errors: Tensor
+    iterations: int
+
+
+def _robust_cost(residuals: Tensor, robust_px: float) -> float:
+    squared = (residuals**2).sum(-1)
+    s2 = robust_px**2
+    return float((2 * s2 * (torch.sqrt(1 + squared / s2) - 1)).sum())
+
+
+def bundle_adjust(
+    tracks: FeatureTracks,
+    geometry: TrackGeometry,
+    focal: float,
+    centre: tuple[float, float],
+    iterations: int = 30,
+    robust_px: float = 1.0,
+) -> BundleFit:
+    """Levenberg-Marquardt on every pose but frame 0's and every track's inverse depth, the
+    focal held, minimising the soft-L1 reprojection error (scale ``robust_px``) of every
+    observation but the tracks' references (which their points reproduce by construction).
+
+    Each track's one unknown is eliminated from the normal equations (Schur complement),
+    which leaves a dense system in the 6 (N - 1) pose unknowns."""
+    dtype = torch.float64
+    n, num_tracks = tracks.num_frames, tracks.num_tracks
+    reference = tracks.references()
+    others = np.setdiff1d(np.arange(len(tracks.track)), reference)
+    track = torch.from_numpy(tracks.track[others])
+    frame = torch.from_numpy(tracks.frame[others])
+    ref_frame = torch.from_numpy(tracks.frame[reference][tracks.track[others]])
+    uv = torch.from_numpy(tracks.uv)
+    uv_obs = uv[torch.from_numpy(others)]
+    uv_ref = uv[torch.from_numpy(reference)][track]
+    num_pose = 6 * (n - 1)
+
+    def pose_columns(f: Tensor) -> Tensor:
+        columns = (f - 1)[:, None] * 6 + torch.arange(6)[None]
+        return torch.where((f > 0)[:, None], columns, -1)
+
+    pose_cols = torch.cat([pose_columns(frame), pose_columns(ref_frame)], 1)
+    used = torch.cat([pose_cols >= 0, torch.ones(len(others), 1, dtype=torch.bool)], 1).to(dtype)
+    # frame 0's pose is held: its columns go to a spare row, dropped after assembly
+    pose_cols = torch.where(pose_cols >= 0, pose_cols, num_pose)
+    R, t, rho = geometry.R.to(dtype), geometry.t.to(dtype), geometry.log_inverse_depth.to(dtype)
+
+    def evaluate(R, t, rho, jacobian=False):
+        return observation_residuals(
+            R[frame],
+            t[frame],
+            R[ref_frame],
+            t[ref_frame],
+            rho[track],
+            uv_ref,
+            uv_obs,
+            float(focal),
+            centre,
+            jacobian,
+        )
+
+    residuals = evaluate(R, t, rho)
+    cost = _robust_cost(residuals, robust_px)
+    damping = 1e-3
+    taken = 0
+    for _ in range(iterations):
+        taken += 1
+        residuals, J = evaluate(R, t, rho, jacobian=True)
+        J = J * used[:, None, :]
+        weight = 1 / torch.sqrt(1 + (residuals**2).sum(-1) / robust_px**2)
+        J_pose, J_point = J[..., :12], J[..., 12]
+        # the normal equations; each track has one unknown, seen by its observations only, so
+        # the points' block is diagonal and is eliminated (Schur complement on the poses)
+        pose_blocks = torch.einsum("mki,mkj->mij", J_pose, J_pose) * weight[:, None, None]
+        H_poses = torch.zeros(num_pose + 1, num_pose + 1, dtype=dtype)
+        H_poses.index_put_(
+            (
+                pose_cols[:, :, None].expand(-1, 12, 12).reshape(-1),
+                pose_cols[:, None, :].expand(-1, 12, 12).reshape(-1),
+            ),
+            pose_blocks.reshape(-1),
+            accumulate=True,
+        )
+        H_cross = torch.zeros(num_pose + 1, num_tracks, dtype=dtype)
+        cross_blocks = torch.einsum("mki,mk->mi", J_pose, J_point) * weight[:, None]
+        H_cross.index_put_(
+            (pose_cols.reshape(-1), track[:, None].expand(-1, 12).reshape(-1)),
+            cross_blocks.reshape(-1),
+            accumulate=True,
+        )
+        H_points = torch.zeros(num_tracks, dtype=dtype).index_add_(
+            0, track, (J_point**2).sum(-1) * weight
+        )
+        g_poses = torch.zeros(num_pose + 1, dtype=dtype).index_add_(
+            0,
+            pose_cols.reshape(-1),
+            (torch.einsum("mki,mk->mi", J_pose, residuals) * weight[:, None]).reshape(-1),
+        )
+        g_points = torch.zeros(num_tracks, dtype=dtype).index_add_(
+            0, track, (J_point * residuals).sum(-1) * weight
+        )
+        # the last row and column collect frame 0's (held) columns: dropped
+        H_poses, H_cross, g_poses = H_poses[:-1, :-1], H_cross[:-1], g_poses[:-1]
+        accepted = False
+        for _ in range(10):
+            A = H_poses + torch.diag(damping * torch.diagonal(H_poses).clamp_min(1e-9) + 1e-9)
+            D = H_points * (1 + damping) + 1e-9
+            reduced = A - (H_cross / D) @ H_cross.T
+            pose_update = -torch.linalg.solve(reduced, g_poses - H_cross @ (g_points / D))
+            point_update = -(g_points + H_cross.T @ pose_update) / D
+            step = torch.cat([pose_update, point_update])
+            pose_step = step[:num_pose].reshape(n - 1, 6)
+            R_new, t_new = R.clone(), t.clone()
+            R_new[1:] = _rotations(pose_step[:, :3]) @ R[1:]
+            t_new[1:] = t[1:] + pose_step[:, 3:]
+            rho_new = rho + step[num_pose:]
+            new_residuals = evaluate(R_new, t_new, rho_new)
+            new_cost = _robust_cost(new_residuals, robust_px)
+            if new_cost < cost:
+                decrease = (cost - new_cost) / max(cost, 1e-30)
+                R, t, rho, residuals, cost = R_new, t_new, rho_new, new_residuals, new_cost
+                damping = max(damping / 3, 1e-7)
+                accepted = True
+                break
+            damping *= 4
+        if not accepted or decrease < 1e-7:
+            break
+    return BundleFit(TrackGeometry(R, t, rho), cost, residuals.norm(dim=-1), taken)
+
+
+@dataclass
+class TrackCalibration:
+    """The focal length a video's feature tracks determine.
+
+    Attributes:
+        K: (3, 3) intrinsics at the best focal (square pixels, centred), pixels of the frames.
+        focal: the best focal length (px): the profile's minimum, placed by a parabola.
+        initial_focal: where the search started (px).
+        profile: (focal px, robust cost) of every focal of the search.
+        focal_tolerance: the focal error (%) at which the profile's cost rises by
+            ``cost_rise`` of its minimum (from the parabola's curvature); inf where the
+            profile is not curved.
+        at_edge: the minimum lies at the search's edge (no minimum inside it).
+        determined: not ``at_edge`` and ``focal_tolerance <= max_tolerance``.
+        num_tracks, num_observations: what entered the profile (after outliers).
+        num_outliers: observations dropped as more than ``outlier_px`` off.
+        rms_px: RMS reprojection error at the focal of the profile nearest the best.
+        message: one line for logs and reports.
+        num_frames: frames fitted.
+    """
+
+    K: Tensor
+    focal: float
+    initial_focal: float
+    profile: list[tuple[float, float]]
+    focal_tolerance: float
+    cost_rise: float
+    max_tolerance: float
+    at_edge: bool
+    determined: bool
+    num_tracks: int
+    num_observations: int
+    num_outliers: int
+    rms_px: float
+    message: str = ""
+    num_frames: int = 0
+
+    @property
+    def focal_per_frame(self) -> Tensor:
+        """(num_frames,) the focal of every frame fitted: one camera, the same for each."""
+        return torch.full((self.num_frames,), self.focal)
+
+    def to_dict(self) -> dict:
+        from endosfm3d.metrics import intrinsics_dict
+
+        return {
+            "method": "feature tracks (bundle adjustment profile)",
+            "K": intrinsics_dict(self.K),
+            "focal": self.focal,
+            "initial_focal": self.initial_focal,
+            "profile": [list(p) for p in self.profile],
+            "focal_tolerance": self.focal_tolerance,
+            "cost_rise": self.cost_rise,
+            "max_tolerance": self.max_tolerance,
+            "at_edge": self.at_edge,
+            "determined": self.determined,
+            "num_tracks": self.num_tracks,
+            "num_observations": self.num_observations,
+            "num_outliers": self.num_outliers,
+            "rms_px": self.rms_px,
+            "message": self.message,
+            "num_frames": self.num_frames,
+        }
+
+
+def _parabola_minimum(x: np.ndarray, y: np.ndarray) -> tuple[float, float, bool]:
+    """The minimum of the parabola through the lowest sample and its neighbours, its
+    curvature (d2y/dx2; 0 where not convex), and whether the lowest sample is an end one."""
+    lowest = int(np.argmin(y))
+    at_edge = lowest in (0, len(y) - 1)
+    i = min(max(lowest, 1), len(y) - 2)
+    (x0, x1, x2), (y0, y1, y2) = x[i - 1 : i + 2], y[i - 1 : i + 2]
+    # divided differences (the grid is even in log f, but need not be)
+    d01, d12 = (y1 - y0) / (x1 - x0), (y2 - y1) / (x2 - x1)
+    curvature = 2 * (d12 - d01) / (x2 - x0)
+    if at_edge or curvature <= 0:
+        return float(x[lowest]), max(float(curvature), 0.0), at_edge
+    slope_mid = d01 + curvature / 2 * (x1 - x0)  # slope at x1 of the parabola
+    vertex = x1 - slope_mid / curvature
+    return float(np.clip(vertex, x0, x2)), float(curvature), at_edge
+
+
+def focal_profile(
+    tracks: FeatureTracks,
+    start: Callable[[float], TrackGeometry],
+    initial_focal: float,
+    centre: tuple[float, float],
+    search_octaves: float = 1.0,
+    steps_per_octave: int = 10,
+    iterations: int = 30,
+    cold_stride: int = 2,
+    refine: bool = True,
+    cost_rise: float = DEFAULT_COST_RISE,
+    noise_floor_px: float = DEFAULT_NOISE_FLOOR_PX,
+    max_tolerance: float = DEFAULT_MAX_TOLERANCE,
+    num_outliers: int = 0,
+    progress=None,
+) -> TrackCalibration:
+    """The bundle adjustment's cost over a log grid of focals about ``initial_focal``.
+
+    The grid is ``initial_focal * 2 ** (k / steps_per_octave)``, ``|k| <= search_octaves *
+    steps_per_octave``. A bundle adjustment has more than one basin, and which one it ends
+    in depends on where it starts; the profile is the lower envelope of two kinds of start:
+
+    1. *cold*: every ``cold_stride``-th focal starts afresh from ``start(focal)``
+       (:func:`calibrate_from_tracks`: PnP and the network's depth at that focal);
+    2. *warm*: from the cold focal of lowest cost, the grid is walked outwards, up and then
+       down, each focal starting from its neighbour's result, so that the profile follows
+       one basin rather than jumping between the minima of separate starts; where a cold
+       start at a focal did better, the walk goes on from it.
+
+    Walked alone from a wrong focal, a fit that once fell into the valley of the points at
+    infinity (a rotation-only explanation, which a wrong focal favours) stayed there, 150
+    times the cost of the true geometry on exact tracks; started cold alone, the benchmark's
+    colon gave a profile whose neighbouring focals differed by up to 50 % in cost.
+
+    The minimum is placed by a parabola through the lowest grid focal and its neighbours,
+    then by two finer ones about it; the curvature gives ``focal_tolerance``, the focal error
+    at which the cost rises by ``cost_rise`` times the minimum cost, or times the cost of
+    every observation ``noise_floor_px`` off where that is larger (exact tracks have a zero
+    minimum; no tracker is that precise).
+
+    Args:
+        tracks: the observations.
+        start: the geometry to start from at a given focal.
+        centre: the principal point, in the tracks' pixel coordinates.
+        iterations: Levenberg-Marquardt iterations per fit (at most; a fit stops when an
+            iteration lowers its cost by less than 1e-7 of it).
+        cold_stride: every how many grid focals a cold start is made.
+        refine: place the minimum by the two finer parabolas (else by the grid's alone).
+        num_outliers: recorded in the result (observations dropped before).
+        progress: an optional callable ``progress(done, total)`` called per fit.
+    """
+    steps = round(search_octaves * steps_per_octave)
+    if steps < 1:
+        raise ValueError(
+            f"search_octaves * steps_per_octave must give at least one step, got {steps}"
+        )
+    grid = list(range(-steps, steps + 1))
+    cold_grid = (
+        grid[::cold_stride] if grid[::cold_stride][-1] == steps else grid[::cold_stride] + [steps]
+    )
+    total = len(cold_grid) + len(grid) + 6
+    done = 0
+
+    def focal_of(k: float) -> float:
+        return initial_focal * 2 ** (k / steps_per_octave)
+
+    def report() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
+    cold: dict[int, BundleFit] = {}
+    for k in cold_grid:
+        cold[k] = bundle_adjust(tracks, start(focal_of(k)), focal_of(k), centre, iterations)
+        report()
+    best = min(cold, key=lambda k: cold[k].cost)
+    fits: dict[int, BundleFit] = {best: cold[best]}
+    for direction in (range(best + 1, steps + 1), range(best - 1, -steps - 1, -1)):
+        previous = fits[best]
+        for k in direction:
+            fit = bundle_adjust(tracks, previous.geometry, focal_of(k), centre, iterations)
+            if k in cold and cold[k].cost < fit.cost:
+                fit = cold[k]
+            fits[k] = previous = fit
+            report()
+    costs = {k: fits[k].cost for k in grid}
+    errors = {k: fits[k].errors for k in grid}
+    log_focals = [math.log(initial_focal) + k / steps_per_octave * math.log(2) for k in grid]
+    grid_log_focals = list(log_focals)
+    cost = [costs[k] for k in grid]
+    residual_errors = [errors[k] for k in grid]
+    log_focal, curvature, at_edge = _parabola_minimum(np.array(log_focals), np.array(cost))
+    # the grid's steps are wide (7 %): the parabola through three of them misplaces a minimum
+    # whose valley is not a parabola (the soft L1 is linear in large errors) by up to half a
+    # percent; two finer parabolas about it, at a quarter and an eighth of a step, place it
+    step = math.log(2) / steps_per_octave
+    for fraction in (0.25, 0.125) if refine and not at_edge else ():
+        for x in (log_focal - fraction * step, log_focal, log_focal + fraction * step):
+            if min(abs(x - y) for y in log_focals) < 1e-9:
+                continue  # a focal already fitted (a vertex on a grid focal)
+            nearest_k = grid[int(np.argmin([abs(x - y) for y in grid_log_focals]))]
+            fit = bundle_adjust(tracks, fits[nearest_k].geometry, math.exp(x), centre, iterations)
+            report()
+            log_focals.append(x)
+            cost.append(fit.cost)
+            residual_errors.append(fit.errors)
+        order = np.argsort(log_focals)
+        log_focals = [log_focals[i] for i in order]
+        cost = [cost[i] for i in order]
+        residual_errors = [residual_errors[i] for i in order]
+        near = np.abs(np.array(log_focals) - log_focal) <= fraction * step * 1.0001
+        x_near, y_near = np.array(log_focals)[near], np.array(cost)[near]
+        vertex, local_curvature, _ = _parabola_minimum(x_near, y_near)
+        if local_curvature > 0:
+            log_focal = vertex
+    log_focals, cost = np.array(log_focals), np.array(cost)
+    num_residuals = len(errors[0])
+    floor = 2 * num_residuals * noise_floor_px**2  # soft L1 ~ squared error for small errors
+    rise = cost_rise * max(float(cost.min()), floor)
+    tolerance = 100 * math.sqrt(2 * rise / curvature) if curvature > 0 else math.inf
+    determined = (not at_edge) and tolerance <= max_tolerance
+    focal = math.exp(log_focal)
+    nearest = int(np.argmin(np.abs(log_focals - log_focal)))
+    if determined:
+        message = (
+            f"focal length determined by the video's feature tracks to about +-{tolerance:.1f} % "
+            f"(f = {focal:.1f} px, {tracks.num_tracks} tracks)"
+        )
+    elif at_edge:
+        message = (
+            "focal length NOT determined by the video's feature tracks: the profile falls to "
+            f"the edge of its search ({focal:.1f} px); the focal reported is not a measurement"
+        )
+    else:
+        message = (
+            "focal length NOT determined by the video's feature tracks: an error of "
+            f"{tolerance:.0f} % raises the reprojection cost by only {100 * cost_rise:.0f} % "
+            f"(too little rotation?); the focal reported ({focal:.1f} px) is not a measurement"
+        )
+    width, height = 2 * (centre[0] + 0.5), 2 * (centre[1] + 0.5)
+    f_t = torch.tensor(focal, dtype=torch.float64)
+    K = make_intrinsics(f_t, f_t, torch.tensor(width / 2), torch.tensor(height / 2))
+    return TrackCalibration(
+        K=K.float(),
+        focal=focal,
+        initial_focal=float(initial_focal),
+        profile=[(math.exp(x), float(y)) for x, y in zip(log_focals, cost)],
+        focal_tolerance=tolerance,
+        cost_rise=cost_rise,
+        max_tolerance=max_tolerance,
+        at_edge=at_edge,
+        determined=determined,
+        num_tracks=tracks.num_tracks,
+        num_observations=len(tracks.track),
+        num_outliers=num_outliers,
+        rms_px=float(residual_errors[nearest].pow(2).mean().sqrt()),
+        message=message,
+    )
+
+
+def calibrate_from_tracks(
+    frames: Tensor,
+    depths: Tensor,
+    initial_focal: float,
+    outlier_px: float | None = DEFAULT_OUTLIER_PX,
+    max_points: int = 300,
+    max_track_length: int | None = DEFAULT_MAX_TRACK_LENGTH,
+    **profile_options,
+) -> TrackCalibration:
+    """Fit one video's focal length on feature tracks (see the module's docstring).
+
+    Args:
+        frames: (N, 3, H, W) consecutive frames in [0, 1].
+        depths: (N, H, W) or (N, 1, H, W) the network's depth of every frame (any scale per
+            frame), at the frames' size; invalid pixels (0 or less, not finite) start their
+            points at the frame's median depth.
+        initial_focal: the focal (px of these frames) to start from.
+        outlier_px: observations this far off (px) after the bundle adjustment at the
+            initial focal are dropped before the profile; None keeps every one.
+        max_points, max_track_length: live tracks kept per frame, and the frames a track
+            may span (:func:`track_features`'s ``max_points`` and ``max_length``).
+        profile_options: keywords of :func:`focal_profile` (``search_octaves``, ...).
+    """
+    if frames.ndim != 4 or frames.shape[1] != 3:
+        raise ValueError(f"frames must be (N, 3, H, W), got {tuple(frames.shape)}")
+    n, _, height, width = frames.shape
+    if n < 3:
+        raise ValueError(f"the track calibration needs at least 3 frames, got {n}")
+    if depths.numel() != n * height * width:
+        raise ValueError(
+            f"depths must be (N, H, W) = {(n, height, width)} as the frames, "
+            f"got {tuple(depths.shape)}"
+        )
+    depths = depths.reshape(n, height, width).detach().cpu().double()
+    # invalid depth (0 or less, or not finite: no surface) only starts the points there; each
+    # frame's median valid depth stands in, and the bundle adjustment moves them
+    valid = torch.isfinite(depths) & (depths > 0)
+    empty = [k for k in range(n) if not bool(valid[k].any())]
+    if empty:
+        raise ValueError(f"depths of frames {empty} have no valid (finite, positive) pixel")
+    medians = torch.stack([depths[k][valid[k]].median() for k in range(n)])
+    depths = torch.where(valid, depths, medians[:, None, None])
+    if not (initial_focal > 0 and math.isfinite(initial_focal)):
+        raise ValueError(f"initial_focal must be a positive number of pixels, got {initial_focal}")
+    centre = (width / 2 - 0.5, height / 2 - 0.5)  # OpenCV's pixel centres are at integers
+    rgb = (frames.detach().cpu().clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()
+    gray = [
+        normalise_illumination(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY))
+        for f in rgb
+    ]
+    tracks = track_features(gray, max_points=max_points, max_length=max_track_length)
+    if tracks.num_tracks < MIN_TRACKS:
+        raise ValueError(
+            f"only {tracks.num_tracks} feature tracks of 3 frames or more in {n} frames "
+            f"(at least {MIN_TRACKS} needed): too little texture for the track calibration"
+        )
+    num_outliers = 0
+    if outlier_px is not None:
+        # the observations no geometry explains, judged at the focal the tracks prefer (at the
+        # initial focal a wrong f would also drop the observations that identify it)
+        # a coarse profile serves (half the grid's steps per octave, no finer parabolas)
+        coarse = profile_options | {
+            "steps_per_octave": max(2, profile_options.get("steps_per_octave", 10) // 2),
+            "refine": False,
+        }
+        first = focal_profile(
+            tracks,
+            lambda focal: initial_geometry(tracks, depths, focal, centre),
+            initial_focal,
+            centre,
+            **coarse,
+        )
+        fit = bundle_adjust(
+            tracks, initial_geometry(tracks, depths, first.focal, centre), first.focal, centre
+        )
+        keep = np.ones(len(tracks.track), bool)
+        others = np.setdiff1d(np.arange(len(tracks.track)), tracks.references())
+        keep[others] = (fit.errors < outlier_px).numpy()
+        tracks = tracks.subset(keep)[0]
+        num_outliers = int((~keep).sum())
+    profile = focal_profile(
+        tracks,
+        lambda focal: initial_geometry(tracks, depths, focal, centre),
+        initial_focal,
+        centre,
+        num_outliers=num_outliers,
+        **profile_options,
+    )
+    return replace(profile, num_frames=n)

@@ -1,0 +1,275 @@
+"""The focal length from feature tracks (endosfm3d.track_calibration).
+
+Exact tracks (random points seen by a known camera path) test the bundle adjustment and the
+profile; rendered videos test the tracker and the whole fit.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from calibration_oracles import render_clean
+
+from endosfm3d.track_calibration import (
+    FeatureTracks,
+    TrackGeometry,
+    bundle_adjust,
+    calibrate_from_tracks,
+    focal_profile,
+    initial_geometry,
+    normalise_illumination,
+    observation_residuals,
+    track_features,
+)
+
+WIDTH, HEIGHT, FOCAL = 160, 128, 131.0
+CENTRE = (WIDTH / 2 - 0.5, HEIGHT / 2 - 0.5)
+
+
+def _rotation(axis_angle) -> np.ndarray:
+    return cv2.Rodrigues(np.asarray(axis_angle, dtype=np.float64))[0]
+
+
+def exact_tracks(motion: str, frames: int = 12, points: int = 150, seed: int = 0):
+    """Points on a bumpy surface 3-6 units ahead, seen by a camera that rotates and moves
+    sideways (``"rotating"``) or only moves forward (``"forward"``); every point is tracked
+    in the frames where it stays in view. Returns the tracks and the true geometry."""
+    rng = np.random.default_rng(seed)
+    # at whole pixels, so that a depth map holds each point's depth exactly there
+    pixels = rng.choice((WIDTH - 20) * (HEIGHT - 20), points, replace=False)
+    uv0 = np.c_[pixels % (WIDTH - 20) + 10, pixels // (WIDTH - 20) + 10].astype(np.float64)
+    depth = 4 + np.sin(uv0[:, 0] / 20) + 0.5 * rng.standard_normal(points).clip(-2, 2)
+    rays = np.c_[(uv0 - CENTRE) / FOCAL, np.ones(points)]
+    world = rays * depth[:, None]
+    R, t = [], []
+    for k in range(frames):
+        if motion == "rotating":
+            R.append(_rotation([0.03 * k, -0.04 * k, 0.01 * k]))
+            t.append(np.array([0.05 * k, 0.02 * k, 0.03 * k]))
+        else:
+            R.append(np.eye(3))
+            t.append(np.array([0.0, 0.0, -0.12 * k]))
+    track, frame, uv = [], [], []
+    for k in range(frames):
+        seen = world @ R[k].T + t[k]
+        pixels = seen[:, :2] / seen[:, 2:] * FOCAL + CENTRE
+        inside = (pixels >= 0).all(1) & (pixels[:, 0] < WIDTH) & (pixels[:, 1] < HEIGHT)
+        inside &= seen[:, 2] > 0.5
+        for j in np.flatnonzero(inside):
+            track.append(j)
+            frame.append(k)
+            uv.append(pixels[j])
+    tracks = FeatureTracks(np.array(track), np.array(frame), np.array(uv), frames)
+    # every point is first seen in frame 0, at uv0
+    geometry = TrackGeometry(
+        torch.from_numpy(np.stack(R)),
+        torch.from_numpy(np.stack(t)),
+        torch.from_numpy(-np.log(depth)),
+    )
+    return tracks, geometry
+
+
+def _perturbed(geometry: TrackGeometry, seed: int = 1) -> TrackGeometry:
+    g = torch.Generator().manual_seed(seed)
+    R = geometry.R.clone()
+    for k in range(1, len(R)):
+        small = torch.randn(3, generator=g, dtype=torch.float64) * 0.01
+        R[k] = torch.from_numpy(_rotation(small.numpy())) @ R[k]
+    t = geometry.t + torch.randn(geometry.t.shape, generator=g, dtype=torch.float64) * 0.02
+    t[0] = 0
+    rho = (
+        geometry.log_inverse_depth
+        + torch.randn(len(geometry.log_inverse_depth), generator=g, dtype=torch.float64) * 0.05
+    )
+    return TrackGeometry(R, t, rho)
+
+
+def _exact_depths(tracks: FeatureTracks, truth: TrackGeometry, scale: float = 1.0) -> torch.Tensor:
+    """Depth maps whose frame 0 (every track's reference) holds each point's true depth times
+    ``scale`` at its whole pixel; the other frames a constant (no track starts there)."""
+    depth = np.exp(-truth.log_inverse_depth.numpy())
+    depths = torch.full((tracks.num_frames, HEIGHT, WIDTH), 4.0, dtype=torch.float64)
+    for j, (u, v) in enumerate(np.rint(tracks.uv[tracks.references()]).astype(int)):
+        depths[0, v, u] = scale * depth[j]
+    return depths
+
+
+def _pnp_start(tracks: FeatureTracks, truth: TrackGeometry):
+    """What calibrate_from_tracks starts every focal of the profile from, with exact depth."""
+    depths = _exact_depths(tracks, truth)
+    return lambda focal: initial_geometry(tracks, depths, focal, CENTRE)
+
+
+def test_the_analytic_jacobians_match_central_differences():
+    tracks, truth = exact_tracks("rotating", frames=6, points=20)
+    geometry = _perturbed(truth)
+    reference = tracks.references()
+    others = np.setdiff1d(np.arange(len(tracks.track)), reference)[:15]
+    frame, track = tracks.frame[others], tracks.track[others]
+    ref_frame = tracks.frame[reference][track]
+    uv = torch.from_numpy(tracks.uv)
+    inputs = (
+        geometry.R[frame],
+        geometry.t[frame],
+        geometry.R[ref_frame],
+        geometry.t[ref_frame],
+        geometry.log_inverse_depth[track],
+        uv[reference][track],
+        uv[others],
+    )
+
+    def perturbed(delta: torch.Tensor) -> torch.Tensor:
+        R_obs, t_obs, R_ref, t_ref, rho, uv_ref, uv_obs = inputs
+        m = len(rho)
+        R_obs = torch.from_numpy(_rotation(delta[0:3].numpy())).expand(m, 3, 3) @ R_obs
+        R_ref = torch.from_numpy(_rotation(delta[6:9].numpy())).expand(m, 3, 3) @ R_ref
+        return observation_residuals(
+            R_obs,
+            t_obs + delta[3:6],
+            R_ref,
+            t_ref + delta[9:12],
+            rho + delta[12],
+            uv_ref,
+            uv_obs,
+            FOCAL,
+            CENTRE,
+        )
+
+    _, analytic = observation_residuals(*inputs, FOCAL, CENTRE, jacobian=True)
+    eps = 1e-6
+    for i in range(13):
+        delta = torch.zeros(13, dtype=torch.float64)
+        delta[i] = eps
+        numeric = (perturbed(delta) - perturbed(-delta)) / (2 * eps)
+        assert torch.allclose(analytic[..., i], numeric, atol=1e-5, rtol=1e-5), i
+
+
+def test_bundle_adjustment_at_the_true_focal_returns_to_zero_reprojection_error():
+    tracks, truth = exact_tracks("rotating")
+    start = _perturbed(truth)
+    before = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=0)
+    fit = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=30)
+    assert float(before.errors.mean()) > 1.0
+    assert float(fit.errors.max()) < 1e-4
+    assert fit.cost < 1e-6
+    # frame 0 is the world: held
+    assert torch.equal(fit.geometry.R[0], start.R[0]) and torch.equal(fit.geometry.t[0], start.t[0])
+
+
+def test_the_profile_finds_the_true_focal_of_a_rotating_camera_from_either_side():
+    tracks, truth = exact_tracks("rotating")
+    for scale in (0.7, 1.3):
+        profile = focal_profile(tracks, _pnp_start(tracks, truth), scale * FOCAL, CENTRE)
+        assert profile.focal == pytest.approx(FOCAL, rel=0.005), scale
+        assert profile.determined and profile.focal_tolerance < 5
+
+
+def test_pure_forward_motion_does_not_determine_the_focal():
+    """Flow of a translation along the optical axis does not depend on f: any focal fits."""
+    tracks, truth = exact_tracks("forward")
+    profile = focal_profile(tracks, _pnp_start(tracks, truth), 0.8 * FOCAL, CENTRE)
+    assert not profile.determined
+    assert profile.focal_tolerance > 25 or profile.at_edge
+    assert "NOT determined" in profile.message
+    rotating_tracks, rotating_truth = exact_tracks("rotating")
+    rotating = focal_profile(
+        rotating_tracks, _pnp_start(rotating_tracks, rotating_truth), 0.8 * FOCAL, CENTRE
+    )
+    assert rotating.focal_tolerance < profile.focal_tolerance
+
+
+def test_initial_geometry_recovers_the_poses_from_a_depth_map_of_another_scale():
+    """PnP on points from a depth map 4/3 too far gives the true rotations and the
+    translations 4/3 too long: the same tracks, exactly (monocular scale is free)."""
+    tracks, truth = exact_tracks("rotating", frames=8)
+    depth = np.exp(-truth.log_inverse_depth.numpy())
+    geometry = initial_geometry(tracks, _exact_depths(tracks, truth, 4 / 3), FOCAL, CENTRE)
+    assert torch.allclose(
+        geometry.log_inverse_depth, torch.from_numpy(-np.log(4 / 3 * depth)), atol=1e-9
+    )
+    assert torch.allclose(geometry.R, truth.R, atol=1e-6)
+    assert torch.allclose(geometry.t, 4 / 3 * truth.t, atol=1e-5)
+    assert float(bundle_adjust(tracks, geometry, FOCAL, CENTRE, iterations=0).errors.max()) < 1e-3
+
+
+def _texture(seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    noise = rng.uniform(0, 255, (HEIGHT * 2, WIDTH * 2)).astype(np.float32)
+    return cv2.GaussianBlur(noise, (0, 0), 2.0)
+
+
+def test_tracks_follow_a_known_subpixel_shift_and_end_at_max_length():
+    texture = _texture()
+    shift = np.array([0.7, -0.4])
+    frames = []
+    for k in range(8):
+        move = np.float32([[1, 0, -40 + shift[0] * k], [0, 1, -30 + shift[1] * k]])
+        warped = cv2.warpAffine(texture, move, (WIDTH, HEIGHT), flags=cv2.INTER_CUBIC)
+        frames.append(normalise_illumination(np.clip(warped, 0, 255).astype(np.uint8)))
+    tracks = track_features(frames)
+    assert tracks.num_tracks > 100
+    reference = tracks.references()
+    moved = tracks.uv - tracks.uv[reference][tracks.track]
+    age = (tracks.frame - tracks.frame[reference][tracks.track])[:, None]
+    error = np.linalg.norm(moved - age * shift, axis=1)
+    assert np.median(error) < 0.05 and np.percentile(error, 95) < 0.2
+    # every track has at least min_length frames, and with max_length at most that
+    assert np.bincount(tracks.track).min() >= 3
+    short = track_features(frames, max_length=4)
+    assert np.bincount(short.track).max() == 4
+    assert short.num_tracks > tracks.num_tracks  # ended tracks make room for new corners
+
+
+def test_a_shading_that_moves_with_the_camera_is_normalised_away():
+    """A light fixed to the camera brightens the image centre in every frame; the tracks of a
+    shifted texture under it must still follow the texture."""
+    texture = _texture(1)
+    yy, xx = np.mgrid[0:HEIGHT, 0:WIDTH]
+    light = 0.3 + 0.7 * np.exp(-((xx - WIDTH / 2) ** 2 + (yy - HEIGHT / 2) ** 2) / (2 * 40.0**2))
+    shift = np.array([1.1, 0.6])
+    raw, normalised = [], []
+    for k in range(6):
+        move = np.float32([[1, 0, -40 + shift[0] * k], [0, 1, -30 + shift[1] * k]])
+        lit = cv2.warpAffine(texture, move, (WIDTH, HEIGHT), flags=cv2.INTER_CUBIC) * light
+        image = np.clip(lit, 0, 255).astype(np.uint8)
+        raw.append(image)
+        normalised.append(normalise_illumination(image))
+
+    def median_error(tracks: FeatureTracks) -> float:
+        reference = tracks.references()
+        moved = tracks.uv - tracks.uv[reference][tracks.track]
+        age = (tracks.frame - tracks.frame[reference][tracks.track])[:, None]
+        return float(np.median(np.linalg.norm(moved - age * shift, axis=1)))
+
+    assert median_error(track_features(normalised)) < 0.6 * median_error(track_features(raw))
+
+
+@pytest.mark.slow
+def test_calibrate_from_tracks_finds_a_rendered_rotating_video_s_focal():
+    """40 rendered 128x160 frames of the rotating colon, the renderer's depth as the start,
+    from 0.75x the true focal (measured: +2.9 %, tolerance 4.9 %; a looser bound here)."""
+    sequence = render_clean("colon", "rotating", seed=12, frames=40, size=(128, 160))
+    true = float(sequence.intrinsics[0, 0, 0])
+    fit = calibrate_from_tracks(sequence.images, sequence.depths, 0.75 * true)
+    assert fit.focal == pytest.approx(true, rel=0.05)
+    assert fit.determined and fit.focal_tolerance < 10
+    assert fit.num_frames == 40 and fit.focal_per_frame.shape == (40,)
+    assert float(fit.K[0, 0]) == pytest.approx(fit.focal, rel=1e-6)
+    assert float(fit.K[0, 2]) == 80 and float(fit.K[1, 2]) == 64
+
+
+def test_calibrate_from_tracks_refuses_bad_input_with_what_is_wrong():
+    frames = torch.rand(5, 3, 32, 40)
+    depths = torch.ones(5, 32, 40)
+    with pytest.raises(ValueError, match="frames must be"):
+        calibrate_from_tracks(frames[:, 0], depths, 30.0)
+    with pytest.raises(ValueError, match="depths must be"):
+        calibrate_from_tracks(frames, depths[:, :16], 30.0)
+    with pytest.raises(ValueError, match=r"frames \[0, 1, 2, 3, 4\] have no valid"):
+        calibrate_from_tracks(frames, depths * 0, 30.0)
+    with pytest.raises(ValueError, match="initial_focal"):
+        calibrate_from_tracks(frames, depths, -1.0)
+    with pytest.raises(ValueError, match="too little texture"):
+        calibrate_from_tracks(torch.full((5, 3, 32, 40), 0.5), depths, 30.0)
