@@ -347,6 +347,25 @@ def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
     assert float(predictor.model.camera.log_focal.detach().exp().mean()) == pytest.approx(learned)
 
 
+def test_the_colmap_check_of_a_track_calibration_uses_the_tracks_verdict(tmp_path):
+    pytest.importorskip("pycolmap", reason='the COLMAP check needs pip install -e ".[colmap]"')
+    sequence = render_clean("colon", "rotating", seed=12, frames=24, size=(128, 160))
+    source = _png_video(tmp_path / "frames", sequence)
+    predictor = NetworkPredictor(_model(sequence, 0.75 * float(sequence.intrinsics[0, 0, 0]) / 160))
+    options = _options(calibration_method="tracks", colmap_check=True)
+    reconstruct(source, predictor, tmp_path / "out", options)
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    colmap, tracks = intrinsics["colmap"], intrinsics["calibration"]
+    assert colmap["tolerance_percent"] == pytest.approx(tracks["focal_tolerance"])
+    assert colmap["tolerance_percent"] != pytest.approx(
+        intrinsics["identifiability"]["focal_tolerance"]
+    )
+    assert colmap["reconstruction_determined"] == tracks["determined"]
+    assert colmap["within_tolerance"] == (
+        abs(colmap["difference_percent"]) <= tracks["focal_tolerance"]
+    )
+
+
 def test_an_unknown_calibration_method_is_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="calibration_method='bundle'"):
         check_options(_options(calibration_method="bundle"), (64, 80))

@@ -182,7 +182,8 @@ class ReconstructOptions:
             ``pip install -e ".[colmap]"``) on the calibration's frames at their native size,
             from the focal the reconstruction started from, and record its focal beside the
             one used (``intrinsics.json`` ``colmap``), with a warning where they differ by
-            more than the identifiability report's tolerance. COLMAP's feature tracks span
+            more than the identifiability report's tolerance (the tracks' own with
+            ``calibration_method=tracks``). COLMAP's feature tracks span
             many frames, so it can determine f where consecutive pairs cannot (README,
             "COLMAP at the benchmark's resolution").
         identifiability_gap: frame gap of the pairs the identifiability report is computed on
@@ -558,8 +559,15 @@ def reconstruct(
         }
         (log.info if report.determined else log.warning)("%s: %s", source.path, report.message)
         if options.colmap_check:
+            # COLMAP is compared with the verdict that decided the focal: the tracks' own where
+            # they fitted it (its determined and focal_tolerance), else the frame pairs' report
+            verdict = (
+                report
+                if options.calibration_method != "tracks" or calibration is None
+                else calibration
+            )
             intrinsics["colmap"] = _colmap_check(
-                source, indices[first : first + count], start_fx, K_native, report
+                source, indices[first : first + count], start_fx, K_native, verdict
             )
             summary["colmap"] = intrinsics["colmap"]
         io.write_json(stage / "intrinsics.json", intrinsics)
@@ -666,6 +674,7 @@ def _colmap_check(
     )
     agrees = abs(result["difference_percent"]) <= report.focal_tolerance
     result["within_tolerance"] = agrees
+    result["tolerance_percent"] = report.focal_tolerance
     result["reconstruction_determined"] = report.determined
     height, width = source.native_size
     suggestion = f"K=[{fit.focal:.2f},{fit.focal:.2f},{width / 2:g},{height / 2:g}]"
