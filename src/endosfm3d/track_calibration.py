@@ -44,6 +44,7 @@ from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
 from endosfm3d.geometry import make_intrinsics
+from endosfm3d.geometry.warp import sample
 
 # The profile's cost rise (fraction of its minimum) that defines the focal tolerance, and the
 # tolerance (%) above which the focal counts as not determined (calibration.py's default).
@@ -84,6 +85,11 @@ class FeatureTracks:
         first = np.full(self.num_tracks, len(self.track), dtype=np.int64)
         np.minimum.at(first, self.track, np.arange(len(self.track)))
         return first
+
+    def non_references(self) -> np.ndarray:
+        """The indices of the observations that are not their track's first: those a bundle
+        adjustment scores (a reference is reproduced by its point by construction)."""
+        return np.setdiff1d(np.arange(len(self.track)), self.references())
 
     def subset(self, keep: np.ndarray) -> tuple[FeatureTracks, np.ndarray]:
         """The observations ``keep`` (bool, (M,)), tracks left with fewer than two dropped,
@@ -191,15 +197,10 @@ class TrackGeometry:
 
 
 def _sample(depth: Tensor, uv: np.ndarray) -> np.ndarray:
-    """Bilinear samples of an (H, W) map at pixels ``uv`` (M, 2)."""
-    height, width = depth.shape
-    grid = torch.as_tensor(uv, dtype=torch.float64).clone()
-    grid[:, 0] = grid[:, 0] / (width - 1) * 2 - 1
-    grid[:, 1] = grid[:, 1] / (height - 1) * 2 - 1
-    sampled = torch.nn.functional.grid_sample(
-        depth[None, None].double(), grid[None, None], align_corners=True
-    )
-    return sampled[0, 0, 0].numpy()
+    """Bilinear samples of an (H, W) map at OpenCV pixels ``uv`` (M, 2) (centres at
+    integers: the project's continuous coordinates minus half a pixel)."""
+    pixels = torch.as_tensor(uv, dtype=torch.float64).T[None, :, None, :] + 0.5
+    return sample(depth[None, None].double(), pixels)[0, 0, 0].numpy()
 
 
 def _camera_matrix(focal: float, centre: tuple[float, float]) -> np.ndarray:
@@ -266,11 +267,6 @@ def initial_geometry(
         torch.from_numpy(t),
         torch.from_numpy(-np.log(np.clip(z, 1e-6, None))),
     )
-
-
-def _rotations(w: Tensor) -> Tensor:
-    """(M, 3) axis-angle vectors -> (M, 3, 3) rotations."""
-    return axis_angle_to_rotation_matrix(w)
 
 
 def _skew(v: Tensor) -> Tensor:
@@ -374,7 +370,7 @@ def bundle_adjust(
     dtype = torch.float64
     n, num_tracks = tracks.num_frames, tracks.num_tracks
     reference = tracks.references()
-    others = np.setdiff1d(np.arange(len(tracks.track)), reference)
+    others = tracks.non_references()
     track = torch.from_numpy(tracks.track[others])
     frame = torch.from_numpy(tracks.frame[others])
     ref_frame = torch.from_numpy(tracks.frame[reference][tracks.track[others]])
@@ -459,7 +455,7 @@ def bundle_adjust(
             step = torch.cat([pose_update, point_update])
             pose_step = step[:num_pose].reshape(n - 1, 6)
             R_new, t_new = R.clone(), t.clone()
-            R_new[1:] = _rotations(pose_step[:, :3]) @ R[1:]
+            R_new[1:] = axis_angle_to_rotation_matrix(pose_step[:, :3]) @ R[1:]
             t_new[1:] = t[1:] + pose_step[:, 3:]
             rho_new = rho + step[num_pose:]
             new_residuals = evaluate(R_new, t_new, rho_new)
@@ -644,12 +640,10 @@ def focal_profile(
                 fit = cold[k]
             fits[k] = previous = fit
             report()
-    costs = {k: fits[k].cost for k in grid}
-    errors = {k: fits[k].errors for k in grid}
-    log_focals = [math.log(initial_focal) + k / steps_per_octave * math.log(2) for k in grid]
+    log_focals = [math.log(focal_of(k)) for k in grid]
     grid_log_focals = list(log_focals)
-    cost = [costs[k] for k in grid]
-    residual_errors = [errors[k] for k in grid]
+    cost = [fits[k].cost for k in grid]
+    residual_errors = [fits[k].errors for k in grid]
     log_focal, curvature, at_edge = _parabola_minimum(np.array(log_focals), np.array(cost))
     # the grid's steps are wide (7 %): the parabola through three of them misplaces a minimum
     # whose valley is not a parabola (the soft L1 is linear in large errors) by up to half a
@@ -675,7 +669,7 @@ def focal_profile(
         if local_curvature > 0:
             log_focal = vertex
     log_focals, cost = np.array(log_focals), np.array(cost)
-    num_residuals = len(errors[0])
+    num_residuals = len(residual_errors[0])
     floor = 2 * num_residuals * noise_floor_px**2  # soft L1 ~ squared error for small errors
     rise = cost_rise * max(float(cost.min()), floor)
     tolerance = 100 * math.sqrt(2 * rise / curvature) if curvature > 0 else math.inf
@@ -736,8 +730,10 @@ def calibrate_from_tracks(
             frame), at the frames' size; invalid pixels (0 or less, not finite) start their
             points at the frame's median depth.
         initial_focal: the focal (px of these frames) to start from.
-        outlier_px: observations this far off (px) after the bundle adjustment at the
-            initial focal are dropped before the profile; None keeps every one.
+        outlier_px: observations this far off (px) after the bundle adjustment at the focal
+            a first, coarse profile prefers are dropped before the full profile (at the
+            initial focal, a wrong f would drop the observations that identify it); None
+            keeps every one and runs the full profile alone.
         max_points, max_track_length: live tracks kept per frame, and the frames a track
             may span (:func:`track_features`'s ``max_points`` and ``max_length``).
         profile_options: keywords of :func:`focal_profile` (``search_octaves``, ...).
@@ -764,11 +760,9 @@ def calibrate_from_tracks(
     if not (initial_focal > 0 and math.isfinite(initial_focal)):
         raise ValueError(f"initial_focal must be a positive number of pixels, got {initial_focal}")
     centre = (width / 2 - 0.5, height / 2 - 0.5)  # OpenCV's pixel centres are at integers
-    rgb = (frames.detach().cpu().clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).numpy()
-    gray = [
-        normalise_illumination(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2GRAY))
-        for f in rgb
-    ]
+    from endosfm3d.callbacks.images import to_uint8
+
+    gray = [normalise_illumination(cv2.cvtColor(to_uint8(f), cv2.COLOR_RGB2GRAY)) for f in frames]
     tracks = track_features(gray, max_points=max_points, max_length=max_track_length)
     if tracks.num_tracks < MIN_TRACKS:
         raise ValueError(
@@ -795,8 +789,7 @@ def calibrate_from_tracks(
             tracks, initial_geometry(tracks, depths, first.focal, centre), first.focal, centre
         )
         keep = np.ones(len(tracks.track), bool)
-        others = np.setdiff1d(np.arange(len(tracks.track)), tracks.references())
-        keep[others] = (fit.errors < outlier_px).numpy()
+        keep[tracks.non_references()] = (fit.errors < outlier_px).numpy()
         tracks = tracks.subset(keep)[0]
         num_outliers = int((~keep).sum())
     profile = focal_profile(
