@@ -1,6 +1,7 @@
 """The focal length from feature tracks on the synthetic benchmark's fixed-K test videos.
 
-``python experiments/track_calibration.py CKPT [--inits 0.533,1.025] [--out DIR]``
+``python experiments/track_calibration.py CKPT [--inits 0.533,1.025] [--out DIR]
+[--kinds fixed,zoom --zoom-knots 4] [--sequences A,B] [--fit JSON] [--true-depth]``
 
 For every fixed-K test sequence of ``+experiment=synthetic_bench`` (the colon, abdomen and
 rotating colon videos, 40 frames at 128x160) and every starting focal (f / W; the defaults are
@@ -9,14 +10,15 @@ with the checkpoint's depth network as the start, and prints each fit's focal er
 reported tolerance and verdict, and per scene and start the mean absolute error: the
 counterpart of ``experiments/synthetic_bench.py colmap`` for our own tracks. ``--true-depth``
 starts from the renderer's depth instead of the network's (what the tracks alone give).
-Writes ``DIR/track_calibration.json``.
+``--kinds fixed,zoom --zoom-knots K`` adds the zooming test videos and fits a zoom profile of
+K knots on every video: each fit is then scored per frame (mean error, and the correlation r
+with the true focal, as the COLMAP row is). Writes ``DIR/track_calibration.json``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from collections import defaultdict
@@ -28,6 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from synthetic_bench import SCENES, benchmark_data, scene_of  # noqa: E402
 
+from endosfm3d.baselines.colmap import score_focals  # noqa: E402
 from endosfm3d.checkpoint import load_model  # noqa: E402
 from endosfm3d.data.base import read_image  # noqa: E402
 from endosfm3d.data.synthetic.storage import frame_name  # noqa: E402
@@ -49,7 +52,20 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/track_calibration"))
     parser.add_argument("--experiment", default="synthetic_bench")
     parser.add_argument("--true-depth", action="store_true")
+    parser.add_argument(
+        "--sequences", default=None, help="comma-separated test sequences (default: all fixed-K)"
+    )
+    parser.add_argument(
+        "--fit",
+        default="{}",
+        help="keywords of calibrate_from_tracks as JSON, e.g. '{\"max_track_length\": 10}'",
+    )
+    parser.add_argument("--kinds", default="fixed", help="fixed, zoom or fixed,zoom")
+    parser.add_argument("--zoom-knots", type=int, default=0)
     args = parser.parse_args(argv)
+    fit_options = json.loads(args.fit) | {"zoom_knots": args.zoom_knots}
+    kinds = set(args.kinds.split(","))
+    chosen = set(args.sequences.split(",")) if args.sequences else None
     inits = [float(v) for v in args.inits.split(",")]
     model, _ = load_model(str(args.ckpt))
     model.eval()
@@ -57,10 +73,10 @@ def main(argv: list[str] | None = None) -> None:
     rows = []
     for trajectory in datamodule.trajectories():
         scene, kind = scene_of(trajectory.name)
-        if kind != "fixed":
+        if kind not in kinds or (chosen and trajectory.name not in chosen):
             continue
         dataset = trajectory.dataset
-        K_true = dataset.intrinsics[0]
+        K_true = dataset.intrinsics[0]  # (frames, 3, 3)
         # the dataset's samples stop one frame short of the video's end (frame pairs)
         n = len(dataset) if args.true_depth else len(K_true)
         root = dataset.roots[0]
@@ -76,10 +92,14 @@ def main(argv: list[str] | None = None) -> None:
         true = float(K_true[0, 0, 0])
         for init in inits:
             started = time.perf_counter()
-            fit = calibrate_from_tracks(frames, depths, init * width)
+            fit = calibrate_from_tracks(frames, depths, init * width, **fit_options)
+            per_frame = score_focals(fit.focal_per_frame.tolist(), K_true[:n])
             row = {
                 "sequence": trajectory.name,
                 "scene": scene,
+                "kind": kind,
+                "fx_err_mean": per_frame["fx_err_mean"],
+                "fx_corr": per_frame["fx_corr"],
                 "initial_focal": init,
                 "fx_err_init": 100 * (init * width / true - 1),
                 "fx_err": 100 * (fit.focal / true - 1),
@@ -91,26 +111,49 @@ def main(argv: list[str] | None = None) -> None:
                 "seconds": time.perf_counter() - started,
             }
             rows.append(row)
+            zoom = (
+                f", per frame {row['fx_err_mean']:.2f} % (r {row['fx_corr']:+.3f})"
+                if args.zoom_knots
+                else ""
+            )
             print(
-                f"{trajectory.name} from f/W {init}: error {row['fx_err']:+.2f} % "
+                f"{trajectory.name} from f/W {init}: error {row['fx_err']:+.2f} %{zoom} "
                 f"(tolerance {fit.focal_tolerance:.1f} %, "
                 f"{'determined' if fit.determined else 'NOT determined'}), "
                 f"{row['seconds']:.0f} s",
                 flush=True,
             )
+    # per frame: a fixed-K video's mean error is its one focal's absolute error
     summary = defaultdict(dict)
-    print("\n| scene | " + " | ".join(f"from f/W {i}: mean abs error (%)" for i in inits) + " |")
+    print(
+        "\n| video | "
+        + " | ".join(f"from f/W {i}: mean abs error per frame (%), mean r" for i in inits)
+        + " |"
+    )
     print("|---|" + "---|" * len(inits))
-    for scene in SCENES:
-        cells = []
-        for init in inits:
-            errors = [
-                abs(r["fx_err"]) for r in rows if r["scene"] == scene and r["initial_focal"] == init
-            ]
-            mean = sum(errors) / len(errors) if errors else math.nan
-            summary[scene][str(init)] = mean
-            cells.append(f"{mean:.2f} (max {max(errors):.2f})" if errors else "-")
-        print(f"| {scene} | " + " | ".join(cells) + " |")
+    for kind in ("fixed", "zoom"):
+        for scene in SCENES:
+            cells = []
+            label = scene if kind == "fixed" else f"{scene} zoom"
+            for init in inits:
+                chosen_rows = [
+                    r
+                    for r in rows
+                    if (r["scene"], r["kind"], r["initial_focal"]) == (scene, kind, init)
+                ]
+                if not chosen_rows:
+                    continue
+                errors = [r["fx_err_mean"] for r in chosen_rows]
+                mean = sum(errors) / len(errors)
+                summary[label][str(init)] = mean
+                cell = f"{mean:.2f} (max {max(errors):.2f})"
+                if kind == "zoom":
+                    r_mean = sum(r["fx_corr"] for r in chosen_rows) / len(chosen_rows)
+                    summary[label][f"{init} r"] = r_mean
+                    cell += f", r {r_mean:+.3f}"
+                cells.append(cell)
+            if cells:
+                print(f"| {label} | " + " | ".join(cells) + " |")
     args.out.mkdir(parents=True, exist_ok=True)
     target = args.out / "track_calibration.json"
     target.write_text(
@@ -118,6 +161,7 @@ def main(argv: list[str] | None = None) -> None:
             {
                 "checkpoint": str(args.ckpt),
                 "true_depth": args.true_depth,
+                "fit_options": fit_options,
                 "rows": rows,
                 "mean_abs_error": summary,
             },

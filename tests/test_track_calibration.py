@@ -6,6 +6,8 @@ profile; rendered videos test the tracker and the whole fit.
 
 from __future__ import annotations
 
+import math
+
 import cv2
 import numpy as np
 import pytest
@@ -32,10 +34,14 @@ def _rotation(axis_angle) -> np.ndarray:
     return cv2.Rodrigues(np.asarray(axis_angle, dtype=np.float64))[0]
 
 
-def exact_tracks(motion: str, frames: int = 12, points: int = 150, seed: int = 0):
+def exact_tracks(
+    motion: str, frames: int = 12, points: int = 150, seed: int = 0, log_zoom_end: float = 0.0
+):
     """Points on a bumpy surface 3-6 units ahead, seen by a camera that rotates and moves
     sideways (``"rotating"``) or only moves forward (``"forward"``); every point is tracked
-    in the frames where it stays in view. Returns the tracks and the true geometry."""
+    in the frames where it stays in view. With ``log_zoom_end``, frame k's focal is
+    ``FOCAL * exp(log_zoom_end * k / (frames - 1))`` (a zoom; frame 0 at FOCAL). Returns the
+    tracks and the true geometry."""
     rng = np.random.default_rng(seed)
     # at whole pixels, so that a depth map holds each point's depth exactly there
     pixels = rng.choice((WIDTH - 20) * (HEIGHT - 20), points, replace=False)
@@ -54,7 +60,8 @@ def exact_tracks(motion: str, frames: int = 12, points: int = 150, seed: int = 0
     track, frame, uv = [], [], []
     for k in range(frames):
         seen = world @ R[k].T + t[k]
-        pixels = seen[:, :2] / seen[:, 2:] * FOCAL + CENTRE
+        focal = FOCAL * np.exp(log_zoom_end * k / (frames - 1))
+        pixels = seen[:, :2] / seen[:, 2:] * focal + CENTRE
         inside = (pixels >= 0).all(1) & (pixels[:, 0] < WIDTH) & (pixels[:, 1] < HEIGHT)
         inside &= seen[:, 2] > 0.5
         for j in np.flatnonzero(inside):
@@ -144,6 +151,31 @@ def test_the_analytic_jacobians_match_central_differences():
         delta[i] = eps
         numeric = (perturbed(delta) - perturbed(-delta)) / (2 * eps)
         assert torch.allclose(analytic[..., i], numeric, atol=1e-5, rtol=1e-5), i
+    # a zoom: each camera its own focal; two more columns, the first 13 as before at zero zoom
+    g = torch.Generator().manual_seed(3)
+    log_zoom_obs = 0.1 * torch.randn(len(others), generator=g, dtype=torch.float64)
+    log_zoom_ref = 0.1 * torch.randn(len(others), generator=g, dtype=torch.float64)
+
+    def zoomed(delta: torch.Tensor, obs: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
+        return observation_residuals(
+            *inputs, FOCAL, CENTRE, log_zoom_obs=obs + delta[0], log_zoom_ref=ref + delta[1]
+        )
+
+    zero = torch.zeros(len(others), dtype=torch.float64)
+    _, at_zero = observation_residuals(
+        *inputs, FOCAL, CENTRE, True, log_zoom_obs=zero, log_zoom_ref=zero
+    )
+    assert at_zero.shape[-1] == 15 and torch.allclose(at_zero[..., :13], analytic)
+    _, analytic_zoom = observation_residuals(
+        *inputs, FOCAL, CENTRE, True, log_zoom_obs=log_zoom_obs, log_zoom_ref=log_zoom_ref
+    )
+    for i in range(2):
+        delta = torch.zeros(2, dtype=torch.float64)
+        delta[i] = eps
+        numeric = (
+            zoomed(delta, log_zoom_obs, log_zoom_ref) - zoomed(-delta, log_zoom_obs, log_zoom_ref)
+        ) / (2 * eps)
+        assert torch.allclose(analytic_zoom[..., 13 + i], numeric, atol=1e-5, rtol=1e-5), i
 
 
 def test_bundle_adjustment_at_the_true_focal_returns_to_zero_reprojection_error():
@@ -156,6 +188,45 @@ def test_bundle_adjustment_at_the_true_focal_returns_to_zero_reprojection_error(
     assert fit.cost < 1e-6
     # frame 0 is the world: held
     assert torch.equal(fit.geometry.R[0], start.R[0]) and torch.equal(fit.geometry.t[0], start.t[0])
+
+
+def test_a_point_run_off_to_infinity_does_not_stall_the_bundle_adjustment():
+    """A warm start can carry a point to a depth where its views no longer move it (no
+    curvature left); the damping must still bound its step, and the rest still converge."""
+    tracks, truth = exact_tracks("rotating")
+    start = _perturbed(truth)
+    start.log_inverse_depth[0] = -15.0  # 3 million times farther than the scene
+    fit = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=30)
+    assert math.isfinite(fit.cost) and fit.iterations > 1
+    others = tracks.track[tracks.non_references()] != 0
+    assert float(fit.errors[torch.from_numpy(others)].median()) < 1e-3
+
+
+def test_a_zoom_profile_is_fitted_with_the_geometry():
+    """Exact tracks of a camera zooming in by 20 % over 12 frames: with a two-knot zoom the
+    bundle adjustment returns to zero error at the true zoom; holding one focal, it cannot."""
+    tracks, truth = exact_tracks("rotating", log_zoom_end=math.log(1.2))
+    basis = torch.linspace(0, 1, tracks.num_frames, dtype=torch.float64)[:, None]
+    start = _perturbed(truth)
+    fit = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50, zoom_basis=basis)
+    assert float(fit.errors.max()) < 1e-3
+    assert float(fit.geometry.log_zoom_knots[0]) == pytest.approx(math.log(1.2), abs=1e-4)
+    held = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50)
+    assert float(held.errors.median()) > 0.1
+    with pytest.raises(ValueError, match="row per frame"):
+        bundle_adjust(tracks, start, FOCAL, CENTRE, zoom_basis=basis[:-1])
+
+
+def test_the_profile_with_a_zoom_finds_every_frame_s_focal():
+    tracks, truth = exact_tracks("rotating", log_zoom_end=math.log(1.2))
+    basis = torch.linspace(0, 1, tracks.num_frames, dtype=torch.float64)[:, None]
+    profile = focal_profile(
+        tracks, _pnp_start(tracks, truth), 0.8 * FOCAL, CENTRE, zoom_basis=basis
+    )
+    true = FOCAL * torch.exp(math.log(1.2) * torch.linspace(0, 1, tracks.num_frames))
+    assert profile.focal == pytest.approx(FOCAL, rel=0.01)
+    assert torch.allclose(profile.focal_per_frame, true.double(), rtol=0.01)
+    assert profile.to_dict()["focal_per_frame"][-1] == pytest.approx(1.2 * FOCAL, rel=0.01)
 
 
 def test_the_profile_finds_the_true_focal_of_a_rotating_camera_from_either_side():
@@ -222,6 +293,43 @@ def test_tracks_follow_a_known_subpixel_shift_and_end_at_max_length():
     assert short.num_tracks > tracks.num_tracks  # ended tracks make room for new corners
 
 
+def test_affine_refinement_follows_a_stretching_patch_without_drift():
+    """A texture that grows by 4 % a frame and turns by 1 degree (what a wall seen while
+    approaching does to its patches): translation steps drift, the affine refinement against
+    each track's first patch does not."""
+    texture = _texture(2)
+    centre = np.array([WIDTH / 2 - 0.5, HEIGHT / 2 - 0.5])
+    maps = []
+    frames = []
+    for k in range(10):
+        # frame k's pixel = A_k (texture pixel - texture centre) + image centre
+        scale, angle = 1.04**k, np.deg2rad(1.0 * k)
+        linear = scale * np.array([[np.cos(angle), -np.sin(angle)], [np.sin(angle), np.cos(angle)]])
+        offset = centre - linear @ np.array([WIDTH - 0.5, HEIGHT - 0.5])
+        maps.append((linear, offset))
+        warp = np.c_[linear, offset].astype(np.float32)
+        image = cv2.warpAffine(texture, warp, (WIDTH, HEIGHT), flags=cv2.INTER_CUBIC)
+        frames.append(normalise_illumination(np.clip(image, 0, 255).astype(np.uint8)))
+
+    def errors(tracks: FeatureTracks) -> tuple[np.ndarray, np.ndarray]:
+        reference = tracks.references()
+        first_uv = tracks.uv[reference][tracks.track]
+        first_frame = tracks.frame[reference][tracks.track]
+        true = np.empty_like(tracks.uv)
+        for m, (k0, k) in enumerate(zip(first_frame, tracks.frame)):
+            (L0, o0), (L, o) = maps[k0], maps[k]
+            true[m] = L @ np.linalg.solve(L0, first_uv[m] - o0) + o
+        age = tracks.frame - first_frame
+        return np.linalg.norm(tracks.uv - true, axis=1), age
+
+    plain_error, plain_age = errors(track_features(frames))
+    affine_error, affine_age = errors(track_features(frames, affine_template_px=15))
+    old = affine_age >= 5
+    assert old.sum() > 100 and (plain_age >= 5).sum() > 100
+    assert np.median(affine_error[old]) < 0.15  # measured 0.075 px (translation: 0.53)
+    assert np.median(affine_error[old]) < 0.5 * np.median(plain_error[plain_age >= 5])
+
+
 def test_a_shading_that_moves_with_the_camera_is_normalised_away():
     """A light fixed to the camera brightens the image centre in every frame; the tracks of a
     shifted texture under it must still follow the texture."""
@@ -247,14 +355,36 @@ def test_a_shading_that_moves_with_the_camera_is_normalised_away():
 
 
 @pytest.mark.slow
+def test_calibrate_from_tracks_follows_a_rendered_zoom():
+    """24 rendered 128x160 frames of a rotating colon zooming by 17 %, the renderer's depth as
+    the start, from 0.8x frame 0's focal, a 4-knot zoom: per frame within 3 % on average and
+    r >= 0.9 with the truth (the issue's zoom target), where one focal for all is not."""
+    from torchmetrics.functional import pearson_corrcoef
+
+    sequence = render_clean(
+        "colon", "rotating", seed=11, frames=24, size=(128, 160), intrinsics="zoom"
+    )
+    true = sequence.intrinsics[:, 0, 0].double()
+    assert float(true.max() / true.min()) > 1.15  # it zooms
+    fit = calibrate_from_tracks(
+        sequence.images, sequence.depths, 0.8 * float(true[0]), zoom_knots=4
+    )
+    error = 100 * (fit.focal_per_frame / true - 1).abs()
+    assert float(error.mean()) < 3.0 and float(error.max()) < 5.0, error
+    assert float(pearson_corrcoef(fit.focal_per_frame, true)) >= 0.9
+    one_focal = 100 * (fit.focal / true - 1).abs()
+    assert float(one_focal.max()) > 5.0
+
+
+@pytest.mark.slow
 def test_calibrate_from_tracks_finds_a_rendered_rotating_video_s_focal():
     """40 rendered 128x160 frames of the rotating colon, the renderer's depth as the start,
-    from 0.75x the true focal (measured: +2.9 %, tolerance 4.9 %; a looser bound here)."""
+    from 0.75x the true focal (measured: +0.92 %, tolerance 2.0 %)."""
     sequence = render_clean("colon", "rotating", seed=12, frames=40, size=(128, 160))
     true = float(sequence.intrinsics[0, 0, 0])
     fit = calibrate_from_tracks(sequence.images, sequence.depths, 0.75 * true)
-    assert fit.focal == pytest.approx(true, rel=0.05)
-    assert fit.determined and fit.focal_tolerance < 10
+    assert fit.focal == pytest.approx(true, rel=0.02)
+    assert fit.determined and fit.focal_tolerance < 5
     assert fit.num_frames == 40 and fit.focal_per_frame.shape == (40,)
     assert float(fit.K[0, 0]) == pytest.approx(fit.focal, rel=1e-6)
     assert float(fit.K[0, 2]) == 80 and float(fit.K[1, 2]) == 64

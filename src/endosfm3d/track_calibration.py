@@ -11,7 +11,9 @@ this module does the same without COLMAP's incremental start, from the network's
    images whose illumination is normalised (:func:`normalise_illumination`; an endoscope's
    light moves with the camera, and on raw frames the tracks of a forward-moving colon were
    dragged by the fixed light pattern: radially 3.8 % short of the true motion per frame, 0.6 %
-   after normalising), each step checked forward and backward;
+   after normalising), each step checked forward and backward and refined by an affine
+   alignment of the track's first patch (no drift from step to step; a colon's walls, seen
+   obliquely, stretch their patches, which translation steps follow 3x worse);
 2. :func:`initial_geometry`: every frame's pose by PnP on the tracks seen before it, every new
    track's point from the network's depth at its first frame (rescaled to the running scale);
 3. :func:`bundle_adjust`: Levenberg-Marquardt on every pose and every track's inverse depth,
@@ -25,8 +27,11 @@ this module does the same without COLMAP's incremental start, from the network's
 The profile's curvature gives the uncertainty: ``focal_tolerance`` is the focal error (%)
 at which the cost rises by ``cost_rise`` of its minimum. A video whose profile has its
 minimum at the grid's edge, or whose tolerance exceeds ``max_tolerance``, does not
-determine f. On the benchmark the tolerance says whether a video determines f, but it is not
-an error bar: some fits came out further off than it (README, "Feature tracks").
+determine f. On the benchmark's 36 fixed-K fits (three seeds, two starts) every error lay
+within it (README, "Affine tracks"); it is a curvature figure, not a statistical interval.
+
+With ``zoom_knots``, every bundle adjustment also fits a zoom: each frame's log focal relative
+to frame 0's, piecewise linear between evenly spaced knots; the profile is then frame 0's.
 
 Square pixels and the image centre as principal point are assumed, as in the photometric fit.
 """
@@ -43,6 +48,7 @@ import torch
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 from torch import Tensor
 
+from endosfm3d.calibration import check_zoom_knots, zoom_profile_basis
 from endosfm3d.geometry import make_intrinsics
 from endosfm3d.geometry.warp import sample
 
@@ -56,11 +62,20 @@ DEFAULT_OUTLIER_PX = 2.0
 # errors of consecutive-frame tracks against the benchmark's true geometry, median, were 0.09
 # (abdomen) to 0.48 px (colon) after normalising the illumination
 DEFAULT_NOISE_FLOOR_PX = 0.1
-# Tracks end after this many frames: frame-to-frame tracking drifts, and the drift biases f.
-# Measured on the benchmark's colon (test0, the renderer's depth as the start, from 0.65x /
-# 1.25x): tracks as long as the tracker keeps them -14.1 / -15.0 %, cut after 6 frames
-# -4.6 / -6.7 %; on the six fixed-K videos with the network's depth (README, "Feature tracks").
-DEFAULT_MAX_TRACK_LENGTH = 6
+# Each step refined by an affine alignment of the track's first patch (this many px square):
+# frame-to-frame translation tracking drifted on the benchmark's colon, where the walls are
+# seen obliquely and their patches stretch; against the renderer's geometry its steps were off
+# by 0.38 px (median; 14 % over 1 px), after the affine refinement 0.11 px (3 %).
+DEFAULT_AFFINE_TEMPLATE_PX = 15
+# Tracks end after this many frames (None: when the tracker loses them). Translation tracks
+# drifted, and were cut after 6 frames (the benchmark's colon test0, the renderer's depth as
+# the start, from 0.65x / 1.25x: uncut -14.1 / -15.0 %, cut at 6 -4.6 / -6.7 %). Affine
+# tracks do not drift: on the colon's two videos and a rotating colon's (test0, test6, test8,
+# the renderer's depth), mean absolute focal error cut at 6 frames 2.07 / 2.16 %, at 12
+# 1.55 / 1.55 %, uncut 1.18 / 1.21 %; but with the network's depth, uncut tracks put one
+# colon video at -5.4 % from one start on one seed where 12 frames gave +3.1 % on every seed
+# and start (README, "Affine tracks"): 12 is steadier.
+DEFAULT_MAX_TRACK_LENGTH = 12
 # fewer tracks than this are too few to fit
 MIN_TRACKS = 20
 
@@ -120,6 +135,8 @@ def track_features(
     border: int = 3,
     min_length: int = 3,
     max_length: int | None = None,
+    affine_template_px: int | None = None,
+    max_affine_step_px: float = 1.0,
 ) -> FeatureTracks:
     """Corners (Shi-Tomasi) tracked from frame to frame by pyramidal Lucas-Kanade.
 
@@ -130,17 +147,28 @@ def track_features(
     track that reaches ``max_length`` frames ends there (None: when the tracker loses it),
     since frame-to-frame tracking drifts (module docstring).
 
+    With ``affine_template_px``, each step is refined by aligning the
+    ``affine_template_px``-square patch the track had in its first frame to the new frame
+    under an affine warp (OpenCV's ECC, started from the previous warp moved by the step):
+    positions then refer to the track's first frame and do not drift from step to step, and
+    the patch may stretch and shear as the surface turns. A step whose alignment fails or
+    lands more than ``max_affine_step_px`` from the translation step ends the track.
+
     Args:
         gray: N (H, W) uint8 frames.
     """
     height, width = gray[0].shape
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     lk = {"winSize": (15, 15), "maxLevel": 3, "criteria": criteria}
+    half = ((affine_template_px or 1) - 1) / 2
     points = np.zeros((0, 1, 2), np.float32)
     ids = np.zeros(0, np.int64)
     born = np.zeros(0, np.int64)
     next_id = 0
     track, frame, uv = [], [], []
+    # per live track: its first frame's patch and the affine warp from the patch to the frame
+    templates = np.zeros((0, affine_template_px or 0, affine_template_px or 0), np.float32)
+    warps = np.zeros((0, 2, 3), np.float32)
     for k, image in enumerate(gray):
         if k > 0 and len(points):
             moved, ok_forward, _ = cv2.calcOpticalFlowPyrLK(gray[k - 1], image, points, None, **lk)
@@ -157,6 +185,19 @@ def track_features(
             )
             if max_length is not None:
                 ok &= k - born < max_length
+            if affine_template_px is not None:
+                target = image.astype(np.float32)
+                for i in np.flatnonzero(ok):
+                    warp = _align_affine(templates[i], target, warps[i], moved[i, 0])
+                    if warp is None:
+                        ok[i] = False
+                        continue
+                    centre = warp @ np.array([half, half, 1.0], np.float32)
+                    if np.linalg.norm(centre - moved[i, 0]) > max_affine_step_px:
+                        ok[i] = False
+                        continue
+                    moved[i, 0], warps[i] = centre, warp
+                templates, warps = templates[ok], warps[ok]
             points, ids, born = moved[ok], ids[ok], born[ok]
         if len(points) < max_points:
             free = np.zeros((height, width), np.uint8)
@@ -167,6 +208,18 @@ def track_features(
                 image, max_points - len(points), quality, min_distance, mask=free
             )
             if corners is not None:
+                if affine_template_px is not None:
+                    source = image.astype(np.float32)
+                    size = (affine_template_px, affine_template_px)
+                    patches = [
+                        cv2.getRectSubPix(source, size, (float(u), float(v)))
+                        for u, v in corners[:, 0]
+                    ]
+                    templates = np.concatenate([templates, np.stack(patches)])
+                    start = np.zeros((len(corners), 2, 3), np.float32)
+                    start[:, 0, 0] = start[:, 1, 1] = 1.0
+                    start[:, :, 2] = corners[:, 0] - half
+                    warps = np.concatenate([warps, start])
                 points = np.concatenate([points, corners.astype(np.float32)])
                 ids = np.concatenate([ids, np.arange(next_id, next_id + len(corners))])
                 born = np.concatenate([born, np.full(len(corners), k)])
@@ -185,6 +238,27 @@ def track_features(
     return tracks.subset(long_enough)[0]
 
 
+_ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+
+
+def _align_affine(
+    template: np.ndarray, image: np.ndarray, warp: np.ndarray, centre: np.ndarray
+) -> np.ndarray | None:
+    """The affine warp (2, 3) aligning ``template`` (its pixels to ``image``'s) by ECC,
+    started from ``warp`` moved so that the template's centre lands on ``centre``; None when
+    the alignment fails."""
+    half = (template.shape[0] - 1) / 2
+    start = warp.copy()
+    start[:, 2] += centre - warp @ np.array([half, half, 1.0], np.float32)
+    try:
+        _, aligned = cv2.findTransformECC(
+            template, image, start, cv2.MOTION_AFFINE, _ECC_CRITERIA, None, 1
+        )
+    except cv2.error:  # no convergence, or a degenerate patch
+        return None
+    return aligned
+
+
 @dataclass
 class TrackGeometry:
     """Poses and points of a bundle adjustment: frame k maps world points to its camera by
@@ -194,6 +268,9 @@ class TrackGeometry:
     R: Tensor
     t: Tensor
     log_inverse_depth: Tensor
+    # the zoom profile's knots (J,): frame k's focal is the fit's focal times
+    # exp(zoom_basis[k] @ log_zoom_knots) (bundle_adjust's zoom_basis); None: one focal
+    log_zoom_knots: Tensor | None = None
 
 
 def _sample(depth: Tensor, uv: np.ndarray) -> np.ndarray:
@@ -293,16 +370,29 @@ def observation_residuals(
     focal: float,
     centre: tuple[float, float],
     jacobian: bool = False,
+    log_zoom_obs: Tensor | None = None,
+    log_zoom_ref: Tensor | None = None,
 ):
     """Reprojection errors (M, 2) of M observations: the point on the ray of ``uv_ref`` in
     the reference camera (``R_ref``, ``t_ref``) at inverse depth ``exp(log_inverse_depth)``,
     projected into the observing camera, minus ``uv_obs``. With ``jacobian``, also their
     derivatives (M, 2, 13) with respect to a left update of the observing pose (axis angle
     ``exp(w) R``, then ``t + dt``), the same of the reference pose, and the log inverse
-    depth."""
+    depth.
+
+    With ``log_zoom_obs`` and ``log_zoom_ref`` (M,), the observing and the reference camera
+    have the focals ``focal * exp(log_zoom_obs)`` and ``focal * exp(log_zoom_ref)`` (a
+    zoom), and the derivatives gain two columns, (M, 2, 15): with respect to each."""
     cx, cy = centre
+    zooming = log_zoom_obs is not None
+    focal_obs = focal * torch.exp(log_zoom_obs) if zooming else focal
+    focal_ref = focal * torch.exp(log_zoom_ref) if zooming else focal
     ray = torch.stack(
-        [(uv_ref[:, 0] - cx) / focal, (uv_ref[:, 1] - cy) / focal, torch.ones_like(uv_ref[:, 0])],
+        [
+            (uv_ref[:, 0] - cx) / focal_ref,
+            (uv_ref[:, 1] - cy) / focal_ref,
+            torch.ones_like(uv_ref[:, 0]),
+        ],
         -1,
     )
     in_ref = ray * torch.exp(-log_inverse_depth)[:, None]
@@ -311,15 +401,14 @@ def observation_residuals(
     rotated = torch.einsum("mij,mj->mi", R_obs, world)
     seen = rotated + t_obs
     z = seen[:, 2]
-    residuals = torch.stack(
-        [focal * seen[:, 0] / z + cx - uv_obs[:, 0], focal * seen[:, 1] / z + cy - uv_obs[:, 1]],
-        -1,
-    )
+    image = torch.stack([seen[:, 0] / z, seen[:, 1] / z], -1)
+    focal_column = focal_obs[:, None] if zooming else focal_obs
+    residuals = focal_column * image + torch.tensor([cx, cy], dtype=z.dtype) - uv_obs
     if not jacobian:
         return residuals
     zero = torch.zeros_like(z)
     # d(pixel) / d(point in the observing camera)
-    projection = focal * torch.stack(
+    projection = (focal_obs[:, None, None] if zooming else focal_obs) * torch.stack(
         [
             torch.stack([1 / z, zero, -seen[:, 0] / z**2], -1),
             torch.stack([zero, 1 / z, -seen[:, 1] / z**2], -1),
@@ -333,6 +422,12 @@ def observation_residuals(
     d_ref = torch.cat([R_obs_ref_T @ _skew(offset), -R_obs_ref_T], -1)
     d_depth = -(R_obs_ref_T @ in_ref[:, :, None])
     jac = projection @ torch.cat([d_obs, d_ref, d_depth], -1)
+    if zooming:
+        # the observing focal scales the projection; the reference focal the ray's x and y
+        d_zoom_obs = focal_column * image
+        d_ray = -in_ref * torch.tensor([1.0, 1.0, 0.0], dtype=z.dtype)
+        d_zoom_ref = (projection @ (R_obs_ref_T @ d_ray[:, :, None]))[..., 0]
+        jac = torch.cat([jac, d_zoom_obs[..., None], d_zoom_ref[..., None]], -1)
     return residuals, jac
 
 
@@ -360,13 +455,18 @@ def bundle_adjust(
     centre: tuple[float, float],
     iterations: int = 30,
     robust_px: float = 1.0,
+    zoom_basis: Tensor | None = None,
 ) -> BundleFit:
     """Levenberg-Marquardt on every pose but frame 0's and every track's inverse depth, the
     focal held, minimising the soft-L1 reprojection error (scale ``robust_px``) of every
     observation but the tracks' references (which their points reproduce by construction).
 
+    With ``zoom_basis`` (N, J), frame k's focal is ``focal * exp(zoom_basis[k] @ a)`` and
+    the J zoom knots ``a`` are fitted too (from ``geometry.log_zoom_knots``, or zero); a zero
+    row 0 keeps ``focal`` frame 0's.
+
     Each track's one unknown is eliminated from the normal equations (Schur complement),
-    which leaves a dense system in the 6 (N - 1) pose unknowns."""
+    which leaves a dense system in the 6 (N - 1) pose unknowns (and the J knots)."""
     dtype = torch.float64
     n, num_tracks = tracks.num_frames, tracks.num_tracks
     reference = tracks.references()
@@ -383,13 +483,30 @@ def bundle_adjust(
         columns = (f - 1)[:, None] * 6 + torch.arange(6)[None]
         return torch.where((f > 0)[:, None], columns, -1)
 
+    num_zoom = 0 if zoom_basis is None else zoom_basis.shape[1]
+    if num_zoom and zoom_basis.shape[0] != n:
+        raise ValueError(f"zoom_basis must have a row per frame ({n}), got {zoom_basis.shape[0]}")
+    basis = zoom_basis.to(dtype) if num_zoom else None
     pose_cols = torch.cat([pose_columns(frame), pose_columns(ref_frame)], 1)
-    used = torch.cat([pose_cols >= 0, torch.ones(len(others), 1, dtype=torch.bool)], 1).to(dtype)
-    # frame 0's pose is held: its columns go to a spare row, dropped after assembly
-    pose_cols = torch.where(pose_cols >= 0, pose_cols, num_pose)
+    used = (pose_cols >= 0).to(dtype)
+    # frame 0's pose is held: its columns go to a spare row, dropped after assembly; the zoom
+    # knots' columns follow the poses'
+    spare = num_pose + num_zoom
+    global_cols = torch.cat(
+        [
+            torch.where(pose_cols >= 0, pose_cols, spare),
+            (num_pose + torch.arange(num_zoom)).expand(len(others), num_zoom),
+        ],
+        1,
+    )
+    width = 12 + num_zoom
     R, t, rho = geometry.R.to(dtype), geometry.t.to(dtype), geometry.log_inverse_depth.to(dtype)
+    zoom = torch.zeros(num_zoom, dtype=dtype)
+    if num_zoom and geometry.log_zoom_knots is not None:
+        zoom = geometry.log_zoom_knots.to(dtype).clone()
 
-    def evaluate(R, t, rho, jacobian=False):
+    def evaluate(R, t, rho, zoom, jacobian=False):
+        per_frame = basis @ zoom if num_zoom else None
         return observation_residuals(
             R[frame],
             t[frame],
@@ -401,43 +518,50 @@ def bundle_adjust(
             float(focal),
             centre,
             jacobian,
+            per_frame[frame] if num_zoom else None,
+            per_frame[ref_frame] if num_zoom else None,
         )
 
-    residuals = evaluate(R, t, rho)
+    residuals = evaluate(R, t, rho, zoom)
     cost = _robust_cost(residuals, robust_px)
     damping = 1e-3
     taken = 0
     for _ in range(iterations):
         taken += 1
-        residuals, J = evaluate(R, t, rho, jacobian=True)
-        J = J * used[:, None, :]
+        residuals, J = evaluate(R, t, rho, zoom, jacobian=True)
         weight = 1 / torch.sqrt(1 + (residuals**2).sum(-1) / robust_px**2)
-        J_pose, J_point = J[..., :12], J[..., 12]
+        J_pose, J_point = J[..., :12] * used[:, None, :], J[..., 12]
+        if num_zoom:
+            # a knot moves every frame its basis covers: the observing and the reference one
+            J_zoom = (
+                J[..., 13:14] * basis[frame][:, None] + J[..., 14:15] * basis[ref_frame][:, None]
+            )
+            J_pose = torch.cat([J_pose, J_zoom], -1)
         # the normal equations; each track has one unknown, seen by its observations only, so
         # the points' block is diagonal and is eliminated (Schur complement on the poses)
         pose_blocks = torch.einsum("mki,mkj->mij", J_pose, J_pose) * weight[:, None, None]
-        H_poses = torch.zeros(num_pose + 1, num_pose + 1, dtype=dtype)
+        H_poses = torch.zeros(spare + 1, spare + 1, dtype=dtype)
         H_poses.index_put_(
             (
-                pose_cols[:, :, None].expand(-1, 12, 12).reshape(-1),
-                pose_cols[:, None, :].expand(-1, 12, 12).reshape(-1),
+                global_cols[:, :, None].expand(-1, width, width).reshape(-1),
+                global_cols[:, None, :].expand(-1, width, width).reshape(-1),
             ),
             pose_blocks.reshape(-1),
             accumulate=True,
         )
-        H_cross = torch.zeros(num_pose + 1, num_tracks, dtype=dtype)
+        H_cross = torch.zeros(spare + 1, num_tracks, dtype=dtype)
         cross_blocks = torch.einsum("mki,mk->mi", J_pose, J_point) * weight[:, None]
         H_cross.index_put_(
-            (pose_cols.reshape(-1), track[:, None].expand(-1, 12).reshape(-1)),
+            (global_cols.reshape(-1), track[:, None].expand(-1, width).reshape(-1)),
             cross_blocks.reshape(-1),
             accumulate=True,
         )
         H_points = torch.zeros(num_tracks, dtype=dtype).index_add_(
             0, track, (J_point**2).sum(-1) * weight
         )
-        g_poses = torch.zeros(num_pose + 1, dtype=dtype).index_add_(
+        g_poses = torch.zeros(spare + 1, dtype=dtype).index_add_(
             0,
-            pose_cols.reshape(-1),
+            global_cols.reshape(-1),
             (torch.einsum("mki,mk->mi", J_pose, residuals) * weight[:, None]).reshape(-1),
         )
         g_points = torch.zeros(num_tracks, dtype=dtype).index_add_(
@@ -445,10 +569,14 @@ def bundle_adjust(
         )
         # the last row and column collect frame 0's (held) columns: dropped
         H_poses, H_cross, g_poses = H_poses[:-1, :-1], H_cross[:-1], g_poses[:-1]
+        point_scale = H_points.median()
         accepted = False
         for _ in range(10):
             A = H_poses + torch.diag(damping * torch.diagonal(H_poses).clamp_min(1e-9) + 1e-9)
-            D = H_points * (1 + damping) + 1e-9
+            # points whose depth ran off to infinity have no curvature left (their views no
+            # longer move them): Marquardt's damping, proportional to it, would leave their
+            # steps unbounded (NaN), so a share of the median point's curvature is added
+            D = H_points * (1 + damping) + damping * point_scale + 1e-9
             reduced = A - (H_cross / D) @ H_cross.T
             pose_update = -torch.linalg.solve(reduced, g_poses - H_cross @ (g_points / D))
             point_update = -(g_points + H_cross.T @ pose_update) / D
@@ -457,19 +585,22 @@ def bundle_adjust(
             R_new, t_new = R.clone(), t.clone()
             R_new[1:] = axis_angle_to_rotation_matrix(pose_step[:, :3]) @ R[1:]
             t_new[1:] = t[1:] + pose_step[:, 3:]
-            rho_new = rho + step[num_pose:]
-            new_residuals = evaluate(R_new, t_new, rho_new)
+            zoom_new = zoom + step[num_pose:spare]
+            rho_new = rho + step[spare:]
+            new_residuals = evaluate(R_new, t_new, rho_new, zoom_new)
             new_cost = _robust_cost(new_residuals, robust_px)
             if new_cost < cost:
                 decrease = (cost - new_cost) / max(cost, 1e-30)
-                R, t, rho, residuals, cost = R_new, t_new, rho_new, new_residuals, new_cost
+                R, t, rho, zoom = R_new, t_new, rho_new, zoom_new
+                residuals, cost = new_residuals, new_cost
                 damping = max(damping / 3, 1e-7)
                 accepted = True
                 break
             damping *= 4
         if not accepted or decrease < 1e-7:
             break
-    return BundleFit(TrackGeometry(R, t, rho), cost, residuals.norm(dim=-1), taken)
+    geometry = TrackGeometry(R, t, rho, zoom if num_zoom else None)
+    return BundleFit(geometry, cost, residuals.norm(dim=-1), taken)
 
 
 @dataclass
@@ -508,11 +639,17 @@ class TrackCalibration:
     rms_px: float
     message: str = ""
     num_frames: int = 0
+    # (num_frames,) each frame's log focal relative to frame 0's (a fitted zoom); None: one
+    # focal for every frame
+    log_zoom_per_frame: Tensor | None = None
 
     @property
     def focal_per_frame(self) -> Tensor:
-        """(num_frames,) the focal of every frame fitted: one camera, the same for each."""
-        return torch.full((self.num_frames,), self.focal)
+        """(num_frames,) the focal of every frame fitted: ``focal`` is frame 0's, the zoom
+        profile (``zoom_knots``) moves the others; without one, the same for each."""
+        if self.log_zoom_per_frame is None:
+            return torch.full((self.num_frames,), self.focal)
+        return self.focal * torch.exp(self.log_zoom_per_frame.double())
 
     def to_dict(self) -> dict:
         from endosfm3d.metrics import intrinsics_dict
@@ -534,6 +671,7 @@ class TrackCalibration:
             "rms_px": self.rms_px,
             "message": self.message,
             "num_frames": self.num_frames,
+            "focal_per_frame": self.focal_per_frame.tolist(),
         }
 
 
@@ -569,6 +707,7 @@ def focal_profile(
     max_tolerance: float = DEFAULT_MAX_TOLERANCE,
     num_outliers: int = 0,
     progress=None,
+    zoom_basis: Tensor | None = None,
 ) -> TrackCalibration:
     """The bundle adjustment's cost over a log grid of focals about ``initial_focal``.
 
@@ -604,6 +743,8 @@ def focal_profile(
         refine: place the minimum by the two finer parabolas (else by the grid's alone).
         num_outliers: recorded in the result (observations dropped before).
         progress: an optional callable ``progress(done, total)`` called per fit.
+        zoom_basis: (N, J) a zoom profile fitted at every focal (:func:`bundle_adjust`'s);
+            the profile's focal is then frame 0's.
     """
     steps = round(search_octaves * steps_per_octave)
     if steps < 1:
@@ -628,14 +769,18 @@ def focal_profile(
 
     cold: dict[int, BundleFit] = {}
     for k in cold_grid:
-        cold[k] = bundle_adjust(tracks, start(focal_of(k)), focal_of(k), centre, iterations)
+        cold[k] = bundle_adjust(
+            tracks, start(focal_of(k)), focal_of(k), centre, iterations, zoom_basis=zoom_basis
+        )
         report()
     best = min(cold, key=lambda k: cold[k].cost)
     fits: dict[int, BundleFit] = {best: cold[best]}
     for direction in (range(best + 1, steps + 1), range(best - 1, -steps - 1, -1)):
         previous = fits[best]
         for k in direction:
-            fit = bundle_adjust(tracks, previous.geometry, focal_of(k), centre, iterations)
+            fit = bundle_adjust(
+                tracks, previous.geometry, focal_of(k), centre, iterations, zoom_basis=zoom_basis
+            )
             if k in cold and cold[k].cost < fit.cost:
                 fit = cold[k]
             fits[k] = previous = fit
@@ -644,6 +789,7 @@ def focal_profile(
     grid_log_focals = list(log_focals)
     cost = [fits[k].cost for k in grid]
     residual_errors = [fits[k].errors for k in grid]
+    zooms = [fits[k].geometry.log_zoom_knots for k in grid]
     log_focal, curvature, at_edge = _parabola_minimum(np.array(log_focals), np.array(cost))
     # the grid's steps are wide (7 %): the parabola through three of them misplaces a minimum
     # whose valley is not a parabola (the soft L1 is linear in large errors) by up to half a
@@ -654,15 +800,24 @@ def focal_profile(
             if min(abs(x - y) for y in log_focals) < 1e-9:
                 continue  # a focal already fitted (a vertex on a grid focal)
             nearest_k = grid[int(np.argmin([abs(x - y) for y in grid_log_focals]))]
-            fit = bundle_adjust(tracks, fits[nearest_k].geometry, math.exp(x), centre, iterations)
+            fit = bundle_adjust(
+                tracks,
+                fits[nearest_k].geometry,
+                math.exp(x),
+                centre,
+                iterations,
+                zoom_basis=zoom_basis,
+            )
             report()
             log_focals.append(x)
             cost.append(fit.cost)
             residual_errors.append(fit.errors)
+            zooms.append(fit.geometry.log_zoom_knots)
         order = np.argsort(log_focals)
         log_focals = [log_focals[i] for i in order]
         cost = [cost[i] for i in order]
         residual_errors = [residual_errors[i] for i in order]
+        zooms = [zooms[i] for i in order]
         near = np.abs(np.array(log_focals) - log_focal) <= fraction * step * 1.0001
         x_near, y_near = np.array(log_focals)[near], np.array(cost)[near]
         vertex, local_curvature, _ = _parabola_minimum(x_near, y_near)
@@ -710,6 +865,10 @@ def focal_profile(
         num_outliers=num_outliers,
         rms_px=float(residual_errors[nearest].pow(2).mean().sqrt()),
         message=message,
+        num_frames=tracks.num_frames,
+        log_zoom_per_frame=(
+            None if zoom_basis is None else (zoom_basis.double() @ zooms[nearest]).float()
+        ),
     )
 
 
@@ -720,6 +879,8 @@ def calibrate_from_tracks(
     outlier_px: float | None = DEFAULT_OUTLIER_PX,
     max_points: int = 300,
     max_track_length: int | None = DEFAULT_MAX_TRACK_LENGTH,
+    affine_template_px: int | None = DEFAULT_AFFINE_TEMPLATE_PX,
+    zoom_knots: int = 0,
     **profile_options,
 ) -> TrackCalibration:
     """Fit one video's focal length on feature tracks (see the module's docstring).
@@ -736,6 +897,12 @@ def calibrate_from_tracks(
             keeps every one and runs the full profile alone.
         max_points, max_track_length: live tracks kept per frame, and the frames a track
             may span (:func:`track_features`'s ``max_points`` and ``max_length``).
+        affine_template_px: :func:`track_features`'s (None: translation steps only).
+        zoom_knots: 0 (one focal for the video) or K >= 2: a zoom, frame k's log focal
+            relative to frame 0's piecewise linear between K evenly spaced knots
+            (:func:`endosfm3d.calibration.zoom_profile_basis`, frame 0's knot held at zero),
+            fitted in every bundle adjustment; ``focal`` is then frame 0's and
+            ``focal_per_frame`` every frame's.
         profile_options: keywords of :func:`focal_profile` (``search_octaves``, ...).
     """
     if frames.ndim != 4 or frames.shape[1] != 3:
@@ -759,11 +926,19 @@ def calibrate_from_tracks(
     depths = torch.where(valid, depths, medians[:, None, None])
     if not (initial_focal > 0 and math.isfinite(initial_focal)):
         raise ValueError(f"initial_focal must be a positive number of pixels, got {initial_focal}")
+    check_zoom_knots(zoom_knots, "zoom_knots", n)
+    # frame 0's knot is the profile's focal: its column dropped
+    zoom_basis = zoom_profile_basis(n, zoom_knots)[:, 1:].double() if zoom_knots else None
     centre = (width / 2 - 0.5, height / 2 - 0.5)  # OpenCV's pixel centres are at integers
     from endosfm3d.callbacks.images import to_uint8
 
     gray = [normalise_illumination(cv2.cvtColor(to_uint8(f), cv2.COLOR_RGB2GRAY)) for f in frames]
-    tracks = track_features(gray, max_points=max_points, max_length=max_track_length)
+    tracks = track_features(
+        gray,
+        max_points=max_points,
+        max_length=max_track_length,
+        affine_template_px=affine_template_px,
+    )
     if tracks.num_tracks < MIN_TRACKS:
         raise ValueError(
             f"only {tracks.num_tracks} feature tracks of 3 frames or more in {n} frames "
@@ -783,10 +958,15 @@ def calibrate_from_tracks(
             lambda focal: initial_geometry(tracks, depths, focal, centre),
             initial_focal,
             centre,
+            zoom_basis=zoom_basis,
             **coarse,
         )
         fit = bundle_adjust(
-            tracks, initial_geometry(tracks, depths, first.focal, centre), first.focal, centre
+            tracks,
+            initial_geometry(tracks, depths, first.focal, centre),
+            first.focal,
+            centre,
+            zoom_basis=zoom_basis,
         )
         keep = np.ones(len(tracks.track), bool)
         keep[tracks.non_references()] = (fit.errors < outlier_px).numpy()
@@ -798,6 +978,7 @@ def calibrate_from_tracks(
         initial_focal,
         centre,
         num_outliers=num_outliers,
+        zoom_basis=zoom_basis,
         **profile_options,
     )
     return replace(profile, num_frames=n)

@@ -323,9 +323,9 @@ def test_the_colmap_check_without_pycolmap_is_refused_before_any_work(
 
 def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
     """calibration_method=tracks: the bundle adjustment over the video's tracks, started from
-    the model's depth, gives the focal; its verdict decides that the fit is used. (24 frames,
-    a loose bound: measured +8.0 % from 0.75x on these frames; 40 frames give +2.9 %,
-    tests/test_track_calibration.py, marked slow.)"""
+    the model's depth, gives the focal within 2 % and within its own tolerance; its verdict
+    decides that the fit is used. (24 frames from 0.75x: measured +0.48 % at a tolerance of
+    2.3 %; +8.0 % before the affine tracks, README "Affine tracks".)"""
     sequence = render_clean("colon", "rotating", seed=12, frames=24, size=(128, 160))
     source = _png_video(tmp_path / "frames", sequence)
     true = float(sequence.intrinsics[0, 0, 0])
@@ -341,7 +341,8 @@ def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
     assert calibration["initial_focal"] == pytest.approx(learned * 160, rel=1e-5)
     assert calibration["determined"] and intrinsics["source"] == "calibrated"
     assert intrinsics["K"]["fx"] == pytest.approx(calibration["focal"], rel=1e-5)
-    assert intrinsics["K"]["fx"] == pytest.approx(true, rel=0.1)
+    assert intrinsics["K"]["fx"] == pytest.approx(true, rel=0.02)
+    assert abs(100 * (intrinsics["K"]["fx"] / true - 1)) <= calibration["focal_tolerance"]
     assert "determined by the video's feature tracks" in caplog.text
     # the fit served this video only
     assert float(predictor.model.camera.log_focal.detach().exp().mean()) == pytest.approx(learned)

@@ -65,6 +65,7 @@ import torch.nn.functional as F
 from torch import Tensor
 
 from endosfm3d.calibration import (
+    CALIBRATION_METHODS,
     MOTION_REFINEMENT,
     TEST_TIME_UNEXPLAINED_FRACTION,
     IdentifiabilityReport,
@@ -155,7 +156,9 @@ class ReconstructOptions:
             video; the fit is recorded, not used) or "use" the fit anyway.
         calibration_zoom_knots: a zooming video's per-frame focal (``intrinsics.json``): 0
             takes the zoom head's relative zoom (none without one), K >= 2 also fits a
-            piecewise-linear correction between K knots (``calibrate_video(zoom_knots=)``).
+            piecewise-linear correction between K knots (``calibrate_video(zoom_knots=)``);
+            with ``calibration_method=tracks``, K >= 2 fits a piecewise-linear zoom between K
+            knots in the tracks' bundle adjustment (``calibrate_from_tracks(zoom_knots=)``).
         calibration_fit_depth_contrast: also fit one contrast exponent of the depth
             (``calibrate_video(fit_depth_contrast=)``), for a depth net whose depth is
             compressed or exaggerated about the right median. It serves the focal fit only
@@ -316,7 +319,6 @@ def with_depth_range(options: ReconstructOptions, predictor) -> ReconstructOptio
 
 
 CALIBRATION_UNDETERMINED = ("keep", "use")
-CALIBRATION_METHODS = ("photometric", "tracks")
 
 
 def check_options(
@@ -458,7 +460,10 @@ def reconstruct(
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
             if options.calibration_method == "tracks":
                 calibration = predictor.calibrate_from_tracks(
-                    frames, options.calibration_initial_focal, options.batch_size
+                    frames,
+                    options.calibration_initial_focal,
+                    options.batch_size,
+                    zoom_knots=options.calibration_zoom_knots,
                 )
                 (log.info if calibration.determined else log.warning)(
                     "%s: %s", source.path, calibration.message

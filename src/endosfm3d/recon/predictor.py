@@ -119,7 +119,11 @@ class NetworkPredictor:
         return calibrate_video(self.model, frames.to(self.device), start, **fit_options)
 
     def calibrate_from_tracks(
-        self, frames: Tensor, initial_focal: str | float = "learned", batch_size: int = 8
+        self,
+        frames: Tensor,
+        initial_focal: str | float = "learned",
+        batch_size: int = 8,
+        **fit_options,
     ):
         """Fit this video's focal length on feature tracks, the model's depth as the start
         (:func:`endosfm3d.track_calibration.calibrate_from_tracks`); :meth:`use_calibration`
@@ -129,6 +133,9 @@ class NetworkPredictor:
             frames: (N, 3, H, W) consecutive frames at the network's input size.
             initial_focal: as :meth:`calibrate`'s.
             batch_size: frames per depth-network call.
+            fit_options: keywords of
+                :func:`~endosfm3d.track_calibration.calibrate_from_tracks` (``zoom_knots``,
+                ...), passed on as they are.
 
         Returns:
             the :class:`~endosfm3d.track_calibration.TrackCalibration`.
@@ -142,7 +149,7 @@ class NetworkPredictor:
             depths = torch.cat(
                 [self.depth(frames[i : i + batch_size]) for i in range(0, len(frames), batch_size)]
             )
-        return calibrate_from_tracks(frames, depths, start * frames.shape[-1])
+        return calibrate_from_tracks(frames, depths, start * frames.shape[-1], **fit_options)
 
     def use_calibration(self, fit, width: int) -> None:
         """Every camera of the model is set to the fit's focal length (in memory only;
