@@ -2,6 +2,7 @@
 metric names eval, validation and the table share."""
 
 import json
+import math
 import os
 import re
 import shlex
@@ -390,6 +391,46 @@ def test_an_unusable_trajectory_intrinsics_is_refused_before_any_scoring(
     with pytest.raises(ValueError, match=message):
         evaluate(cfg)
     assert not (tmp_path / "metrics.json").exists()
+
+
+def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_path):
+    """eval.calibration.method=tracks: a learnable camera's test-time calibration is the
+    feature-track fit on the depth network's depth, the one calibrate_from_tracks gives on the
+    same frames (the tolerance its own, no frame pairs to spread); an unknown method is
+    refused with the key."""
+    from hydra.utils import instantiate
+
+    from endosfm3d.eval import trajectory_frames
+    from endosfm3d.track_calibration import calibrate_from_tracks
+
+    torch.manual_seed(0)
+    model, path = _untrained_checkpoint("global", tmp_path)
+    overrides = [f"ckpt_path={path}", "eval.calibration.initial_focal=0.6"]
+    results = evaluate(
+        _external_cfg(
+            checkpoint, tmp_path / "tracks", [*overrides, "eval.calibration.method=tracks"]
+        )
+    )
+    ((name, info),) = results["details"]["intrinsics"].items()
+    assert info["calibration"]["method"].startswith("feature tracks")
+    model.eval()
+    datamodule = instantiate(_external_cfg(checkpoint, tmp_path, []).data)
+    datamodule.setup("test")
+    (trajectory,) = datamodule.trajectories()
+    frames, _ = trajectory_frames(trajectory, torch.device("cpu"))
+    with torch.no_grad():
+        depths = model.predict_depth(frames)[1][0]
+    direct = calibrate_from_tracks(frames, depths, 0.6 * frames.shape[-1])
+    assert info["calibration"]["focal"] == pytest.approx(direct.focal, rel=1e-6)
+    metrics = results["intrinsics"][name]
+    assert metrics["focal_tolerance"] == pytest.approx(direct.focal_tolerance, rel=1e-6)
+    assert math.isnan(metrics["focal_pair_spread"])
+    with pytest.raises(ValueError, match="eval.calibration.method='bundle'"):
+        evaluate(
+            _external_cfg(
+                checkpoint, tmp_path / "bad", [*overrides, "eval.calibration.method=bundle"]
+            )
+        )
 
 
 def test_trajectory_intrinsics_calibrated_scores_the_trajectory_at_the_reported_focal(

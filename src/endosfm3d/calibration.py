@@ -66,6 +66,9 @@ MOTION_REFINEMENT = MotionRefinement(levels=(3, 2, 1, 0))
 # 3.9 / 4.0 / 3.5 -> 2.3 / 2.2 / 1.8 %, the zooming videos' too (README, "Pixels no focal
 # explains"). The training's calibration rounds keep every pixel: there it did not help.
 TEST_TIME_UNEXPLAINED_FRACTION = 0.3
+# The test-time tools' fits of a video's camera: "photometric" (calibrate_video, frame pairs)
+# or "tracks" (endosfm3d.track_calibration.calibrate_from_tracks, a bundle adjustment)
+CALIBRATION_METHODS = ("photometric", "tracks")
 
 
 @dataclass

@@ -29,6 +29,7 @@ disparities with ``ext_depth_kind=disp``; every value finite and > 0) and
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -261,9 +262,12 @@ def calibrate_trajectory(
     model: SfMLitModule, frames: torch.Tensor, ev: DictConfig
 ) -> tuple[VideoCalibration, float]:
     """The test-time calibration of a learnable camera on one trajectory's frames
-    (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`),
+    (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`;
+    with ``eval.calibration.method=tracks``
+    :func:`endosfm3d.track_calibration.calibrate_from_tracks` on the depth network's depth),
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
     from endosfm3d.calibration import (
+        CALIBRATION_METHODS,
         MOTION_REFINEMENT,
         TEST_TIME_UNEXPLAINED_FRACTION,
         calibrate_video,
@@ -275,6 +279,25 @@ def calibrate_trajectory(
     )
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
+    method = ev.calibration.get("method", "photometric")
+    if method not in CALIBRATION_METHODS:
+        raise ValueError(
+            f"eval.calibration.method={method!r}; expected one of {CALIBRATION_METHODS}"
+        )
+    if method == "tracks":
+        from endosfm3d.track_calibration import calibrate_from_tracks
+
+        with torch.no_grad():
+            depths = torch.cat(
+                [
+                    model.predict_depth(frames[i : i + ev.batch_size])[1][0]
+                    for i in range(0, len(frames), ev.batch_size)
+                ]
+            )
+        fit = calibrate_from_tracks(
+            frames, depths, start * frames.shape[-1], zoom_knots=ev.calibration.get("zoom_knots", 0)
+        )
+        return fit, start
     gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")
     unexplained = check_unexplained_fraction(
         ev.calibration.get("unexplained_fraction", TEST_TIME_UNEXPLAINED_FRACTION),
@@ -365,9 +388,11 @@ def evaluate_intrinsics(
         K_start = make_intrinsics(
             *(torch.tensor(v) for v in (start * width, start * width, width / 2, height / 2))
         )
+        # a track fit has its own tolerance and no frame pairs to disagree
+        report = getattr(fit, "identifiability", None)
         metrics = {
-            "focal_tolerance": fit.identifiability.focal_tolerance,
-            "focal_pair_spread": fit.identifiability.pair_spread,
+            "focal_tolerance": fit.focal_tolerance if report is None else report.focal_tolerance,
+            "focal_pair_spread": math.nan if report is None else report.pair_spread,
         }
     else:
         K_frames = torch.cat([K_pred, K_pred[-1:]])
