@@ -32,8 +32,8 @@ eval:
     initial_focal: learned
     # "photometric" (calibrate_video: the frame pairs, the options below) or "tracks"
     # (endosfm3d.track_calibration.calibrate_from_tracks: a bundle adjustment over feature
-    # tracks from the depth network's depth; of the options below only zoom_knots applies;
-    # README, "Affine tracks")
+    # tracks from the depth network's depth; of the options below only zoom_knots applies,
+    # and there 0 fits one focal without reading a zoom head; README, "Affine tracks")
     method: photometric
     # a zooming video's per-frame focal: 0 takes the zoom head's relative zoom as it is; K >= 2
     # also fits a correction of that profile, piecewise linear between K knots

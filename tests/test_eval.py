@@ -396,8 +396,8 @@ def test_an_unusable_trajectory_intrinsics_is_refused_before_any_scoring(
 def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_path):
     """eval.calibration.method=tracks: a learnable camera's test-time calibration is the
     feature-track fit on the depth network's depth, the one calibrate_from_tracks gives on the
-    same frames (the tolerance its own, no frame pairs to spread); an unknown method is
-    refused with the key."""
+    same frames with the same zoom knots (the tolerance its own, no frame pairs to spread); an
+    unknown method is refused with the key before any scoring, whatever the model."""
     from hydra.utils import instantiate
 
     from endosfm3d.eval import trajectory_frames
@@ -406,11 +406,8 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
     torch.manual_seed(0)
     model, path = _untrained_checkpoint("global", tmp_path)
     overrides = [f"ckpt_path={path}", "eval.calibration.initial_focal=0.6"]
-    results = evaluate(
-        _external_cfg(
-            checkpoint, tmp_path / "tracks", [*overrides, "eval.calibration.method=tracks"]
-        )
-    )
+    tracks = ["eval.calibration.method=tracks", "eval.calibration.zoom_knots=2"]
+    results = evaluate(_external_cfg(checkpoint, tmp_path / "tracks", [*overrides, *tracks]))
     ((name, info),) = results["details"]["intrinsics"].items()
     assert info["calibration"]["method"].startswith("feature tracks")
     model.eval()
@@ -420,17 +417,21 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
     frames, _ = trajectory_frames(trajectory, torch.device("cpu"))
     with torch.no_grad():
         depths = model.predict_depth(frames)[1][0]
-    direct = calibrate_from_tracks(frames, depths, 0.6 * frames.shape[-1])
+    direct = calibrate_from_tracks(frames, depths, 0.6 * frames.shape[-1], zoom_knots=2)
     assert info["calibration"]["focal"] == pytest.approx(direct.focal, rel=1e-6)
+    assert info["calibration"]["focal_per_frame"] == pytest.approx(
+        direct.focal_per_frame.tolist(), rel=1e-6
+    )
     metrics = results["intrinsics"][name]
     assert metrics["focal_tolerance"] == pytest.approx(direct.focal_tolerance, rel=1e-6)
     assert math.isnan(metrics["focal_pair_spread"])
-    with pytest.raises(ValueError, match="eval.calibration.method='bundle'"):
-        evaluate(
-            _external_cfg(
-                checkpoint, tmp_path / "bad", [*overrides, "eval.calibration.method=bundle"]
-            )
-        )
+    # refused up front, also for a model without a learnable camera
+    fixed_ckpt, _ = checkpoint
+    for ckpt in (path, fixed_ckpt):
+        bad = [f"ckpt_path={ckpt}", "eval.calibration.method=bundle"]
+        with pytest.raises(ValueError, match="eval.calibration.method='bundle'"):
+            evaluate(_external_cfg(checkpoint, tmp_path / "bad", bad))
+        assert not (tmp_path / "bad" / "metrics.json").exists()
 
 
 def test_trajectory_intrinsics_calibrated_scores_the_trajectory_at_the_reported_focal(

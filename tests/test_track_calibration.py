@@ -358,7 +358,8 @@ def test_a_shading_that_moves_with_the_camera_is_normalised_away():
 def test_calibrate_from_tracks_follows_a_rendered_zoom():
     """24 rendered 128x160 frames of a rotating colon zooming by 17 %, the renderer's depth as
     the start, from 0.8x frame 0's focal, a 4-knot zoom: per frame within 3 % on average and
-    r >= 0.9 with the truth (the issue's zoom target), where one focal for all is not."""
+    r >= 0.9 with the truth (the issue's zoom target); one focal for every frame is off by
+    more than twice as much."""
     from torchmetrics.functional import pearson_corrcoef
 
     sequence = render_clean(
@@ -372,8 +373,10 @@ def test_calibrate_from_tracks_follows_a_rendered_zoom():
     error = 100 * (fit.focal_per_frame / true - 1).abs()
     assert float(error.mean()) < 3.0 and float(error.max()) < 5.0, error
     assert float(pearson_corrcoef(fit.focal_per_frame, true)) >= 0.9
-    one_focal = 100 * (fit.focal / true - 1).abs()
-    assert float(one_focal.max()) > 5.0
+    # the same fit with one focal for every frame
+    held = calibrate_from_tracks(sequence.images, sequence.depths, 0.8 * float(true[0]))
+    held_error = 100 * (held.focal_per_frame / true - 1).abs()
+    assert float(error.mean()) < 0.5 * float(held_error.mean())
 
 
 @pytest.mark.slow

@@ -66,6 +66,7 @@ from endosfm3d.train import CONFIG_DIR, write_metrics
 
 if TYPE_CHECKING:
     from endosfm3d.calibration import VideoCalibration
+    from endosfm3d.track_calibration import TrackCalibration
 
 log = logging.getLogger(__name__)
 
@@ -260,14 +261,13 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
 
 def calibrate_trajectory(
     model: SfMLitModule, frames: torch.Tensor, ev: DictConfig
-) -> tuple[VideoCalibration, float]:
+) -> tuple[VideoCalibration | TrackCalibration, float]:
     """The test-time calibration of a learnable camera on one trajectory's frames
     (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`;
     with ``eval.calibration.method=tracks``
     :func:`endosfm3d.track_calibration.calibrate_from_tracks` on the depth network's depth),
     and where it started (f / W, ``eval.calibration.initial_focal``)."""
     from endosfm3d.calibration import (
-        CALIBRATION_METHODS,
         MOTION_REFINEMENT,
         TEST_TIME_UNEXPLAINED_FRACTION,
         calibrate_video,
@@ -280,10 +280,7 @@ def calibrate_trajectory(
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
     method = ev.calibration.get("method", "photometric")
-    if method not in CALIBRATION_METHODS:
-        raise ValueError(
-            f"eval.calibration.method={method!r}; expected one of {CALIBRATION_METHODS}"
-        )
+    check_calibration_method(method)
     if method == "tracks":
         from endosfm3d.track_calibration import calibrate_from_tracks
 
@@ -328,10 +325,11 @@ def calibrate_trajectory(
     return fit, start
 
 
-def calibrated_intrinsics(fit: VideoCalibration) -> torch.Tensor:
+def calibrated_intrinsics(fit: VideoCalibration | TrackCalibration) -> torch.Tensor:
     """(N, 3, 3) the K of every frame of a calibrated video: the fitted K with its per-frame
     focal length (the zoom head's relative zoom integrated along the video, with
-    ``eval.calibration.zoom_knots`` the fitted profile), aspect kept."""
+    ``eval.calibration.zoom_knots`` the fitted profile; a track fit's zoom profile, or its one
+    focal), aspect kept."""
     K_frames = fit.K.expand(len(fit.focal_per_frame), 3, 3).clone()
     fx, fy = intrinsics_parameters(fit.K)[:2]
     K_frames[:, 0, 0] = fit.focal_per_frame
@@ -345,15 +343,16 @@ def evaluate_intrinsics(
     K_pred: torch.Tensor,
     ev: DictConfig,
     views: tuple[torch.Tensor, torch.Tensor],
-    calibration: tuple[VideoCalibration, float] | None = None,
+    calibration: tuple[VideoCalibration | TrackCalibration, float] | None = None,
 ) -> tuple[dict[str, float], dict]:
     """The intrinsics metrics of one test trajectory, for a model that estimates K.
 
     A per-pair head (``intrinsics=predicted``) is scored on its predictions for the
     trajectory's pairs; a learnable camera (``intrinsics=global``) is scored on its
     calibration on the trajectory itself with the networks frozen (``calibration``, from
-    :func:`calibrate_trajectory`: :func:`endosfm3d.calibration.calibrate_video`,
-    from ``eval.calibration.initial_focal``), as a new video would be.
+    :func:`calibrate_trajectory`: :func:`endosfm3d.calibration.calibrate_video`, or the
+    feature-track fit with ``eval.calibration.method=tracks``, from
+    ``eval.calibration.initial_focal``), as a new video would be.
 
     Returns:
         metrics: on a trajectory with one true K, ``fx_err`` .. ``cy_err`` (% error of the
@@ -362,9 +361,10 @@ def evaluate_intrinsics(
         calibration's start); on a zooming trajectory, ``fx_corr``, ``fy_corr`` (Pearson r
         of the per-frame focal with the truth) and ``fx_err``, ``fy_err`` (mean per-frame %
         error). A calibrated camera adds ``focal_tolerance`` (%, see
-        :func:`endosfm3d.calibration.focal_identifiability`) and ``focal_pair_spread`` (%,
-        how far the frame pairs' own focal lengths disagree, see
-        :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`).
+        :func:`endosfm3d.calibration.focal_identifiability`; a track fit's own) and
+        ``focal_pair_spread`` (%, how far the frame pairs' own focal lengths disagree, see
+        :meth:`endosfm3d.calibration.IdentifiabilityReport.with_pair_fits`; NaN for a track
+        fit).
         details: the estimate, the truth and the calibration's report.
 
     Args:
@@ -464,6 +464,7 @@ def evaluate(cfg: DictConfig) -> dict:
         )
     trajectory_intrinsics = cfg.eval.get("trajectory_intrinsics", "model")
     check_trajectory_intrinsics(trajectory_intrinsics, model)
+    check_calibration_method(cfg.eval.calibration.get("method", "photometric"))
     device = "cuda" if torch.cuda.is_available() and cfg.get("device", "auto") != "cpu" else "cpu"
     if model is not None:
         model.to(device)
@@ -541,6 +542,17 @@ def evaluate(cfg: DictConfig) -> dict:
 
 
 TRAJECTORY_INTRINSICS = ("model", "calibrated", "truth")
+
+
+def check_calibration_method(method: str) -> None:
+    """``eval.calibration.method``: one of :data:`endosfm3d.calibration.CALIBRATION_METHODS`
+    (checked before any scoring, whatever the model)."""
+    from endosfm3d.calibration import CALIBRATION_METHODS
+
+    if method not in CALIBRATION_METHODS:
+        raise ValueError(
+            f"eval.calibration.method={method!r}; expected one of {CALIBRATION_METHODS}"
+        )
 
 
 def check_trajectory_intrinsics(choice: str, model: SfMLitModule | None) -> None:

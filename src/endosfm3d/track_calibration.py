@@ -608,8 +608,10 @@ class TrackCalibration:
     """The focal length a video's feature tracks determine.
 
     Attributes:
-        K: (3, 3) intrinsics at the best focal (square pixels, centred), pixels of the frames.
-        focal: the best focal length (px): the profile's minimum, placed by a parabola.
+        K: (3, 3) intrinsics at the best focal (square pixels, centred), pixels of the frames;
+            with a zoom profile, frame 0's.
+        focal: the best focal length (px): the profile's minimum, placed by a parabola; with
+            a zoom profile, frame 0's (``focal_per_frame`` has every frame's).
         initial_focal: where the search started (px).
         profile: (focal px, robust cost) of every focal of the search.
         focal_tolerance: the focal error (%) at which the profile's cost rises by
@@ -639,8 +641,8 @@ class TrackCalibration:
     rms_px: float
     message: str = ""
     num_frames: int = 0
-    # (num_frames,) each frame's log focal relative to frame 0's (a fitted zoom); None: one
-    # focal for every frame
+    # (num_frames,) each frame's log focal relative to frame 0's (a fitted zoom profile, from
+    # the fit of the profile nearest the best focal); None: one focal for every frame
     log_zoom_per_frame: Tensor | None = None
 
     @property
@@ -648,7 +650,7 @@ class TrackCalibration:
         """(num_frames,) the focal of every frame fitted: ``focal`` is frame 0's, the zoom
         profile (``zoom_knots``) moves the others; without one, the same for each."""
         if self.log_zoom_per_frame is None:
-            return torch.full((self.num_frames,), self.focal)
+            return torch.full((self.num_frames,), self.focal, dtype=torch.float64)
         return self.focal * torch.exp(self.log_zoom_per_frame.double())
 
     def to_dict(self) -> dict:

@@ -157,8 +157,11 @@ class ReconstructOptions:
         calibration_zoom_knots: a zooming video's per-frame focal (``intrinsics.json``): 0
             takes the zoom head's relative zoom (none without one), K >= 2 also fits a
             piecewise-linear correction between K knots (``calibrate_video(zoom_knots=)``);
-            with ``calibration_method=tracks``, K >= 2 fits a piecewise-linear zoom between K
-            knots in the tracks' bundle adjustment (``calibrate_from_tracks(zoom_knots=)``).
+            with ``calibration_method=tracks``, 0 fits one focal (no zoom head is read) and
+            K >= 2 a piecewise-linear zoom between K knots in the tracks' bundle adjustment
+            (``calibrate_from_tracks(zoom_knots=)``), relative to the calibration's first
+            frame; that per-frame focal is recorded, not applied: the reconstruction uses the
+            fit's one K (the first calibration frame's).
         calibration_fit_depth_contrast: also fit one contrast exponent of the depth
             (``calibrate_video(fit_depth_contrast=)``), for a depth net whose depth is
             compressed or exaggerated about the right median. It serves the focal fit only
