@@ -35,6 +35,8 @@ eval:
     # tracks from the depth network's depth; of the options below only zoom_knots applies,
     # and there 0 fits one focal without reading a zoom head; README, "Affine tracks")
     method: photometric
+    # with method=tracks: also fit the principal point (one per video, from the image centre)
+    fit_principal_point: false
     # a zooming video's per-frame focal: 0 takes the zoom head's relative zoom as it is; K >= 2
     # also fits a correction of that profile, piecewise linear between K knots
     # (endosfm3d.calibration.calibrate_video)

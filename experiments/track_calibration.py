@@ -103,6 +103,10 @@ def main(argv: list[str] | None = None) -> None:
                 "initial_focal": init,
                 "fx_err_init": 100 * (init * width / true - 1),
                 "fx_err": 100 * (fit.focal / true - 1),
+                # the principal point's error, % of W and H (0 where it is held at the centre
+                # and the truth is centred, as on the benchmark)
+                "cx_err": 100 * float(fit.K[0, 2] - K_true[0, 0, 2]) / width,
+                "cy_err": 100 * float(fit.K[1, 2] - K_true[0, 1, 2]) / frames.shape[-2],
                 "focal_tolerance": fit.focal_tolerance,
                 "determined": fit.determined,
                 "num_tracks": fit.num_tracks,
@@ -116,6 +120,8 @@ def main(argv: list[str] | None = None) -> None:
                 if args.zoom_knots
                 else ""
             )
+            if fit.principal_point is not None:
+                zoom += f", principal point {row['cx_err']:+.2f} / {row['cy_err']:+.2f} % of W / H"
             print(
                 f"{trajectory.name} from f/W {init}: error {row['fx_err']:+.2f} %{zoom} "
                 f"(tolerance {fit.focal_tolerance:.1f} %, "

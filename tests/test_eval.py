@@ -396,7 +396,8 @@ def test_an_unusable_trajectory_intrinsics_is_refused_before_any_scoring(
 def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_path):
     """eval.calibration.method=tracks: a learnable camera's test-time calibration is the
     feature-track fit on the depth network's depth, the one calibrate_from_tracks gives on the
-    same frames with the same zoom knots (the tolerance its own, no frame pairs to spread); an
+    same frames with the same zoom knots and principal point (the tolerance its own, no frame
+    pairs to spread); an
     unknown method is refused with the key before any scoring, whatever the model."""
     from hydra.utils import instantiate
 
@@ -406,7 +407,11 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
     torch.manual_seed(0)
     model, path = _untrained_checkpoint("global", tmp_path)
     overrides = [f"ckpt_path={path}", "eval.calibration.initial_focal=0.6"]
-    tracks = ["eval.calibration.method=tracks", "eval.calibration.zoom_knots=2"]
+    tracks = [
+        "eval.calibration.method=tracks",
+        "eval.calibration.zoom_knots=2",
+        "eval.calibration.fit_principal_point=true",
+    ]
     results = evaluate(_external_cfg(checkpoint, tmp_path / "tracks", [*overrides, *tracks]))
     ((name, info),) = results["details"]["intrinsics"].items()
     assert info["calibration"]["method"].startswith("feature tracks")
@@ -417,7 +422,12 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
     frames, _ = trajectory_frames(trajectory, torch.device("cpu"))
     with torch.no_grad():
         depths = model.predict_depth(frames)[1][0]
-    direct = calibrate_from_tracks(frames, depths, 0.6 * frames.shape[-1], zoom_knots=2)
+    direct = calibrate_from_tracks(
+        frames, depths, 0.6 * frames.shape[-1], zoom_knots=2, fit_principal_point=True
+    )
+    assert info["calibration"]["principal_point_fitted"]
+    assert info["calibration"]["K"]["cx"] == pytest.approx(float(direct.K[0, 2]), rel=1e-5)
+    assert info["calibration"]["K"]["cx"] != pytest.approx(40.0, abs=1e-4)  # moved off centre
     assert info["calibration"]["focal"] == pytest.approx(direct.focal, rel=1e-6)
     assert info["calibration"]["focal_per_frame"] == pytest.approx(
         direct.focal_per_frame.tolist(), rel=1e-6

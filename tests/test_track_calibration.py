@@ -35,19 +35,25 @@ def _rotation(axis_angle) -> np.ndarray:
 
 
 def exact_tracks(
-    motion: str, frames: int = 12, points: int = 150, seed: int = 0, log_zoom_end: float = 0.0
+    motion: str,
+    frames: int = 12,
+    points: int = 150,
+    seed: int = 0,
+    log_zoom_end: float = 0.0,
+    principal_point: tuple[float, float] = CENTRE,
 ):
     """Points on a bumpy surface 3-6 units ahead, seen by a camera that rotates and moves
     sideways (``"rotating"``) or only moves forward (``"forward"``); every point is tracked
     in the frames where it stays in view. With ``log_zoom_end``, frame k's focal is
-    ``FOCAL * exp(log_zoom_end * k / (frames - 1))`` (a zoom; frame 0 at FOCAL). Returns the
-    tracks and the true geometry."""
+    ``FOCAL * exp(log_zoom_end * k / (frames - 1))`` (a zoom; frame 0 at FOCAL); the camera's
+    principal point is ``principal_point`` (OpenCV pixels). Returns the tracks and the true
+    geometry."""
     rng = np.random.default_rng(seed)
     # at whole pixels, so that a depth map holds each point's depth exactly there
     pixels = rng.choice((WIDTH - 20) * (HEIGHT - 20), points, replace=False)
     uv0 = np.c_[pixels % (WIDTH - 20) + 10, pixels // (WIDTH - 20) + 10].astype(np.float64)
     depth = 4 + np.sin(uv0[:, 0] / 20) + 0.5 * rng.standard_normal(points).clip(-2, 2)
-    rays = np.c_[(uv0 - CENTRE) / FOCAL, np.ones(points)]
+    rays = np.c_[(uv0 - principal_point) / FOCAL, np.ones(points)]
     world = rays * depth[:, None]
     R, t = [], []
     for k in range(frames):
@@ -61,7 +67,7 @@ def exact_tracks(
     for k in range(frames):
         seen = world @ R[k].T + t[k]
         focal = FOCAL * np.exp(log_zoom_end * k / (frames - 1))
-        pixels = seen[:, :2] / seen[:, 2:] * focal + CENTRE
+        pixels = seen[:, :2] / seen[:, 2:] * focal + principal_point
         inside = (pixels >= 0).all(1) & (pixels[:, 0] < WIDTH) & (pixels[:, 1] < HEIGHT)
         inside &= seen[:, 2] > 0.5
         for j in np.flatnonzero(inside):
@@ -176,6 +182,23 @@ def test_the_analytic_jacobians_match_central_differences():
             zoomed(delta, log_zoom_obs, log_zoom_ref) - zoomed(-delta, log_zoom_obs, log_zoom_ref)
         ) / (2 * eps)
         assert torch.allclose(analytic_zoom[..., 13 + i], numeric, atol=1e-5, rtol=1e-5), i
+    # the principal point's two columns (after the zoom's)
+    _, with_centre = observation_residuals(
+        *inputs, FOCAL, CENTRE, True, log_zoom_obs, log_zoom_ref, centre_columns=True
+    )
+    assert with_centre.shape[-1] == 17
+    for i in range(2):
+        shifted = [list(CENTRE), list(CENTRE)]
+        shifted[0][i] += eps
+        shifted[1][i] -= eps
+        plus, minus = (
+            observation_residuals(
+                *inputs, FOCAL, tuple(c), log_zoom_obs=log_zoom_obs, log_zoom_ref=log_zoom_ref
+            )
+            for c in shifted
+        )
+        numeric = (plus - minus) / (2 * eps)
+        assert torch.allclose(with_centre[..., 15 + i], numeric, atol=1e-5, rtol=1e-5), i
 
 
 def test_bundle_adjustment_at_the_true_focal_returns_to_zero_reprojection_error():
@@ -215,6 +238,31 @@ def test_a_zoom_profile_is_fitted_with_the_geometry():
     assert float(held.errors.median()) > 0.1
     with pytest.raises(ValueError, match="row per frame"):
         bundle_adjust(tracks, start, FOCAL, CENTRE, zoom_basis=basis[:-1])
+
+
+def test_an_off_centre_principal_point_is_fitted_with_the_geometry():
+    """Exact tracks of a camera whose principal point is 6 px right and 4 px up of the image
+    centre: fitted from the centre, the bundle adjustment returns to zero error at the true
+    point; held at the centre it cannot; the profile finds the focal and the point."""
+    true_point = (CENTRE[0] + 6.0, CENTRE[1] - 4.0)
+    tracks, truth = exact_tracks("rotating", principal_point=true_point)
+    start = _perturbed(truth)
+    fit = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50, fit_centre=True)
+    assert float(fit.errors.max()) < 1e-3
+    assert fit.geometry.principal_point == pytest.approx(true_point, abs=1e-3)
+    held = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50)
+    assert float(held.errors.median()) > 0.005  # small: the point is weakly determined (0.014)
+    profile = focal_profile(
+        tracks,
+        lambda focal: initial_geometry(tracks, _exact_depths(tracks, truth), focal, CENTRE),
+        0.8 * FOCAL,
+        CENTRE,
+        fit_centre=True,
+    )
+    assert profile.focal == pytest.approx(FOCAL, rel=0.01)
+    assert profile.principal_point == pytest.approx(true_point, abs=0.5)
+    # K in continuous pixels: half a pixel on
+    assert float(profile.K[0, 2]) == pytest.approx(profile.principal_point[0] + 0.5, abs=1e-4)
 
 
 def test_the_profile_with_a_zoom_finds_every_frame_s_focal():

@@ -292,7 +292,14 @@ def calibrate_trajectory(
                 ]
             )
         fit = calibrate_from_tracks(
-            frames, depths, start * frames.shape[-1], zoom_knots=ev.calibration.get("zoom_knots", 0)
+            frames,
+            depths,
+            start * frames.shape[-1],
+            zoom_knots=ev.calibration.get("zoom_knots", 0),
+            fit_principal_point=check_flag(
+                ev.calibration.get("fit_principal_point", False),
+                "eval.calibration.fit_principal_point",
+            ),
         )
         return fit, start
     gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")

@@ -33,7 +33,8 @@ within it (README, "Affine tracks"); it is a curvature figure, not a statistical
 With ``zoom_knots``, every bundle adjustment also fits a zoom: each frame's log focal relative
 to frame 0's, piecewise linear between evenly spaced knots; the profile is then frame 0's.
 
-Square pixels and the image centre as principal point are assumed, as in the photometric fit.
+Square pixels are assumed, as in the photometric fit; the principal point is held at the image
+centre unless ``fit_principal_point`` fits it (one for the video) in every bundle adjustment.
 """
 
 from __future__ import annotations
@@ -271,6 +272,8 @@ class TrackGeometry:
     # the zoom profile's knots (J,): frame k's focal is the fit's focal times
     # exp(zoom_basis[k] @ log_zoom_knots) (bundle_adjust's zoom_basis); None: one focal
     log_zoom_knots: Tensor | None = None
+    # the fitted principal point (OpenCV pixels); None: held where the fit was told
+    principal_point: tuple[float, float] | None = None
 
 
 def _sample(depth: Tensor, uv: np.ndarray) -> np.ndarray:
@@ -372,6 +375,7 @@ def observation_residuals(
     jacobian: bool = False,
     log_zoom_obs: Tensor | None = None,
     log_zoom_ref: Tensor | None = None,
+    centre_columns: bool = False,
 ):
     """Reprojection errors (M, 2) of M observations: the point on the ray of ``uv_ref`` in
     the reference camera (``R_ref``, ``t_ref``) at inverse depth ``exp(log_inverse_depth)``,
@@ -382,7 +386,9 @@ def observation_residuals(
 
     With ``log_zoom_obs`` and ``log_zoom_ref`` (M,), the observing and the reference camera
     have the focals ``focal * exp(log_zoom_obs)`` and ``focal * exp(log_zoom_ref)`` (a
-    zoom), and the derivatives gain two columns, (M, 2, 15): with respect to each."""
+    zoom), and the derivatives gain two columns, (M, 2, 15): with respect to each. With
+    ``centre_columns``, two more follow: with respect to the principal point's x and y (one
+    for every camera)."""
     cx, cy = centre
     zooming = log_zoom_obs is not None
     focal_obs = focal * torch.exp(log_zoom_obs) if zooming else focal
@@ -403,7 +409,11 @@ def observation_residuals(
     z = seen[:, 2]
     image = torch.stack([seen[:, 0] / z, seen[:, 1] / z], -1)
     focal_column = focal_obs[:, None] if zooming else focal_obs
-    residuals = focal_column * image + torch.tensor([cx, cy], dtype=z.dtype) - uv_obs
+    residuals = (
+        focal_column * image
+        + torch.stack([torch.as_tensor(c, dtype=z.dtype) for c in centre])
+        - uv_obs
+    )
     if not jacobian:
         return residuals
     zero = torch.zeros_like(z)
@@ -428,6 +438,17 @@ def observation_residuals(
         d_ray = -in_ref * torch.tensor([1.0, 1.0, 0.0], dtype=z.dtype)
         d_zoom_ref = (projection @ (R_obs_ref_T @ d_ray[:, :, None]))[..., 0]
         jac = torch.cat([jac, d_zoom_obs[..., None], d_zoom_ref[..., None]], -1)
+    if centre_columns:
+        # the centre moves every projection by itself, and the reference ray against it
+        d_centre = []
+        for axis in range(2):
+            d_in_ref = torch.zeros_like(in_ref)
+            d_in_ref[:, axis] = -torch.exp(-log_inverse_depth) / focal_ref
+            d_seen = (R_obs_ref_T @ d_in_ref[:, :, None])[..., 0]
+            column = (projection @ d_seen[:, :, None])[..., 0]
+            column[:, axis] += 1.0
+            d_centre.append(column[..., None])
+        jac = torch.cat([jac, *d_centre], -1)
     return residuals, jac
 
 
@@ -456,6 +477,7 @@ def bundle_adjust(
     iterations: int = 30,
     robust_px: float = 1.0,
     zoom_basis: Tensor | None = None,
+    fit_centre: bool = False,
 ) -> BundleFit:
     """Levenberg-Marquardt on every pose but frame 0's and every track's inverse depth, the
     focal held, minimising the soft-L1 reprojection error (scale ``robust_px``) of every
@@ -463,7 +485,8 @@ def bundle_adjust(
 
     With ``zoom_basis`` (N, J), frame k's focal is ``focal * exp(zoom_basis[k] @ a)`` and
     the J zoom knots ``a`` are fitted too (from ``geometry.log_zoom_knots``, or zero); a zero
-    row 0 keeps ``focal`` frame 0's.
+    row 0 keeps ``focal`` frame 0's. With ``fit_centre``, the principal point (one for every
+    frame) is fitted too, from ``geometry.principal_point`` or ``centre``.
 
     Each track's one unknown is eliminated from the normal equations (Schur complement),
     which leaves a dense system in the 6 (N - 1) pose unknowns (and the J knots)."""
@@ -489,23 +512,30 @@ def bundle_adjust(
     basis = zoom_basis.to(dtype) if num_zoom else None
     pose_cols = torch.cat([pose_columns(frame), pose_columns(ref_frame)], 1)
     used = (pose_cols >= 0).to(dtype)
-    # frame 0's pose is held: its columns go to a spare row, dropped after assembly; the zoom
-    # knots' columns follow the poses'
-    spare = num_pose + num_zoom
+    # the camera's unknowns shared by all frames: the zoom knots, then the principal point
+    num_camera = num_zoom + (2 if fit_centre else 0)
+    # frame 0's pose is held: its columns go to a spare row, dropped after assembly; the
+    # camera's columns follow the poses'
+    spare = num_pose + num_camera
     global_cols = torch.cat(
         [
             torch.where(pose_cols >= 0, pose_cols, spare),
-            (num_pose + torch.arange(num_zoom)).expand(len(others), num_zoom),
+            (num_pose + torch.arange(num_camera)).expand(len(others), num_camera),
         ],
         1,
     )
-    width = 12 + num_zoom
+    width = 12 + num_camera
     R, t, rho = geometry.R.to(dtype), geometry.t.to(dtype), geometry.log_inverse_depth.to(dtype)
     zoom = torch.zeros(num_zoom, dtype=dtype)
     if num_zoom and geometry.log_zoom_knots is not None:
         zoom = geometry.log_zoom_knots.to(dtype).clone()
+    start_centre = geometry.principal_point if geometry.principal_point is not None else centre
+    camera = torch.cat(
+        [zoom, torch.as_tensor(start_centre, dtype=dtype) if fit_centre else zoom[:0]]
+    )
 
-    def evaluate(R, t, rho, zoom, jacobian=False):
+    def evaluate(R, t, rho, camera, jacobian=False):
+        zoom = camera[:num_zoom]
         per_frame = basis @ zoom if num_zoom else None
         return observation_residuals(
             R[frame],
@@ -516,19 +546,20 @@ def bundle_adjust(
             uv_ref,
             uv_obs,
             float(focal),
-            centre,
+            (camera[num_zoom], camera[num_zoom + 1]) if fit_centre else centre,
             jacobian,
             per_frame[frame] if num_zoom else None,
             per_frame[ref_frame] if num_zoom else None,
+            fit_centre,
         )
 
-    residuals = evaluate(R, t, rho, zoom)
+    residuals = evaluate(R, t, rho, camera)
     cost = _robust_cost(residuals, robust_px)
     damping = 1e-3
     taken = 0
     for _ in range(iterations):
         taken += 1
-        residuals, J = evaluate(R, t, rho, zoom, jacobian=True)
+        residuals, J = evaluate(R, t, rho, camera, jacobian=True)
         weight = 1 / torch.sqrt(1 + (residuals**2).sum(-1) / robust_px**2)
         J_pose, J_point = J[..., :12] * used[:, None, :], J[..., 12]
         if num_zoom:
@@ -537,6 +568,8 @@ def bundle_adjust(
                 J[..., 13:14] * basis[frame][:, None] + J[..., 14:15] * basis[ref_frame][:, None]
             )
             J_pose = torch.cat([J_pose, J_zoom], -1)
+        if fit_centre:
+            J_pose = torch.cat([J_pose, J[..., -2:]], -1)
         # the normal equations; each track has one unknown, seen by its observations only, so
         # the points' block is diagonal and is eliminated (Schur complement on the poses)
         pose_blocks = torch.einsum("mki,mkj->mij", J_pose, J_pose) * weight[:, None, None]
@@ -585,13 +618,13 @@ def bundle_adjust(
             R_new, t_new = R.clone(), t.clone()
             R_new[1:] = axis_angle_to_rotation_matrix(pose_step[:, :3]) @ R[1:]
             t_new[1:] = t[1:] + pose_step[:, 3:]
-            zoom_new = zoom + step[num_pose:spare]
+            camera_new = camera + step[num_pose:spare]
             rho_new = rho + step[spare:]
-            new_residuals = evaluate(R_new, t_new, rho_new, zoom_new)
+            new_residuals = evaluate(R_new, t_new, rho_new, camera_new)
             new_cost = _robust_cost(new_residuals, robust_px)
             if new_cost < cost:
                 decrease = (cost - new_cost) / max(cost, 1e-30)
-                R, t, rho, zoom = R_new, t_new, rho_new, zoom_new
+                R, t, rho, camera = R_new, t_new, rho_new, camera_new
                 residuals, cost = new_residuals, new_cost
                 damping = max(damping / 3, 1e-7)
                 accepted = True
@@ -599,7 +632,13 @@ def bundle_adjust(
             damping *= 4
         if not accepted or decrease < 1e-7:
             break
-    geometry = TrackGeometry(R, t, rho, zoom if num_zoom else None)
+    geometry = TrackGeometry(
+        R,
+        t,
+        rho,
+        camera[:num_zoom] if num_zoom else None,
+        (float(camera[num_zoom]), float(camera[num_zoom + 1])) if fit_centre else None,
+    )
     return BundleFit(geometry, cost, residuals.norm(dim=-1), taken)
 
 
@@ -608,7 +647,8 @@ class TrackCalibration:
     """The focal length a video's feature tracks determine.
 
     Attributes:
-        K: (3, 3) intrinsics at the best focal (square pixels, centred), pixels of the frames;
+        K: (3, 3) intrinsics at the best focal (square pixels; centred unless the principal point
+            was fitted), continuous pixels of the frames;
             with a zoom profile, frame 0's.
         focal: the best focal length (px): the profile's minimum, placed by a parabola; with
             a zoom profile, frame 0's (``focal_per_frame`` has every frame's).
@@ -644,6 +684,9 @@ class TrackCalibration:
     # (num_frames,) each frame's log focal relative to frame 0's (a fitted zoom profile, from
     # the fit of the profile nearest the best focal); None: one focal for every frame
     log_zoom_per_frame: Tensor | None = None
+    # the fitted principal point (OpenCV pixels: the project's continuous ones minus half a
+    # pixel; K holds the continuous one); None: held at the image centre
+    principal_point: tuple[float, float] | None = None
 
     @property
     def focal_per_frame(self) -> Tensor:
@@ -674,6 +717,7 @@ class TrackCalibration:
             "message": self.message,
             "num_frames": self.num_frames,
             "focal_per_frame": self.focal_per_frame.tolist(),
+            "principal_point_fitted": self.principal_point is not None,
         }
 
 
@@ -710,6 +754,7 @@ def focal_profile(
     num_outliers: int = 0,
     progress=None,
     zoom_basis: Tensor | None = None,
+    fit_centre: bool = False,
 ) -> TrackCalibration:
     """The bundle adjustment's cost over a log grid of focals about ``initial_focal``.
 
@@ -747,6 +792,7 @@ def focal_profile(
         progress: an optional callable ``progress(done, total)`` called per fit.
         zoom_basis: (N, J) a zoom profile fitted at every focal (:func:`bundle_adjust`'s);
             the profile's focal is then frame 0's.
+        fit_centre: the principal point fitted at every focal too (``centre`` its start).
     """
     steps = round(search_octaves * steps_per_octave)
     if steps < 1:
@@ -772,7 +818,13 @@ def focal_profile(
     cold: dict[int, BundleFit] = {}
     for k in cold_grid:
         cold[k] = bundle_adjust(
-            tracks, start(focal_of(k)), focal_of(k), centre, iterations, zoom_basis=zoom_basis
+            tracks,
+            start(focal_of(k)),
+            focal_of(k),
+            centre,
+            iterations,
+            zoom_basis=zoom_basis,
+            fit_centre=fit_centre,
         )
         report()
     best = min(cold, key=lambda k: cold[k].cost)
@@ -781,7 +833,13 @@ def focal_profile(
         previous = fits[best]
         for k in direction:
             fit = bundle_adjust(
-                tracks, previous.geometry, focal_of(k), centre, iterations, zoom_basis=zoom_basis
+                tracks,
+                previous.geometry,
+                focal_of(k),
+                centre,
+                iterations,
+                zoom_basis=zoom_basis,
+                fit_centre=fit_centre,
             )
             if k in cold and cold[k].cost < fit.cost:
                 fit = cold[k]
@@ -792,6 +850,7 @@ def focal_profile(
     cost = [fits[k].cost for k in grid]
     residual_errors = [fits[k].errors for k in grid]
     zooms = [fits[k].geometry.log_zoom_knots for k in grid]
+    centres = [fits[k].geometry.principal_point for k in grid]
     log_focal, curvature, at_edge = _parabola_minimum(np.array(log_focals), np.array(cost))
     # the grid's steps are wide (7 %): the parabola through three of them misplaces a minimum
     # whose valley is not a parabola (the soft L1 is linear in large errors) by up to half a
@@ -809,17 +868,20 @@ def focal_profile(
                 centre,
                 iterations,
                 zoom_basis=zoom_basis,
+                fit_centre=fit_centre,
             )
             report()
             log_focals.append(x)
             cost.append(fit.cost)
             residual_errors.append(fit.errors)
             zooms.append(fit.geometry.log_zoom_knots)
+            centres.append(fit.geometry.principal_point)
         order = np.argsort(log_focals)
         log_focals = [log_focals[i] for i in order]
         cost = [cost[i] for i in order]
         residual_errors = [residual_errors[i] for i in order]
         zooms = [zooms[i] for i in order]
+        centres = [centres[i] for i in order]
         near = np.abs(np.array(log_focals) - log_focal) <= fraction * step * 1.0001
         x_near, y_near = np.array(log_focals)[near], np.array(cost)[near]
         vertex, local_curvature, _ = _parabola_minimum(x_near, y_near)
@@ -849,9 +911,11 @@ def focal_profile(
             f"{tolerance:.0f} % raises the reprojection cost by only {100 * cost_rise:.0f} % "
             f"(too little rotation?); the focal reported ({focal:.1f} px) is not a measurement"
         )
-    width, height = 2 * (centre[0] + 0.5), 2 * (centre[1] + 0.5)
+    # K in the project's continuous pixels (the tracks' OpenCV pixels plus half a pixel)
+    principal_point = centres[nearest] if fit_centre else None
+    cx, cy = principal_point if fit_centre else centre
     f_t = torch.tensor(focal, dtype=torch.float64)
-    K = make_intrinsics(f_t, f_t, torch.tensor(width / 2), torch.tensor(height / 2))
+    K = make_intrinsics(f_t, f_t, torch.tensor(cx + 0.5), torch.tensor(cy + 0.5))
     return TrackCalibration(
         K=K.float(),
         focal=focal,
@@ -871,6 +935,7 @@ def focal_profile(
         log_zoom_per_frame=(
             None if zoom_basis is None else (zoom_basis.double() @ zooms[nearest]).float()
         ),
+        principal_point=principal_point,
     )
 
 
@@ -883,6 +948,7 @@ def calibrate_from_tracks(
     max_track_length: int | None = DEFAULT_MAX_TRACK_LENGTH,
     affine_template_px: int | None = DEFAULT_AFFINE_TEMPLATE_PX,
     zoom_knots: int = 0,
+    fit_principal_point: bool = False,
     **profile_options,
 ) -> TrackCalibration:
     """Fit one video's focal length on feature tracks (see the module's docstring).
@@ -905,6 +971,8 @@ def calibrate_from_tracks(
             (:func:`endosfm3d.calibration.zoom_profile_basis`, frame 0's knot held at zero),
             fitted in every bundle adjustment; ``focal`` is then frame 0's and
             ``focal_per_frame`` every frame's.
+        fit_principal_point: also fit the principal point (one for the video) in every
+            bundle adjustment, from the image centre (else held there); ``K`` holds it.
         profile_options: keywords of :func:`focal_profile` (``search_octaves``, ...).
     """
     if frames.ndim != 4 or frames.shape[1] != 3:
@@ -961,6 +1029,7 @@ def calibrate_from_tracks(
             initial_focal,
             centre,
             zoom_basis=zoom_basis,
+            fit_centre=fit_principal_point,
             **coarse,
         )
         fit = bundle_adjust(
@@ -969,6 +1038,7 @@ def calibrate_from_tracks(
             first.focal,
             centre,
             zoom_basis=zoom_basis,
+            fit_centre=fit_principal_point,
         )
         keep = np.ones(len(tracks.track), bool)
         keep[tracks.non_references()] = (fit.errors < outlier_px).numpy()
@@ -981,6 +1051,7 @@ def calibrate_from_tracks(
         centre,
         num_outliers=num_outliers,
         zoom_basis=zoom_basis,
+        fit_centre=fit_principal_point,
         **profile_options,
     )
     return replace(profile, num_frames=n)
