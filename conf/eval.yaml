@@ -32,8 +32,9 @@ eval:
     initial_focal: learned
     # "photometric" (calibrate_video: the frame pairs, the options below) or "tracks"
     # (endosfm3d.track_calibration.calibrate_from_tracks: a bundle adjustment over feature
-    # tracks from the depth network's depth; of the options below only zoom_knots applies,
-    # and there 0 fits one focal without reading a zoom head; README, "Affine tracks")
+    # tracks from the depth network's depth; of the options below only zoom_knots and
+    # fit_principal_point apply, and zoom_knots=0 fits one focal without reading a zoom head;
+    # README, "Affine tracks")
     method: photometric
     # with method=tracks: also fit the principal point (one per video, from the image centre)
     fit_principal_point: false

@@ -427,6 +427,7 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
     )
     assert info["calibration"]["principal_point_fitted"]
     assert info["calibration"]["K"]["cx"] == pytest.approx(float(direct.K[0, 2]), rel=1e-5)
+    assert info["calibration"]["K"]["cy"] == pytest.approx(float(direct.K[1, 2]), rel=1e-5)
     assert info["calibration"]["K"]["cx"] != pytest.approx(40.0, abs=1e-4)  # moved off centre
     assert info["calibration"]["focal"] == pytest.approx(direct.focal, rel=1e-6)
     assert info["calibration"]["focal_per_frame"] == pytest.approx(

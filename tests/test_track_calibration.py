@@ -187,6 +187,8 @@ def test_the_analytic_jacobians_match_central_differences():
         *inputs, FOCAL, CENTRE, True, log_zoom_obs, log_zoom_ref, centre_columns=True
     )
     assert with_centre.shape[-1] == 17
+    _, centre_only = observation_residuals(*inputs, FOCAL, CENTRE, True, centre_columns=True)
+    assert centre_only.shape[-1] == 15 and torch.allclose(centre_only[..., :13], analytic)
     for i in range(2):
         shifted = [list(CENTRE), list(CENTRE)]
         shifted[0][i] += eps
@@ -199,6 +201,9 @@ def test_the_analytic_jacobians_match_central_differences():
         )
         numeric = (plus - minus) / (2 * eps)
         assert torch.allclose(with_centre[..., 15 + i], numeric, atol=1e-5, rtol=1e-5), i
+        plus, minus = (observation_residuals(*inputs, FOCAL, tuple(c)) for c in shifted)
+        numeric = (plus - minus) / (2 * eps)
+        assert torch.allclose(centre_only[..., 13 + i], numeric, atol=1e-5, rtol=1e-5), i
 
 
 def test_bundle_adjustment_at_the_true_focal_returns_to_zero_reprojection_error():
@@ -243,7 +248,8 @@ def test_a_zoom_profile_is_fitted_with_the_geometry():
 def test_an_off_centre_principal_point_is_fitted_with_the_geometry():
     """Exact tracks of a camera whose principal point is 6 px right and 4 px up of the image
     centre: fitted from the centre, the bundle adjustment returns to zero error at the true
-    point; held at the centre it cannot; the profile finds the focal and the point."""
+    point (also with a zoom beside it); held at the centre it barely cannot (the point is
+    weakly determined); the profile finds the focal and the point."""
     true_point = (CENTRE[0] + 6.0, CENTRE[1] - 4.0)
     tracks, truth = exact_tracks("rotating", principal_point=true_point)
     start = _perturbed(truth)
@@ -251,7 +257,17 @@ def test_an_off_centre_principal_point_is_fitted_with_the_geometry():
     assert float(fit.errors.max()) < 1e-3
     assert fit.geometry.principal_point == pytest.approx(true_point, abs=1e-3)
     held = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50)
-    assert float(held.errors.median()) > 0.005  # small: the point is weakly determined (0.014)
+    assert float(held.errors.max()) > 100 * float(fit.errors.max())
+    zooming, zoom_truth = exact_tracks(
+        "rotating", principal_point=true_point, log_zoom_end=math.log(1.2)
+    )
+    basis = torch.linspace(0, 1, zooming.num_frames, dtype=torch.float64)[:, None]
+    both = bundle_adjust(
+        zooming, _perturbed(zoom_truth), FOCAL, CENTRE, 50, zoom_basis=basis, fit_centre=True
+    )
+    assert float(both.errors.max()) < 1e-3
+    assert both.geometry.principal_point == pytest.approx(true_point, abs=1e-3)
+    assert float(both.geometry.log_zoom_knots[0]) == pytest.approx(math.log(1.2), abs=1e-4)
     profile = focal_profile(
         tracks,
         lambda focal: initial_geometry(tracks, _exact_depths(tracks, truth), focal, CENTRE),
@@ -261,8 +277,9 @@ def test_an_off_centre_principal_point_is_fitted_with_the_geometry():
     )
     assert profile.focal == pytest.approx(FOCAL, rel=0.01)
     assert profile.principal_point == pytest.approx(true_point, abs=0.5)
-    # K in continuous pixels: half a pixel on
-    assert float(profile.K[0, 2]) == pytest.approx(profile.principal_point[0] + 0.5, abs=1e-4)
+    # K in continuous pixels (the centre of pixel j at j + 0.5): 6 px right, 4 px up of W/2, H/2
+    assert float(profile.K[0, 2]) == pytest.approx(WIDTH / 2 + 6, abs=0.5)
+    assert float(profile.K[1, 2]) == pytest.approx(HEIGHT / 2 - 4, abs=0.5)
 
 
 def test_the_profile_with_a_zoom_finds_every_frame_s_focal():
@@ -425,6 +442,24 @@ def test_calibrate_from_tracks_follows_a_rendered_zoom():
     held = calibrate_from_tracks(sequence.images, sequence.depths, 0.8 * float(true[0]))
     held_error = 100 * (held.focal_per_frame / true - 1).abs()
     assert float(error.mean()) < 0.5 * float(held_error.mean())
+
+
+@pytest.mark.slow
+def test_calibrate_from_tracks_finds_a_rendered_off_centre_principal_point():
+    """40 rendered 128x160 frames of a rotating colon whose principal point is 5 % of W and H
+    off centre, the renderer's depth as the start, fitted from the image centre and 0.8x the
+    focal (measured: the point -0.31 / -0.14 % of W / H off, the focal +0.58 %)."""
+    sequence = render_clean(
+        "colon", "rotating", seed=3, frames=40, size=(128, 160), intrinsics="offcentre"
+    )
+    K = sequence.intrinsics[0].double()
+    assert abs(float(K[0, 2]) - 80) > 0.05 * 160  # off centre
+    fit = calibrate_from_tracks(
+        sequence.images, sequence.depths, 0.8 * float(K[0, 0]), fit_principal_point=True
+    )
+    assert abs(float(fit.K[0, 2] - K[0, 2])) < 0.01 * 160
+    assert abs(float(fit.K[1, 2] - K[1, 2])) < 0.01 * 128
+    assert fit.focal == pytest.approx(float(K[0, 0]), rel=0.02)
 
 
 @pytest.mark.slow

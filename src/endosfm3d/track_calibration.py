@@ -387,8 +387,8 @@ def observation_residuals(
     With ``log_zoom_obs`` and ``log_zoom_ref`` (M,), the observing and the reference camera
     have the focals ``focal * exp(log_zoom_obs)`` and ``focal * exp(log_zoom_ref)`` (a
     zoom), and the derivatives gain two columns, (M, 2, 15): with respect to each. With
-    ``centre_columns``, two more follow: with respect to the principal point's x and y (one
-    for every camera)."""
+    ``centre_columns``, two more follow, with respect to the principal point's x and y (one
+    for every camera): (M, 2, 15) without the zoom's, (M, 2, 17) with them."""
     cx, cy = centre
     zooming = log_zoom_obs is not None
     focal_obs = focal * torch.exp(log_zoom_obs) if zooming else focal
@@ -489,7 +489,8 @@ def bundle_adjust(
     frame) is fitted too, from ``geometry.principal_point`` or ``centre``.
 
     Each track's one unknown is eliminated from the normal equations (Schur complement),
-    which leaves a dense system in the 6 (N - 1) pose unknowns (and the J knots)."""
+    which leaves a dense system in the 6 (N - 1) pose unknowns (and the J knots and the
+    principal point's two)."""
     dtype = torch.float64
     n, num_tracks = tracks.num_frames, tracks.num_tracks
     reference = tracks.references()
