@@ -31,6 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from synthetic_bench import SCENES, benchmark_data, scene_of  # noqa: E402
 
 from endosfm3d.baselines.colmap import score_focals  # noqa: E402
+from endosfm3d.calibration import frame_depths  # noqa: E402
 from endosfm3d.checkpoint import load_model  # noqa: E402
 from endosfm3d.data.base import read_image  # noqa: E402
 from endosfm3d.data.synthetic.storage import frame_name  # noqa: E402
@@ -84,10 +85,7 @@ def main(argv: list[str] | None = None) -> None:
         if args.true_depth:
             depths = true_depths(dataset, n)
         else:
-            with torch.no_grad():
-                depths = torch.cat(
-                    [model.predict_depth(frames[i : i + 8])[1][0] for i in range(0, n, 8)]
-                )
+            depths = frame_depths(model, frames, 8)
         width = frames.shape[-1]
         true = float(K_true[0, 0, 0])
         for init in inits:

@@ -450,16 +450,23 @@ class VideoCalibration:
 
 
 @torch.no_grad()
-def _frozen_predictions(
-    model, frames: Tensor, pairs: list[tuple[int, int]], K: Tensor, batch_size: int
-):
-    """Depth of every frame, and the motion (at K) and relative zoom of every pair."""
-    depths = torch.cat(
+def frame_depths(model, frames: Tensor, batch_size: int) -> Tensor:
+    """(N, 1, H, W) the depth network's depth of every frame (N, 3, H, W), ``batch_size``
+    frames per call."""
+    return torch.cat(
         [
             model.predict_depth(frames[i : i + batch_size])[1][0]
             for i in range(0, len(frames), batch_size)
         ]
     )
+
+
+@torch.no_grad()
+def _frozen_predictions(
+    model, frames: Tensor, pairs: list[tuple[int, int]], K: Tensor, batch_size: int
+):
+    """Depth of every frame, and the motion (at K) and relative zoom of every pair."""
+    depths = frame_depths(model, frames, batch_size)
     axis_angles, translations, zooms = [], [], []
     width = frames.shape[-1]
     for start in range(0, len(pairs), batch_size):

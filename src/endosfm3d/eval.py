@@ -274,6 +274,7 @@ def calibrate_trajectory(
         check_flag,
         check_passes,
         check_unexplained_fraction,
+        frame_depths,
         parse_gaps,
         starting_focal,
     )
@@ -284,13 +285,7 @@ def calibrate_trajectory(
     if method == "tracks":
         from endosfm3d.track_calibration import calibrate_from_tracks
 
-        with torch.no_grad():
-            depths = torch.cat(
-                [
-                    model.predict_depth(frames[i : i + ev.batch_size])[1][0]
-                    for i in range(0, len(frames), ev.batch_size)
-                ]
-            )
+        depths = frame_depths(model, frames, ev.batch_size)
         fit = calibrate_from_tracks(
             frames,
             depths,

@@ -816,86 +816,64 @@ def focal_profile(
         if progress is not None:
             progress(done, total)
 
-    cold: dict[int, BundleFit] = {}
-    for k in cold_grid:
-        cold[k] = bundle_adjust(
+    def adjust(geometry: TrackGeometry, focal: float) -> BundleFit:
+        return bundle_adjust(
             tracks,
-            start(focal_of(k)),
-            focal_of(k),
+            geometry,
+            focal,
             centre,
             iterations,
             zoom_basis=zoom_basis,
             fit_centre=fit_centre,
         )
+
+    cold: dict[int, BundleFit] = {}
+    for k in cold_grid:
+        cold[k] = adjust(start(focal_of(k)), focal_of(k))
         report()
     best = min(cold, key=lambda k: cold[k].cost)
     fits: dict[int, BundleFit] = {best: cold[best]}
     for direction in (range(best + 1, steps + 1), range(best - 1, -steps - 1, -1)):
         previous = fits[best]
         for k in direction:
-            fit = bundle_adjust(
-                tracks,
-                previous.geometry,
-                focal_of(k),
-                centre,
-                iterations,
-                zoom_basis=zoom_basis,
-                fit_centre=fit_centre,
-            )
+            fit = adjust(previous.geometry, focal_of(k))
             if k in cold and cold[k].cost < fit.cost:
                 fit = cold[k]
             fits[k] = previous = fit
             report()
-    log_focals = [math.log(focal_of(k)) for k in grid]
-    grid_log_focals = list(log_focals)
-    cost = [fits[k].cost for k in grid]
-    residual_errors = [fits[k].errors for k in grid]
-    zooms = [fits[k].geometry.log_zoom_knots for k in grid]
-    centres = [fits[k].geometry.principal_point for k in grid]
-    log_focal, curvature, at_edge = _parabola_minimum(np.array(log_focals), np.array(cost))
+    # every fit of the profile by its log focal, in order: the grid's, then the finer ones
+    fitted = [(math.log(focal_of(k)), fits[k]) for k in grid]
+    grid_log_focals = [x for x, _ in fitted]
+    log_focal, curvature, at_edge = _parabola_minimum(
+        np.array(grid_log_focals), np.array([fit.cost for _, fit in fitted])
+    )
     # the grid's steps are wide (7 %): the parabola through three of them misplaces a minimum
     # whose valley is not a parabola (the soft L1 is linear in large errors) by up to half a
     # percent; two finer parabolas about it, at a quarter and an eighth of a step, place it
     step = math.log(2) / steps_per_octave
     for fraction in (0.25, 0.125) if refine and not at_edge else ():
         for x in (log_focal - fraction * step, log_focal, log_focal + fraction * step):
-            if min(abs(x - y) for y in log_focals) < 1e-9:
+            if min(abs(x - y) for y, _ in fitted) < 1e-9:
                 continue  # a focal already fitted (a vertex on a grid focal)
             nearest_k = grid[int(np.argmin([abs(x - y) for y in grid_log_focals]))]
-            fit = bundle_adjust(
-                tracks,
-                fits[nearest_k].geometry,
-                math.exp(x),
-                centre,
-                iterations,
-                zoom_basis=zoom_basis,
-                fit_centre=fit_centre,
-            )
+            fitted.append((x, adjust(fits[nearest_k].geometry, math.exp(x))))
             report()
-            log_focals.append(x)
-            cost.append(fit.cost)
-            residual_errors.append(fit.errors)
-            zooms.append(fit.geometry.log_zoom_knots)
-            centres.append(fit.geometry.principal_point)
-        order = np.argsort(log_focals)
-        log_focals = [log_focals[i] for i in order]
-        cost = [cost[i] for i in order]
-        residual_errors = [residual_errors[i] for i in order]
-        zooms = [zooms[i] for i in order]
-        centres = [centres[i] for i in order]
-        near = np.abs(np.array(log_focals) - log_focal) <= fraction * step * 1.0001
-        x_near, y_near = np.array(log_focals)[near], np.array(cost)[near]
-        vertex, local_curvature, _ = _parabola_minimum(x_near, y_near)
+        fitted.sort(key=lambda entry: entry[0])
+        log_focals = np.array([x for x, _ in fitted])
+        near = np.abs(log_focals - log_focal) <= fraction * step * 1.0001
+        cost = np.array([fit.cost for _, fit in fitted])
+        vertex, local_curvature, _ = _parabola_minimum(log_focals[near], cost[near])
         if local_curvature > 0:
             log_focal = vertex
-    log_focals, cost = np.array(log_focals), np.array(cost)
-    num_residuals = len(residual_errors[0])
+    log_focals = np.array([x for x, _ in fitted])
+    cost = np.array([fit.cost for _, fit in fitted])
+    num_residuals = len(fitted[0][1].errors)
     floor = 2 * num_residuals * noise_floor_px**2  # soft L1 ~ squared error for small errors
     rise = cost_rise * max(float(cost.min()), floor)
     tolerance = 100 * math.sqrt(2 * rise / curvature) if curvature > 0 else math.inf
     determined = (not at_edge) and tolerance <= max_tolerance
     focal = math.exp(log_focal)
-    nearest = int(np.argmin(np.abs(log_focals - log_focal)))
+    nearest = fitted[int(np.argmin(np.abs(log_focals - log_focal)))][1]
     if determined:
         message = (
             f"focal length determined by the video's feature tracks to about +-{tolerance:.1f} % "
@@ -913,7 +891,7 @@ def focal_profile(
             f"(too little rotation?); the focal reported ({focal:.1f} px) is not a measurement"
         )
     # K in the project's continuous pixels (the tracks' OpenCV pixels plus half a pixel)
-    principal_point = centres[nearest] if fit_centre else None
+    principal_point = nearest.geometry.principal_point if fit_centre else None
     cx, cy = principal_point if fit_centre else centre
     f_t = torch.tensor(focal, dtype=torch.float64)
     K = make_intrinsics(f_t, f_t, torch.tensor(cx + 0.5), torch.tensor(cy + 0.5))
@@ -930,11 +908,13 @@ def focal_profile(
         num_tracks=tracks.num_tracks,
         num_observations=len(tracks.track),
         num_outliers=num_outliers,
-        rms_px=float(residual_errors[nearest].pow(2).mean().sqrt()),
+        rms_px=float(nearest.errors.pow(2).mean().sqrt()),
         message=message,
         num_frames=tracks.num_frames,
         log_zoom_per_frame=(
-            None if zoom_basis is None else (zoom_basis.double() @ zooms[nearest]).float()
+            None
+            if zoom_basis is None
+            else (zoom_basis.double() @ nearest.geometry.log_zoom_knots).float()
         ),
         principal_point=principal_point,
     )
@@ -1015,6 +995,18 @@ def calibrate_from_tracks(
             f"only {tracks.num_tracks} feature tracks of 3 frames or more in {n} frames "
             f"(at least {MIN_TRACKS} needed): too little texture for the track calibration"
         )
+
+    def profile_of(tracks: FeatureTracks, **options) -> TrackCalibration:
+        return focal_profile(
+            tracks,
+            lambda focal: initial_geometry(tracks, depths, focal, centre),
+            initial_focal,
+            centre,
+            zoom_basis=zoom_basis,
+            fit_centre=fit_principal_point,
+            **options,
+        )
+
     num_outliers = 0
     if outlier_px is not None:
         # the observations no geometry explains, judged at the focal the tracks prefer (at the
@@ -1024,15 +1016,7 @@ def calibrate_from_tracks(
             "steps_per_octave": max(2, profile_options.get("steps_per_octave", 10) // 2),
             "refine": False,
         }
-        first = focal_profile(
-            tracks,
-            lambda focal: initial_geometry(tracks, depths, focal, centre),
-            initial_focal,
-            centre,
-            zoom_basis=zoom_basis,
-            fit_centre=fit_principal_point,
-            **coarse,
-        )
+        first = profile_of(tracks, **coarse)
         fit = bundle_adjust(
             tracks,
             initial_geometry(tracks, depths, first.focal, centre),
@@ -1045,14 +1029,5 @@ def calibrate_from_tracks(
         keep[tracks.non_references()] = (fit.errors < outlier_px).numpy()
         tracks = tracks.subset(keep)[0]
         num_outliers = int((~keep).sum())
-    profile = focal_profile(
-        tracks,
-        lambda focal: initial_geometry(tracks, depths, focal, centre),
-        initial_focal,
-        centre,
-        num_outliers=num_outliers,
-        zoom_basis=zoom_basis,
-        fit_centre=fit_principal_point,
-        **profile_options,
-    )
+    profile = profile_of(tracks, num_outliers=num_outliers, **profile_options)
     return replace(profile, num_frames=n)
