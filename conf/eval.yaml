@@ -32,12 +32,15 @@ eval:
     initial_focal: learned
     # "photometric" (calibrate_video: the frame pairs, the options below) or "tracks"
     # (endosfm3d.track_calibration.calibrate_from_tracks: a bundle adjustment over feature
-    # tracks from the depth network's depth; of the options below only zoom_knots and
-    # fit_principal_point apply, and zoom_knots=0 fits one focal without reading a zoom head;
-    # README, "Affine tracks")
+    # tracks from the depth network's depth; of the options below only zoom_knots,
+    # fit_principal_point and fit_aspect apply, and zoom_knots=0 fits one focal without
+    # reading a zoom head; README, "Affine tracks")
     method: photometric
     # with method=tracks: also fit the principal point (one per video, from the image centre)
     fit_principal_point: false
+    # with method=tracks: also fit the aspect fy / fx (one per video, from square pixels);
+    # false holds square pixels (README, "The aspect")
+    fit_aspect: true
     # a zooming video's per-frame focal: 0 takes the zoom head's relative zoom as it is; K >= 2
     # also fits a correction of that profile, piecewise linear between K knots
     # (endosfm3d.calibration.calibrate_video)

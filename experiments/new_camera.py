@@ -64,6 +64,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, default=Path("runs/new_camera"))
     parser.add_argument("--frames", type=int, default=40)
     parser.add_argument("--seed", type=int, default=9000)
+    parser.add_argument(
+        "--calibration-method",
+        default="photometric",
+        help="reconstruct's calibration_method (photometric or tracks)",
+    )
     args = parser.parse_args(argv)
     model, config = load_model(str(args.ckpt))
     size = (int(config["data"]["height"]), int(config["data"]["width"]))
@@ -74,7 +79,11 @@ def main(argv: list[str] | None = None) -> None:
             video = args.out / "videos" / name
             K_true = render_video(video, scene, motion, focal_scale, args.seed, size, args.frames)
             options = ReconstructOptions(
-                size=size, progress=False, overwrite=True, consistency_views=0
+                size=size,
+                progress=False,
+                overwrite=True,
+                consistency_views=0,
+                calibration_method=args.calibration_method,
             )
             out = args.out / "reconstructions" / name
             reconstruct(FrameSource(video, fps=10.0), NetworkPredictor(model), out, options)
@@ -86,6 +95,7 @@ def main(argv: list[str] | None = None) -> None:
                 "true_fx": float(K_true[0, 0]),
                 "fx": fx,
                 "fx_err": 100 * abs(fx / float(K_true[0, 0]) - 1),
+                "fy_err": 100 * abs(intrinsics["K"]["fy"] / float(K_true[1, 1]) - 1),
                 "source": intrinsics["source"],
                 "focal_tolerance": report["focal_tolerance"],
                 "pair_spread": report["pair_spread"],

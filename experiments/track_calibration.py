@@ -101,6 +101,7 @@ def main(argv: list[str] | None = None) -> None:
                 "initial_focal": init,
                 "fx_err_init": 100 * (init * width / true - 1),
                 "fx_err": 100 * (fit.focal / true - 1),
+                "fy_err": 100 * (float(fit.K[1, 1] / K_true[0, 1, 1]) - 1),
                 # the principal point's error, % of W and H (0 where it is held at the centre
                 # and the truth is centred, as on the benchmark)
                 "cx_err": 100 * float(fit.K[0, 2] - K_true[0, 0, 2]) / width,
@@ -118,6 +119,8 @@ def main(argv: list[str] | None = None) -> None:
                 if args.zoom_knots
                 else ""
             )
+            if fit.log_aspect is not None:
+                zoom += f", fy {row['fy_err']:+.2f} %"
             if fit.principal_point is not None:
                 zoom += f", principal point {row['cx_err']:+.2f} / {row['cy_err']:+.2f} % of W / H"
             print(

@@ -1,10 +1,11 @@
-"""Two measurements behind the track calibration's choices (README, "Affine tracks").
+"""Three measurements behind the track calibration's choices (README, "Affine tracks" and
+"The aspect").
 
 ``python experiments/track_probes.py steps [--window 15] [--template 15]``: on every fixed-K
 test video of ``+experiment=synthetic_bench`` (128x160), corners of every other frame are
 tracked one frame on by pyramidal Lucas-Kanade (forward-backward checked, as the tracker
 does) and then refined by the affine alignment of their patch
-(:func:`endosfm3d.track_calibration._align_affine`); both are compared with where the
+(:func:`endosfm3d.track_calibration._align_template`); both are compared with where the
 renderer's depth, pose and K put the point. Prints the median error, the share over 1 px and
 the seconds the refinement took.
 
@@ -13,6 +14,13 @@ principal point is off centre (the renderer's ``intrinsics="offcentre"``), calib
 the renderer's depth and 0.8x the focal with the principal point held at the image centre
 and fitted (``calibrate_from_tracks(fit_principal_point=True)``). Prints the focal's and the
 point's errors.
+
+``python experiments/track_probes.py ideal [--sequences A,B] [--square]``: on the fixed-K test
+videos, the tracker's own tracks (the same tracks, the same references) with every later
+observation replaced by where the renderer's depth, pose and K put the reference's point:
+tracks without tracking error. Each is calibrated from the renderer's depth and 0.65x the
+focal with square pixels assumed and with the aspect fitted; prints fx's and fy's errors.
+``--square`` projects them with a square K (fy = fx) instead, so that the assumption holds.
 """
 
 from __future__ import annotations
@@ -20,6 +28,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from functools import partial
 from pathlib import Path
 
 import cv2
@@ -30,13 +39,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from synthetic_bench import benchmark_data, scene_of  # noqa: E402
+from track_calibration import true_depths  # noqa: E402
 
+from endosfm3d.callbacks.images import to_uint8  # noqa: E402
+from endosfm3d.data.base import read_image  # noqa: E402
 from endosfm3d.data.synthetic.storage import frame_name  # noqa: E402
 from endosfm3d.track_calibration import (  # noqa: E402
-    _align_affine,
+    FeatureTracks,
+    _align_template,
+    _apply,
     _sample,
     calibrate_from_tracks,
+    focal_profile,
+    initial_geometry,
     normalise_illumination,
+    track_features,
 )
 
 
@@ -80,11 +97,12 @@ def step_errors(window: int, template: int) -> None:
                 patch = cv2.getRectSubPix(
                     source, (template, template), tuple(map(float, start[i, 0]))
                 )
-                warp = np.float32([[1, 0, start[i, 0, 0] - half], [0, 1, start[i, 0, 1] - half]])
-                aligned = _align_affine(patch, target, warp, moved[i, 0])
+                warp = np.eye(3, dtype=np.float32)
+                warp[:2, 2] = start[i, 0] - half
+                aligned = _align_template(patch, target, warp, moved[i, 0], "affine")
                 if aligned is None:
                     continue
-                centre = aligned @ np.array([half, half, 1.0], np.float32)
+                centre = _apply(aligned, half)
                 translation.append(np.linalg.norm(moved[i, 0] - truth[i]))
                 affine.append(np.linalg.norm(centre - truth[i]))
             seconds += time.perf_counter() - started
@@ -128,6 +146,69 @@ def off_centre() -> None:
             )
 
 
+def exact_observations(
+    tracks: FeatureTracks, depths: torch.Tensor, poses: np.ndarray, K: np.ndarray
+) -> FeatureTracks:
+    """``tracks`` with every observation but each track's first moved to where the point on
+    its first observation's ray, at the renderer's depth, is seen through ``K`` (continuous
+    pixels; the tracks' are OpenCV's, half a pixel less) from the renderer's ``poses``
+    (camera to world)."""
+    reference = tracks.references()
+    first = tracks.frame[reference]
+    uv_ref = tracks.uv[reference].astype(np.float64)
+    depth = np.array([_sample(depths[f], uv_ref[i : i + 1])[0] for i, f in enumerate(first)])
+    rays = np.c_[uv_ref + 0.5, np.ones(len(uv_ref))] @ np.linalg.inv(K).T
+    in_ref = rays * depth[:, None]
+    world = np.einsum("tij,tj->ti", poses[first, :3, :3], in_ref) + poses[first, :3, 3]
+    to_frame = np.linalg.inv(poses[tracks.frame])
+    seen = np.einsum("mij,mj->mi", to_frame[:, :3, :3], world[tracks.track]) + to_frame[:, :3, 3]
+    projected = seen @ K.T
+    uv = projected[:, :2] / projected[:, 2:] - 0.5
+    uv[reference] = uv_ref
+    return FeatureTracks(tracks.track, tracks.frame, uv, tracks.num_frames)
+
+
+def ideal_tracks(sequences: set[str] | None, square: bool, initial: float = 0.533) -> None:
+    datamodule, _ = benchmark_data("synthetic_bench")
+    for trajectory in datamodule.trajectories():
+        if scene_of(trajectory.name)[1] != "fixed":
+            continue
+        if sequences and trajectory.name not in sequences:
+            continue
+        dataset = trajectory.dataset
+        n = len(dataset)  # the samples stop one frame short of the video (frame pairs)
+        K = dataset.intrinsics[0][0].double().numpy()
+        if square:
+            K[1, 1] = K[0, 0]
+        poses = dataset.poses[0].double().numpy()[:n]
+        root = dataset.roots[0]
+        frames = torch.stack([read_image(root / "images" / frame_name(i)) for i in range(n)])
+        gray = [
+            normalise_illumination(cv2.cvtColor(to_uint8(f), cv2.COLOR_RGB2GRAY)) for f in frames
+        ]
+        depths = true_depths(dataset, n).double()
+        tracks = exact_observations(
+            track_features(gray, max_length=12, affine_template_px=15), depths, poses, K
+        )
+        height, width = gray[0].shape
+        centre = (width / 2 - 0.5, height / 2 - 0.5)
+        for fit_aspect in (False, True):
+            fit = focal_profile(
+                tracks,
+                partial(initial_geometry, tracks, depths, centre=centre),
+                initial * width,
+                centre,
+                fit_aspect=fit_aspect,
+            )
+            print(
+                f"{trajectory.name:28s} fx / fy {K[0, 0]:.2f} / {K[1, 1]:.2f}, "
+                f"{tracks.num_tracks} tracks; aspect {'fitted' if fit_aspect else 'square'}: "
+                f"fx {100 * (fit.focal / K[0, 0] - 1):+.2f} %, "
+                f"fy {100 * (float(fit.K[1, 1]) / K[1, 1] - 1):+.2f} %, rms {fit.rms_px:.3f} px",
+                flush=True,
+            )
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     commands = parser.add_subparsers(dest="command", required=True)
@@ -135,9 +216,15 @@ def main(argv: list[str] | None = None) -> None:
     steps.add_argument("--window", type=int, default=15, help="Lucas-Kanade window (px)")
     steps.add_argument("--template", type=int, default=15, help="affine patch (px)")
     commands.add_parser("offcentre")
+    ideal = commands.add_parser("ideal")
+    ideal.add_argument("--sequences", default=None, help="comma-separated (default: all)")
+    ideal.add_argument("--square", action="store_true", help="project with fy = fx")
     args = parser.parse_args(argv)
     if args.command == "steps":
         step_errors(args.window, args.template)
+    elif args.command == "ideal":
+        chosen = set(args.sequences.split(",")) if args.sequences else None
+        ideal_tracks(chosen, args.square)
     else:
         off_centre()
 

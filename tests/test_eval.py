@@ -396,9 +396,9 @@ def test_an_unusable_trajectory_intrinsics_is_refused_before_any_scoring(
 def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_path):
     """eval.calibration.method=tracks: a learnable camera's test-time calibration is the
     feature-track fit on the depth network's depth, the one calibrate_from_tracks gives on the
-    same frames with the same zoom knots and principal point (the tolerance its own, no frame
-    pairs to spread); an
-    unknown method is refused with the key before any scoring, whatever the model."""
+    same frames with the same zoom knots, principal point and aspect (the tolerance its own, no
+    frame pairs to spread); an unknown method is refused with the key before any scoring,
+    whatever the model."""
     from hydra.utils import instantiate
 
     from endosfm3d.eval import trajectory_frames
@@ -411,6 +411,7 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
         "eval.calibration.method=tracks",
         "eval.calibration.zoom_knots=2",
         "eval.calibration.fit_principal_point=true",
+        "eval.calibration.fit_aspect=true",
     ]
     results = evaluate(_external_cfg(checkpoint, tmp_path / "tracks", [*overrides, *tracks]))
     ((name, info),) = results["details"]["intrinsics"].items()
@@ -423,9 +424,16 @@ def test_eval_calibration_method_tracks_scores_the_track_fit(checkpoint, tmp_pat
     with torch.no_grad():
         depths = model.predict_depth(frames)[1][0]
     direct = calibrate_from_tracks(
-        frames, depths, 0.6 * frames.shape[-1], zoom_knots=2, fit_principal_point=True
+        frames,
+        depths,
+        0.6 * frames.shape[-1],
+        zoom_knots=2,
+        fit_principal_point=True,
+        fit_aspect=True,
     )
-    assert info["calibration"]["principal_point_fitted"]
+    assert info["calibration"]["principal_point_fitted"] and info["calibration"]["aspect_fitted"]
+    assert info["calibration"]["K"]["fy"] == pytest.approx(float(direct.K[1, 1]), rel=1e-5)
+    assert info["calibration"]["K"]["fy"] != pytest.approx(direct.focal, rel=1e-4)  # not square
     assert info["calibration"]["K"]["cx"] == pytest.approx(float(direct.K[0, 2]), rel=1e-5)
     assert info["calibration"]["K"]["cy"] == pytest.approx(float(direct.K[1, 2]), rel=1e-5)
     assert info["calibration"]["K"]["cx"] != pytest.approx(40.0, abs=1e-4)  # moved off centre

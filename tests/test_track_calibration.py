@@ -41,19 +41,21 @@ def exact_tracks(
     seed: int = 0,
     log_zoom_end: float = 0.0,
     principal_point: tuple[float, float] = CENTRE,
+    aspect: float = 1.0,
 ):
     """Points on a bumpy surface 3-6 units ahead, seen by a camera that rotates and moves
     sideways (``"rotating"``) or only moves forward (``"forward"``); every point is tracked
     in the frames where it stays in view. With ``log_zoom_end``, frame k's focal is
     ``FOCAL * exp(log_zoom_end * k / (frames - 1))`` (a zoom; frame 0 at FOCAL); the camera's
-    principal point is ``principal_point`` (OpenCV pixels). Returns the tracks and the true
-    geometry."""
+    principal point is ``principal_point`` (OpenCV pixels), its vertical focal ``aspect`` times
+    its horizontal one. Returns the tracks and the true geometry."""
     rng = np.random.default_rng(seed)
     # at whole pixels, so that a depth map holds each point's depth exactly there
     pixels = rng.choice((WIDTH - 20) * (HEIGHT - 20), points, replace=False)
     uv0 = np.c_[pixels % (WIDTH - 20) + 10, pixels // (WIDTH - 20) + 10].astype(np.float64)
     depth = 4 + np.sin(uv0[:, 0] / 20) + 0.5 * rng.standard_normal(points).clip(-2, 2)
-    rays = np.c_[(uv0 - principal_point) / FOCAL, np.ones(points)]
+    axes = np.array([FOCAL, FOCAL * aspect])
+    rays = np.c_[(uv0 - principal_point) / axes, np.ones(points)]
     world = rays * depth[:, None]
     R, t = [], []
     for k in range(frames):
@@ -67,7 +69,7 @@ def exact_tracks(
     for k in range(frames):
         seen = world @ R[k].T + t[k]
         focal = FOCAL * np.exp(log_zoom_end * k / (frames - 1))
-        pixels = seen[:, :2] / seen[:, 2:] * focal + principal_point
+        pixels = seen[:, :2] / seen[:, 2:] * focal * axes / FOCAL + principal_point
         inside = (pixels >= 0).all(1) & (pixels[:, 0] < WIDTH) & (pixels[:, 1] < HEIGHT)
         inside &= seen[:, 2] > 0.5
         for j in np.flatnonzero(inside):
@@ -204,6 +206,86 @@ def test_the_analytic_jacobians_match_central_differences():
         plus, minus = (observation_residuals(*inputs, FOCAL, tuple(c)) for c in shifted)
         numeric = (plus - minus) / (2 * eps)
         assert torch.allclose(centre_only[..., 13 + i], numeric, atol=1e-5, rtol=1e-5), i
+    # a non-square camera (vertical focal 3 % longer): the aspect's column comes last, after
+    # the zoom's and the principal point's, and every other column holds at that aspect
+    log_aspect = math.log(1.03)
+
+    def aspect_residuals(b: float, columns: bool = False):
+        return observation_residuals(
+            *inputs,
+            FOCAL,
+            CENTRE,
+            columns,
+            log_zoom_obs,
+            log_zoom_ref,
+            centre_columns=columns,
+            log_aspect=b,
+            aspect_column=columns,
+        )
+
+    _, with_aspect = aspect_residuals(log_aspect, True)
+    assert with_aspect.shape[-1] == 18
+    numeric = (aspect_residuals(log_aspect + eps) - aspect_residuals(log_aspect - eps)) / (2 * eps)
+    assert torch.allclose(with_aspect[..., 17], numeric, atol=1e-5, rtol=1e-5)
+    for i in range(3):  # the observing pose's rotation: the projection's rows scale by axis
+        delta = torch.zeros(13, dtype=torch.float64)
+        delta[i] = eps
+        R_obs = inputs[0]
+        m = len(R_obs)
+        turned = [
+            torch.from_numpy(_rotation(d[0:3].numpy())).expand(m, 3, 3) @ R_obs
+            for d in (delta, -delta)
+        ]
+        plus, minus = (
+            observation_residuals(
+                r,
+                *inputs[1:],
+                FOCAL,
+                CENTRE,
+                log_zoom_obs=log_zoom_obs,
+                log_zoom_ref=log_zoom_ref,
+                log_aspect=log_aspect,
+            )
+            for r in turned
+        )
+        assert torch.allclose(with_aspect[..., i], (plus - minus) / (2 * eps), atol=1e-5, rtol=1e-5)
+    # the principal point's columns at that aspect: its y moves the reference ray by 1 / fy
+    for i in range(2):
+        shifted = [list(CENTRE), list(CENTRE)]
+        shifted[0][i] += eps
+        shifted[1][i] -= eps
+        plus, minus = (
+            observation_residuals(
+                *inputs,
+                FOCAL,
+                tuple(c),
+                log_zoom_obs=log_zoom_obs,
+                log_zoom_ref=log_zoom_ref,
+                log_aspect=log_aspect,
+            )
+            for c in shifted
+        )
+        assert torch.allclose(
+            with_aspect[..., 15 + i], (plus - minus) / (2 * eps), atol=1e-5, rtol=1e-5
+        ), i
+    # the zoom's columns at that aspect
+    for i in range(2):
+        delta = torch.zeros(2, dtype=torch.float64)
+        delta[i] = eps
+        plus, minus = (
+            observation_residuals(
+                *inputs,
+                FOCAL,
+                CENTRE,
+                log_zoom_obs=log_zoom_obs + d[0],
+                log_zoom_ref=log_zoom_ref + d[1],
+                log_aspect=log_aspect,
+            )
+            for d in (delta, -delta)
+        )
+        assert torch.allclose(
+            with_aspect[..., 13 + i], (plus - minus) / (2 * eps), atol=1e-5, rtol=1e-5
+        ), i
 
 
 def test_bundle_adjustment_at_the_true_focal_returns_to_zero_reprojection_error():
@@ -280,6 +362,49 @@ def test_an_off_centre_principal_point_is_fitted_with_the_geometry():
     # K in continuous pixels (the centre of pixel j at j + 0.5): 6 px right, 4 px up of W/2, H/2
     assert float(profile.K[0, 2]) == pytest.approx(WIDTH / 2 + 6, abs=0.5)
     assert float(profile.K[1, 2]) == pytest.approx(HEIGHT / 2 - 4, abs=0.5)
+
+
+def test_a_non_square_camera_s_aspect_is_fitted_with_the_geometry():
+    """Exact tracks of a camera whose vertical focal is 2 % shorter than its horizontal one:
+    fitted from square pixels, the bundle adjustment returns to zero error at the true aspect
+    and the profile finds both focals; held square, it cannot, and the profile's focal moves
+    off the horizontal one."""
+    aspect = 0.98
+    tracks, truth = exact_tracks("rotating", aspect=aspect)
+    start = _perturbed(truth)
+    fit = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50, fit_aspect=True)
+    assert float(fit.errors.max()) < 1e-3
+    assert fit.geometry.log_aspect == pytest.approx(math.log(aspect), abs=1e-5)
+    held = bundle_adjust(tracks, start, FOCAL, CENTRE, iterations=50)
+    assert held.geometry.log_aspect is None
+    assert float(held.errors.max()) > 100 * float(fit.errors.max())
+    # with a zoom and the principal point beside it (all four camera blocks at once)
+    zooming, zoom_truth = exact_tracks("rotating", aspect=aspect, log_zoom_end=math.log(1.2))
+    basis = torch.linspace(0, 1, zooming.num_frames, dtype=torch.float64)[:, None]
+    every = bundle_adjust(
+        zooming,
+        _perturbed(zoom_truth),
+        FOCAL,
+        CENTRE,
+        50,
+        zoom_basis=basis,
+        fit_centre=True,
+        fit_aspect=True,
+    )
+    assert float(every.errors.max()) < 1e-3
+    assert every.geometry.log_aspect == pytest.approx(math.log(aspect), abs=1e-4)
+    assert float(every.geometry.log_zoom_knots[0]) == pytest.approx(math.log(1.2), abs=1e-4)
+    profiles = {
+        fitted: focal_profile(
+            tracks, _pnp_start(tracks, truth), 0.8 * FOCAL, CENTRE, fit_aspect=fitted
+        )
+        for fitted in (False, True)
+    }
+    assert profiles[True].focal == pytest.approx(FOCAL, rel=0.002)
+    assert float(profiles[True].K[1, 1]) == pytest.approx(aspect * FOCAL, rel=0.002)
+    assert profiles[True].to_dict()["aspect_fitted"]
+    assert abs(profiles[False].focal / FOCAL - 1) > 0.005
+    assert float(profiles[False].K[1, 1]) == pytest.approx(profiles[False].focal)
 
 
 def test_the_profile_with_a_zoom_finds_every_frame_s_focal():
@@ -393,6 +518,44 @@ def test_affine_refinement_follows_a_stretching_patch_without_drift():
     assert old.sum() > 100 and (plain_age >= 5).sum() > 100
     assert np.median(affine_error[old]) < 0.15  # measured 0.075 px (translation: 0.53)
     assert np.median(affine_error[old]) < 0.5 * np.median(plain_error[plain_age >= 5])
+
+
+def test_homography_refinement_follows_a_plane_s_perspective_that_affine_cannot():
+    """A textured plane that grows by 3 % a frame and turns away about the vertical axis (its
+    homography's perspective term grows by 0.004 / px a frame): the affine refinement is off
+    by its second-order term, the homography's is the plane's exact motion."""
+    texture = _texture(2)
+    centre = np.array([WIDTH / 2 - 0.5, HEIGHT / 2 - 0.5])
+    to_texture_centre = np.array([[1, 0, -(WIDTH - 0.5)], [0, 1, -(HEIGHT - 0.5)], [0, 0, 1.0]])
+    to_image_centre = np.array([[1, 0, centre[0]], [0, 1, centre[1]], [0, 0, 1.0]])
+    maps, frames = [], []
+    for k in range(10):
+        perspective = np.array([[1.03**k, 0, 0], [0, 1.03**k, 0], [0.004 * k, 0, 1.0]])
+        homography = to_image_centre @ perspective @ to_texture_centre
+        maps.append(homography)
+        image = cv2.warpPerspective(texture, homography, (WIDTH, HEIGHT), flags=cv2.INTER_CUBIC)
+        frames.append(normalise_illumination(np.clip(image, 0, 255).astype(np.uint8)))
+
+    def old_errors(tracks: FeatureTracks) -> np.ndarray:
+        reference = tracks.references()
+        first_uv = tracks.uv[reference][tracks.track]
+        first_frame = tracks.frame[reference][tracks.track]
+        error = np.empty(len(tracks.uv))
+        for m, (k0, k) in enumerate(zip(first_frame, tracks.frame)):
+            seen = maps[k] @ np.linalg.solve(maps[k0], np.r_[first_uv[m], 1.0])
+            error[m] = np.linalg.norm(tracks.uv[m] - seen[:2] / seen[2])
+        old = tracks.frame - first_frame >= 5
+        assert old.sum() > 100
+        return error[old]
+
+    affine = old_errors(track_features(frames, affine_template_px=15))
+    homography = old_errors(
+        track_features(frames, affine_template_px=15, template_motion="homography")
+    )
+    assert np.median(homography) < 0.3  # measured 0.19 px (affine: 0.51)
+    assert np.median(homography) < 0.5 * np.median(affine)
+    with pytest.raises(ValueError, match="template_motion"):
+        track_features(frames, affine_template_px=15, template_motion="projective")
 
 
 def test_a_shading_that_moves_with_the_camera_is_normalised_away():

@@ -295,6 +295,9 @@ def calibrate_trajectory(
                 ev.calibration.get("fit_principal_point", False),
                 "eval.calibration.fit_principal_point",
             ),
+            fit_aspect=check_flag(
+                ev.calibration.get("fit_aspect", True), "eval.calibration.fit_aspect"
+            ),
         )
         return fit, start
     gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")

@@ -33,8 +33,11 @@ within it (README, "Affine tracks"); it is a curvature figure, not a statistical
 With ``zoom_knots``, every bundle adjustment also fits a zoom: each frame's log focal relative
 to frame 0's, piecewise linear between evenly spaced knots; the profile is then frame 0's.
 
-Square pixels are assumed, as in the photometric fit; the principal point is held at the image
-centre unless ``fit_principal_point`` fits it (one for the video) in every bundle adjustment.
+Square pixels are assumed, as in the photometric fit, unless ``fit_aspect`` fits the aspect
+fy / fx (one for the video) in every bundle adjustment: the benchmark's own camera is 0.5 %
+from square (fx / fy = 1.0049 at 128x160), and with tracks free of tracking error that alone
+put a forward-moving colon's square-pixel focal 1.5 % off (README, "The aspect"). The principal
+point is held at the image centre unless ``fit_principal_point`` fits it (one for the video).
 """
 
 from __future__ import annotations
@@ -79,6 +82,11 @@ DEFAULT_AFFINE_TEMPLATE_PX = 15
 DEFAULT_MAX_TRACK_LENGTH = 12
 # fewer tracks than this are too few to fit
 MIN_TRACKS = 20
+# Levenberg-Marquardt iterations (at most) of each of the profile's bundle adjustments. 30
+# were enough with square pixels; with the aspect fitted they left the benchmark's rotating
+# colon (test2, the network's depth, from 0.65x) at +1.97 %, 100 at +0.46 % (README, "The
+# aspect"). A fit stops early where it has converged.
+DEFAULT_PROFILE_ITERATIONS = 100
 
 
 @dataclass
@@ -138,6 +146,7 @@ def track_features(
     max_length: int | None = None,
     affine_template_px: int | None = None,
     max_affine_step_px: float = 1.0,
+    template_motion: str = "affine",
 ) -> FeatureTracks:
     """Corners (Shi-Tomasi) tracked from frame to frame by pyramidal Lucas-Kanade.
 
@@ -154,10 +163,16 @@ def track_features(
     positions then refer to the track's first frame and do not drift from step to step, and
     the patch may stretch and shear as the surface turns. A step whose alignment fails or
     lands more than ``max_affine_step_px`` from the translation step ends the track.
+    ``template_motion="homography"`` aligns it under a homography instead (the patch's
+    perspective too: a plane's exact motion).
 
     Args:
         gray: N (H, W) uint8 frames.
     """
+    if template_motion not in TEMPLATE_MOTIONS:
+        raise ValueError(
+            f"template_motion must be one of {sorted(TEMPLATE_MOTIONS)}, got {template_motion!r}"
+        )
     height, width = gray[0].shape
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
     lk = {"winSize": (15, 15), "maxLevel": 3, "criteria": criteria}
@@ -169,7 +184,7 @@ def track_features(
     track, frame, uv = [], [], []
     # per live track: its first frame's patch and the affine warp from the patch to the frame
     templates = np.zeros((0, affine_template_px or 0, affine_template_px or 0), np.float32)
-    warps = np.zeros((0, 2, 3), np.float32)
+    warps = np.zeros((0, 3, 3), np.float32)
     for k, image in enumerate(gray):
         if k > 0 and len(points):
             moved, ok_forward, _ = cv2.calcOpticalFlowPyrLK(gray[k - 1], image, points, None, **lk)
@@ -189,11 +204,13 @@ def track_features(
             if affine_template_px is not None:
                 target = image.astype(np.float32)
                 for i in np.flatnonzero(ok):
-                    warp = _align_affine(templates[i], target, warps[i], moved[i, 0])
+                    warp = _align_template(
+                        templates[i], target, warps[i], moved[i, 0], template_motion
+                    )
                     if warp is None:
                         ok[i] = False
                         continue
-                    centre = warp @ np.array([half, half, 1.0], np.float32)
+                    centre = _apply(warp, half)
                     if np.linalg.norm(centre - moved[i, 0]) > max_affine_step_px:
                         ok[i] = False
                         continue
@@ -217,9 +234,8 @@ def track_features(
                         for u, v in corners[:, 0]
                     ]
                     templates = np.concatenate([templates, np.stack(patches)])
-                    start = np.zeros((len(corners), 2, 3), np.float32)
-                    start[:, 0, 0] = start[:, 1, 1] = 1.0
-                    start[:, :, 2] = corners[:, 0] - half
+                    start = np.repeat(np.eye(3, dtype=np.float32)[None], len(corners), 0)
+                    start[:, :2, 2] = corners[:, 0] - half
                     warps = np.concatenate([warps, start])
                 points = np.concatenate([points, corners.astype(np.float32)])
                 ids = np.concatenate([ids, np.arange(next_id, next_id + len(corners))])
@@ -240,24 +256,41 @@ def track_features(
 
 
 _ECC_CRITERIA = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+# the warps a track's first patch may take to a later frame (OpenCV's ECC motion types)
+TEMPLATE_MOTIONS = {"affine": cv2.MOTION_AFFINE, "homography": cv2.MOTION_HOMOGRAPHY}
 
 
-def _align_affine(
-    template: np.ndarray, image: np.ndarray, warp: np.ndarray, centre: np.ndarray
+def _apply(warp: np.ndarray, half: float) -> np.ndarray:
+    """(2,) where the (3, 3) ``warp`` takes the template's centre ``(half, half)``."""
+    x = warp @ np.array([half, half, 1.0], np.float32)
+    return x[:2] / x[2]
+
+
+def _align_template(
+    template: np.ndarray, image: np.ndarray, warp: np.ndarray, centre: np.ndarray, motion: str
 ) -> np.ndarray | None:
-    """The affine warp (2, 3) aligning ``template`` (its pixels to ``image``'s) by ECC,
-    started from ``warp`` moved so that the template's centre lands on ``centre``; None when
-    the alignment fails."""
+    """The warp (3, 3) aligning ``template`` (its pixels to ``image``'s) by ECC under
+    ``motion`` (a key of ``TEMPLATE_MOTIONS``), started from ``warp`` moved so that the
+    template's centre lands on ``centre``; None when the alignment fails."""
     half = (template.shape[0] - 1) / 2
-    start = warp.copy()
-    start[:, 2] += centre - warp @ np.array([half, half, 1.0], np.float32)
+    shift = np.eye(3, dtype=np.float32)
+    shift[:2, 2] = centre - _apply(warp, half)
+    start = shift @ warp
+    start = start / start[2, 2]
+    affine = motion == "affine"
     try:
         _, aligned = cv2.findTransformECC(
-            template, image, start, cv2.MOTION_AFFINE, _ECC_CRITERIA, None, 1
+            template,
+            image,
+            start[:2].copy() if affine else start,
+            TEMPLATE_MOTIONS[motion],
+            _ECC_CRITERIA,
+            None,
+            1,
         )
     except cv2.error:  # no convergence, or a degenerate patch
         return None
-    return aligned
+    return np.vstack([aligned, [0, 0, 1]]).astype(np.float32) if affine else aligned
 
 
 @dataclass
@@ -274,6 +307,8 @@ class TrackGeometry:
     log_zoom_knots: Tensor | None = None
     # the fitted principal point (OpenCV pixels); None: held where the fit was told
     principal_point: tuple[float, float] | None = None
+    # the fitted log aspect (vertical over horizontal focal); None: square pixels
+    log_aspect: float | None = None
 
 
 def _sample(depth: Tensor, uv: np.ndarray) -> np.ndarray:
@@ -376,6 +411,8 @@ def observation_residuals(
     log_zoom_obs: Tensor | None = None,
     log_zoom_ref: Tensor | None = None,
     centre_columns: bool = False,
+    log_aspect: float | Tensor = 0.0,
+    aspect_column: bool = False,
 ):
     """Reprojection errors (M, 2) of M observations: the point on the ray of ``uv_ref`` in
     the reference camera (``R_ref``, ``t_ref``) at inverse depth ``exp(log_inverse_depth)``,
@@ -388,15 +425,20 @@ def observation_residuals(
     have the focals ``focal * exp(log_zoom_obs)`` and ``focal * exp(log_zoom_ref)`` (a
     zoom), and the derivatives gain two columns, (M, 2, 15): with respect to each. With
     ``centre_columns``, two more follow, with respect to the principal point's x and y (one
-    for every camera): (M, 2, 15) without the zoom's, (M, 2, 17) with them."""
+    for every camera): (M, 2, 15) without the zoom's, (M, 2, 17) with them.
+
+    ``focal`` is the horizontal focal; the vertical one is ``focal * exp(log_aspect)`` in every
+    camera (0: square pixels). With ``aspect_column``, one last column follows, with respect to
+    ``log_aspect``."""
     cx, cy = centre
     zooming = log_zoom_obs is not None
     focal_obs = focal * torch.exp(log_zoom_obs) if zooming else focal
     focal_ref = focal * torch.exp(log_zoom_ref) if zooming else focal
+    aspect = torch.exp(torch.as_tensor(log_aspect, dtype=uv_ref.dtype))
     ray = torch.stack(
         [
             (uv_ref[:, 0] - cx) / focal_ref,
-            (uv_ref[:, 1] - cy) / focal_ref,
+            (uv_ref[:, 1] - cy) / (focal_ref * aspect),
             torch.ones_like(uv_ref[:, 0]),
         ],
         -1,
@@ -408,12 +450,11 @@ def observation_residuals(
     seen = rotated + t_obs
     z = seen[:, 2]
     image = torch.stack([seen[:, 0] / z, seen[:, 1] / z], -1)
-    focal_column = focal_obs[:, None] if zooming else focal_obs
-    residuals = (
-        focal_column * image
-        + torch.stack([torch.as_tensor(c, dtype=z.dtype) for c in centre])
-        - uv_obs
-    )
+    # the pixel offsets from the principal point: each axis's focal times the image point
+    focal_axes = torch.stack([torch.ones_like(aspect), aspect])
+    focal_column = (focal_obs[:, None] if zooming else focal_obs) * focal_axes
+    scaled = focal_column * image
+    residuals = scaled + torch.stack([torch.as_tensor(c, dtype=z.dtype) for c in centre]) - uv_obs
     if not jacobian:
         return residuals
     zero = torch.zeros_like(z)
@@ -421,7 +462,7 @@ def observation_residuals(
     projection = (focal_obs[:, None, None] if zooming else focal_obs) * torch.stack(
         [
             torch.stack([1 / z, zero, -seen[:, 0] / z**2], -1),
-            torch.stack([zero, 1 / z, -seen[:, 1] / z**2], -1),
+            aspect * torch.stack([zero, 1 / z, -seen[:, 1] / z**2], -1),
         ],
         -2,
     )
@@ -434,7 +475,7 @@ def observation_residuals(
     jac = projection @ torch.cat([d_obs, d_ref, d_depth], -1)
     if zooming:
         # the observing focal scales the projection; the reference focal the ray's x and y
-        d_zoom_obs = focal_column * image
+        d_zoom_obs = scaled
         d_ray = -in_ref * torch.tensor([1.0, 1.0, 0.0], dtype=z.dtype)
         d_zoom_ref = (projection @ (R_obs_ref_T @ d_ray[:, :, None]))[..., 0]
         jac = torch.cat([jac, d_zoom_obs[..., None], d_zoom_ref[..., None]], -1)
@@ -443,12 +484,19 @@ def observation_residuals(
         d_centre = []
         for axis in range(2):
             d_in_ref = torch.zeros_like(in_ref)
-            d_in_ref[:, axis] = -torch.exp(-log_inverse_depth) / focal_ref
+            d_in_ref[:, axis] = -torch.exp(-log_inverse_depth) / (focal_ref * focal_axes[axis])
             d_seen = (R_obs_ref_T @ d_in_ref[:, :, None])[..., 0]
             column = (projection @ d_seen[:, :, None])[..., 0]
             column[:, axis] += 1.0
             d_centre.append(column[..., None])
         jac = torch.cat([jac, *d_centre], -1)
+    if aspect_column:
+        # the aspect scales every vertical projection, and the reference ray's y against it
+        d_in_ref = torch.zeros_like(in_ref)
+        d_in_ref[:, 1] = -in_ref[:, 1]
+        column = (projection @ (R_obs_ref_T @ d_in_ref[:, :, None]))[..., 0]
+        column[:, 1] += scaled[:, 1]
+        jac = torch.cat([jac, column[..., None]], -1)
     return residuals, jac
 
 
@@ -478,6 +526,7 @@ def bundle_adjust(
     robust_px: float = 1.0,
     zoom_basis: Tensor | None = None,
     fit_centre: bool = False,
+    fit_aspect: bool = False,
 ) -> BundleFit:
     """Levenberg-Marquardt on every pose but frame 0's and every track's inverse depth, the
     focal held, minimising the soft-L1 reprojection error (scale ``robust_px``) of every
@@ -486,11 +535,13 @@ def bundle_adjust(
     With ``zoom_basis`` (N, J), frame k's focal is ``focal * exp(zoom_basis[k] @ a)`` and
     the J zoom knots ``a`` are fitted too (from ``geometry.log_zoom_knots``, or zero); a zero
     row 0 keeps ``focal`` frame 0's. With ``fit_centre``, the principal point (one for every
-    frame) is fitted too, from ``geometry.principal_point`` or ``centre``.
+    frame) is fitted too, from ``geometry.principal_point`` or ``centre``. With ``fit_aspect``,
+    the vertical focal is ``focal * exp(b)`` and the log aspect ``b`` (one for every frame) is
+    fitted too, from ``geometry.log_aspect`` or zero (square pixels); else it is held there.
 
     Each track's one unknown is eliminated from the normal equations (Schur complement),
-    which leaves a dense system in the 6 (N - 1) pose unknowns (and the J knots and the
-    principal point's two)."""
+    which leaves a dense system in the 6 (N - 1) pose unknowns (and the J knots, the
+    principal point's two and the aspect's one)."""
     dtype = torch.float64
     n, num_tracks = tracks.num_frames, tracks.num_tracks
     reference = tracks.references()
@@ -513,8 +564,9 @@ def bundle_adjust(
     basis = zoom_basis.to(dtype) if num_zoom else None
     pose_cols = torch.cat([pose_columns(frame), pose_columns(ref_frame)], 1)
     used = (pose_cols >= 0).to(dtype)
-    # the camera's unknowns shared by all frames: the zoom knots, then the principal point
-    num_camera = num_zoom + (2 if fit_centre else 0)
+    # the camera's unknowns shared by all frames: the zoom knots, the principal point, the
+    # log aspect
+    num_camera = num_zoom + (2 if fit_centre else 0) + (1 if fit_aspect else 0)
     # frame 0's pose is held: its columns go to a spare row, dropped after assembly; the
     # camera's columns follow the poses'
     spare = num_pose + num_camera
@@ -531,9 +583,17 @@ def bundle_adjust(
     if num_zoom and geometry.log_zoom_knots is not None:
         zoom = geometry.log_zoom_knots.to(dtype).clone()
     start_centre = geometry.principal_point if geometry.principal_point is not None else centre
+    start_aspect = geometry.log_aspect if geometry.log_aspect is not None else 0.0
     camera = torch.cat(
-        [zoom, torch.as_tensor(start_centre, dtype=dtype) if fit_centre else zoom[:0]]
+        [
+            zoom,
+            torch.as_tensor(start_centre, dtype=dtype) if fit_centre else zoom[:0],
+            torch.tensor([start_aspect], dtype=dtype) if fit_aspect else zoom[:0],
+        ]
     )
+    # where the principal point's and the aspect's entries sit in the camera vector
+    centre_at = num_zoom
+    aspect_at = num_zoom + (2 if fit_centre else 0)
 
     def evaluate(R, t, rho, camera, jacobian=False):
         zoom = camera[:num_zoom]
@@ -547,11 +607,13 @@ def bundle_adjust(
             uv_ref,
             uv_obs,
             float(focal),
-            (camera[num_zoom], camera[num_zoom + 1]) if fit_centre else centre,
+            (camera[centre_at], camera[centre_at + 1]) if fit_centre else centre,
             jacobian,
             per_frame[frame] if num_zoom else None,
             per_frame[ref_frame] if num_zoom else None,
             fit_centre,
+            camera[aspect_at] if fit_aspect else start_aspect,
+            fit_aspect,
         )
 
     residuals = evaluate(R, t, rho, camera)
@@ -569,8 +631,9 @@ def bundle_adjust(
                 J[..., 13:14] * basis[frame][:, None] + J[..., 14:15] * basis[ref_frame][:, None]
             )
             J_pose = torch.cat([J_pose, J_zoom], -1)
-        if fit_centre:
-            J_pose = torch.cat([J_pose, J[..., -2:]], -1)
+        if fit_centre or fit_aspect:
+            # the principal point's and the aspect's columns come last, in the camera's order
+            J_pose = torch.cat([J_pose, J[..., 13 + 2 * bool(num_zoom) :]], -1)
         # the normal equations; each track has one unknown, seen by its observations only, so
         # the points' block is diagonal and is eliminated (Schur complement on the poses)
         pose_blocks = torch.einsum("mki,mkj->mij", J_pose, J_pose) * weight[:, None, None]
@@ -638,7 +701,8 @@ def bundle_adjust(
         t,
         rho,
         camera[:num_zoom] if num_zoom else None,
-        (float(camera[num_zoom]), float(camera[num_zoom + 1])) if fit_centre else None,
+        (float(camera[centre_at]), float(camera[centre_at + 1])) if fit_centre else None,
+        float(camera[aspect_at]) if fit_aspect else geometry.log_aspect,
     )
     return BundleFit(geometry, cost, residuals.norm(dim=-1), taken)
 
@@ -688,6 +752,8 @@ class TrackCalibration:
     # the fitted principal point (OpenCV pixels: the project's continuous ones minus half a
     # pixel; K holds the continuous one); None: held at the image centre
     principal_point: tuple[float, float] | None = None
+    # the fitted log aspect, log(fy / fx) (K holds fy); None: square pixels assumed
+    log_aspect: float | None = None
 
     @property
     def focal_per_frame(self) -> Tensor:
@@ -719,6 +785,7 @@ class TrackCalibration:
             "num_frames": self.num_frames,
             "focal_per_frame": self.focal_per_frame.tolist(),
             "principal_point_fitted": self.principal_point is not None,
+            "aspect_fitted": self.log_aspect is not None,
         }
 
 
@@ -746,7 +813,7 @@ def focal_profile(
     centre: tuple[float, float],
     search_octaves: float = 1.0,
     steps_per_octave: int = 10,
-    iterations: int = 30,
+    iterations: int = DEFAULT_PROFILE_ITERATIONS,
     cold_stride: int = 2,
     refine: bool = True,
     cost_rise: float = DEFAULT_COST_RISE,
@@ -756,6 +823,7 @@ def focal_profile(
     progress=None,
     zoom_basis: Tensor | None = None,
     fit_centre: bool = False,
+    fit_aspect: bool = False,
 ) -> TrackCalibration:
     """The bundle adjustment's cost over a log grid of focals about ``initial_focal``.
 
@@ -794,6 +862,8 @@ def focal_profile(
         zoom_basis: (N, J) a zoom profile fitted at every focal (:func:`bundle_adjust`'s);
             the profile's focal is then frame 0's.
         fit_centre: the principal point fitted at every focal too (``centre`` its start).
+        fit_aspect: the aspect (vertical over horizontal focal) fitted at every focal too,
+            from square pixels; the profile's focal is then the horizontal one.
     """
     steps = round(search_octaves * steps_per_octave)
     if steps < 1:
@@ -825,6 +895,7 @@ def focal_profile(
             iterations,
             zoom_basis=zoom_basis,
             fit_centre=fit_centre,
+            fit_aspect=fit_aspect,
         )
 
     cold: dict[int, BundleFit] = {}
@@ -893,8 +964,10 @@ def focal_profile(
     # K in the project's continuous pixels (the tracks' OpenCV pixels plus half a pixel)
     principal_point = nearest.geometry.principal_point if fit_centre else None
     cx, cy = principal_point if fit_centre else centre
+    log_aspect = nearest.geometry.log_aspect if fit_aspect else None
     f_t = torch.tensor(focal, dtype=torch.float64)
-    K = make_intrinsics(f_t, f_t, torch.tensor(cx + 0.5), torch.tensor(cy + 0.5))
+    fy = f_t * math.exp(log_aspect or 0.0)
+    K = make_intrinsics(f_t, fy, torch.tensor(cx + 0.5), torch.tensor(cy + 0.5))
     return TrackCalibration(
         K=K.float(),
         focal=focal,
@@ -917,6 +990,7 @@ def focal_profile(
             else (zoom_basis.double() @ nearest.geometry.log_zoom_knots).float()
         ),
         principal_point=principal_point,
+        log_aspect=log_aspect,
     )
 
 
@@ -930,6 +1004,8 @@ def calibrate_from_tracks(
     affine_template_px: int | None = DEFAULT_AFFINE_TEMPLATE_PX,
     zoom_knots: int = 0,
     fit_principal_point: bool = False,
+    fit_aspect: bool = True,
+    template_motion: str = "affine",
     **profile_options,
 ) -> TrackCalibration:
     """Fit one video's focal length on feature tracks (see the module's docstring).
@@ -954,6 +1030,13 @@ def calibrate_from_tracks(
             ``focal_per_frame`` every frame's.
         fit_principal_point: also fit the principal point (one for the video) in every
             bundle adjustment, from the image centre (else held there); ``K`` holds it.
+        fit_aspect: fit the aspect fy / fx too (one for the video) in every bundle
+            adjustment, from square pixels; ``focal`` is then fx, ``K`` holds fy. False holds
+            square pixels (the default until the benchmark's own camera, 0.5 % from square,
+            was found to cost its colon videos' focal up to 3.5 %: README, "The aspect").
+        template_motion: :func:`track_features`'s: ``"homography"`` follows a patch's
+            perspective too, but measured worse on the benchmark's colon (README, "The
+            aspect").
         profile_options: keywords of :func:`focal_profile` (``search_octaves``, ...).
     """
     if frames.ndim != 4 or frames.shape[1] != 3:
@@ -989,6 +1072,7 @@ def calibrate_from_tracks(
         max_points=max_points,
         max_length=max_track_length,
         affine_template_px=affine_template_px,
+        template_motion=template_motion,
     )
     if tracks.num_tracks < MIN_TRACKS:
         raise ValueError(
@@ -1004,6 +1088,7 @@ def calibrate_from_tracks(
             centre,
             zoom_basis=zoom_basis,
             fit_centre=fit_principal_point,
+            fit_aspect=fit_aspect,
             **options,
         )
 
@@ -1024,6 +1109,7 @@ def calibrate_from_tracks(
             centre,
             zoom_basis=zoom_basis,
             fit_centre=fit_principal_point,
+            fit_aspect=fit_aspect,
         )
         keep = np.ones(len(tracks.track), bool)
         keep[tracks.non_references()] = (fit.errors < outlier_px).numpy()

@@ -323,9 +323,11 @@ def test_the_colmap_check_without_pycolmap_is_refused_before_any_work(
 
 def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
     """calibration_method=tracks: the bundle adjustment over the video's tracks, started from
-    the model's depth, gives the focal within 2 % and within its own tolerance; its verdict
-    decides that the fit is used. (24 frames from 0.75x: measured +0.48 % at a tolerance of
-    2.3 %; +8.0 % before the affine tracks, README "Affine tracks".)"""
+    the model's depth, gives the focal within 2 % and within its own tolerance, the aspect
+    fitted with it (the default); its verdict decides that the fit is used. (24 frames from
+    0.75x: measured fx +1.45 %, fy +0.66 % at a tolerance of 2.6 %; with square pixels held
+    (calibration_fit_aspect=false) fx +0.48 % at 2.3 %, and +8.0 % before the affine tracks,
+    README "Affine tracks" and "The aspect".)"""
     sequence = render_clean("colon", "rotating", seed=12, frames=24, size=(128, 160))
     source = _png_video(tmp_path / "frames", sequence)
     true = float(sequence.intrinsics[0, 0, 0])
@@ -336,7 +338,7 @@ def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
         summary = reconstruct(source, predictor, tmp_path / "out", options)
     intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
     calibration = intrinsics["calibration"]
-    assert calibration["method"].startswith("feature tracks")
+    assert calibration["method"].startswith("feature tracks") and calibration["aspect_fitted"]
     assert summary["calibration"]["method"] == "tracks" and summary["calibration"]["used"]
     assert calibration["initial_focal"] == pytest.approx(learned * 160, rel=1e-5)
     assert calibration["determined"] and intrinsics["source"] == "calibrated"
@@ -346,6 +348,76 @@ def test_reconstruct_calibrates_on_feature_tracks_when_asked(tmp_path, caplog):
     assert "determined by the video's feature tracks" in caplog.text
     # the fit served this video only
     assert float(predictor.model.camera.log_focal.detach().exp().mean()) == pytest.approx(learned)
+
+
+def test_a_track_fit_of_aspect_and_principal_point_gives_the_camera_its_whole_k(tmp_path):
+    """calibration_fit_aspect and calibration_fit_principal_point: the video's K is the fit's,
+    all four of its numbers (the renderer's camera is 0.5 % from square pixels), each within
+    3 % of the truth and the focal within the fit's tolerance, and the model's camera holds
+    that K for the video only. (Measured: fx +2.81 %, fy +1.48 %, cx -1.64 % of W, cy -0.33 %
+    of H at a tolerance of 3.4 %; the aspect alone fx +1.45 % at 2.6 %, neither fx +0.48 % at
+    2.3 %: more unknowns on 24 frames cost precision, which the tolerance reports.)"""
+    sequence = render_clean("colon", "rotating", seed=12, frames=24, size=(128, 160))
+    source = _png_video(tmp_path / "frames", sequence)
+    true = sequence.intrinsics[0]
+    learned = 0.75 * float(true[0, 0]) / 160
+    predictor = NetworkPredictor(_model(sequence, learned))
+    options = _options(
+        calibration_method="tracks",
+        calibration_fit_aspect=True,
+        calibration_fit_principal_point=True,
+    )
+    reconstruct(source, predictor, tmp_path / "out", options)
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    calibration = intrinsics["calibration"]
+    assert calibration["aspect_fitted"] and calibration["principal_point_fitted"]
+    assert intrinsics["source"] == "calibrated"
+    for key in ("fx", "fy", "cx", "cy"):
+        assert intrinsics["K"][key] == pytest.approx(calibration["K"][key], rel=1e-5), key
+    assert intrinsics["K"]["fy"] != pytest.approx(intrinsics["K"]["fx"], rel=1e-4)
+    assert intrinsics["K"]["fx"] == pytest.approx(float(true[0, 0]), rel=0.03)
+    assert (
+        abs(100 * (intrinsics["K"]["fx"] / float(true[0, 0]) - 1)) <= calibration["focal_tolerance"]
+    )
+    assert intrinsics["K"]["fy"] == pytest.approx(float(true[1, 1]), rel=0.03)
+    assert intrinsics["K"]["cx"] == pytest.approx(float(true[0, 2]), abs=0.03 * 160)
+    assert intrinsics["K"]["cy"] == pytest.approx(float(true[1, 2]), abs=0.03 * 128)
+    # undone after the video: the learned square, centred camera
+    camera = predictor.model.camera
+    assert float(camera.log_focal.exp().mean()) == pytest.approx(learned)
+    assert float(camera.log_aspect.abs().max()) == 0.0
+    assert float(camera.principal_offset.abs().max()) == 0.0
+
+
+def test_use_calibration_sets_the_camera_to_the_fit_s_k():
+    """The camera's parameters (a geometric-mean focal, a log aspect, offsets of the centre)
+    reproduce a non-square, off-centre K at the size it was fitted at, and at another size
+    the same K in proportion."""
+    from types import SimpleNamespace
+
+    from endosfm3d.geometry import make_intrinsics
+
+    sequence = render_clean("colon", "rotating", seed=12, frames=3, size=(32, 40))
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    K = make_intrinsics(*(torch.tensor(v) for v in (131.0, 127.5, 83.25, 61.5)))
+    predictor.use_calibration(SimpleNamespace(K=K), 128, 160)
+    assert torch.allclose(predictor.camera_intrinsics(128, 160), K, atol=1e-4)
+    half = K.clone()
+    half[:2] /= 2
+    assert torch.allclose(predictor.camera_intrinsics(64, 80), half, atol=1e-4)
+
+
+def test_aspect_and_principal_point_fits_are_refused_without_the_track_calibration():
+    """Asked for with the photometric fit (which holds the model's aspect and centre), either
+    is refused with its key; false, and the aspect's default (None: the method's own), pass;
+    anything but true, false (or None for the aspect) is refused."""
+    for key in ("calibration_fit_aspect", "calibration_fit_principal_point"):
+        with pytest.raises(ValueError, match=f"{key}=true applies to calibration_method=tracks"):
+            check_options(_options(**{key: True}), (64, 80))
+        check_options(_options(**{key: False}), (64, 80))
+        with pytest.raises(ValueError, match=f"{key}='yes'; expected true or false"):
+            check_options(_options(calibration_method="tracks", **{key: "yes"}), (64, 80))
+    check_options(_options(calibration_fit_aspect=None), (64, 80))
 
 
 def test_the_colmap_check_of_a_track_calibration_uses_the_tracks_verdict(tmp_path):

@@ -184,6 +184,13 @@ class ReconstructOptions:
             verdict decides whether the fit is used). The tracks reach what frame pairs
             cannot (README, "Feature tracks"); the options above that name the photometric
             fit's stages do not apply to it.
+        calibration_fit_aspect: with ``calibration_method=tracks``, fit the aspect fy / fx
+            too (one for the video; ``calibrate_from_tracks(fit_aspect=)``); None (the
+            default) fits it with the tracks, false holds square pixels. The photometric fit
+            holds the model's aspect: true is refused there.
+        calibration_fit_principal_point: with ``calibration_method=tracks``, also fit the
+            principal point (one for the video), else held at the image centre. Where a
+            track fit is used, the model's camera takes its whole K.
         colmap_check: also run COLMAP's self-calibration (:mod:`endosfm3d.baselines.colmap`,
             ``pip install -e ".[colmap]"``) on the calibration's frames at their native size,
             from the focal the reconstruction started from, and record its focal beside the
@@ -241,6 +248,8 @@ class ReconstructOptions:
     calibration_refine_motion: bool = False
     calibration_passes: int = 1
     calibration_method: str = "photometric"
+    calibration_fit_aspect: bool | None = None
+    calibration_fit_principal_point: bool = False
     colmap_check: bool = False
     identifiability_gap: int = 3
     viewer: bool = False
@@ -365,6 +374,16 @@ def check_options(
     )
     check_flag(options.calibration_refine_motion, "calibration_refine_motion")
     check_passes(options.calibration_passes, "calibration_passes")
+    check_flag(options.calibration_fit_principal_point, "calibration_fit_principal_point")
+    if options.calibration_fit_aspect is not None:  # None: the method's default
+        check_flag(options.calibration_fit_aspect, "calibration_fit_aspect")
+    for key in ("calibration_fit_aspect", "calibration_fit_principal_point"):
+        if getattr(options, key) and options.calibration_method != "tracks":
+            raise ValueError(
+                f"{key}=true applies to calibration_method=tracks only (the frame pairs' fit "
+                f"holds the model's aspect and principal point); got calibration_method="
+                f"{options.calibration_method!r}"
+            )
     if options.calibration_method not in CALIBRATION_METHODS:
         raise ValueError(
             f"calibration_method={options.calibration_method!r}; expected one of "
@@ -467,6 +486,8 @@ def reconstruct(
                     options.calibration_initial_focal,
                     options.batch_size,
                     zoom_knots=options.calibration_zoom_knots,
+                    fit_aspect=options.calibration_fit_aspect is not False,
+                    fit_principal_point=options.calibration_fit_principal_point,
                 )
                 (log.info if calibration.determined else log.warning)(
                     "%s: %s", source.path, calibration.message
@@ -486,7 +507,7 @@ def reconstruct(
             start_fx = calibration.initial_focal * native_w / width
             used = calibration.determined or options.calibration_undetermined == "use"
             if used:
-                predictor.use_calibration(calibration, width)
+                predictor.use_calibration(calibration, height, width)
                 K_native = scale_intrinsics(calibration.K, 1 / sx, 1 / sy)
                 K_origin = "calibrated"
             else:

@@ -151,14 +151,20 @@ class NetworkPredictor:
             )
         return calibrate_from_tracks(frames, depths, start * frames.shape[-1], **fit_options)
 
-    def use_calibration(self, fit, width: int) -> None:
-        """Every camera of the model is set to the fit's focal length (in memory only;
-        :func:`~endosfm3d.recon.reconstruct` undoes it when the video is done, through
-        :meth:`restoring`)."""
+    def use_calibration(self, fit, height: int, width: int) -> None:
+        """Every camera of the model is set to the fit's K, at the network's input size
+        ``height`` x ``width``: its focal lengths (their aspect too, where the track fit
+        fitted one) and principal point (in memory only; :func:`~endosfm3d.recon.reconstruct`
+        undoes it when the video is done, through :meth:`restoring`)."""
+        fx, fy, cx, cy = (float(v) for v in intrinsics_parameters(fit.K))
+        camera = self.model.camera
         with torch.no_grad():
-            self.model.camera.log_focal.fill_(
-                math.log(float(intrinsics_parameters(fit.K)[0]) / width)
-            )
+            # the camera's parameterisation (endosfm3d.models.camera): fx fy = (exp(log_focal)
+            # W)^2, fx / fy = exp(log_aspect), c = (0.5 + principal_offset) (W, H)
+            camera.log_focal.fill_(0.5 * math.log(fx * fy) - math.log(width))
+            camera.log_aspect.fill_(math.log(fx / fy))
+            camera.principal_offset[:, 0] = cx / width - 0.5
+            camera.principal_offset[:, 1] = cy / height - 0.5
 
     @contextmanager
     def restoring(self, refine: bool) -> Iterator[None]:

@@ -46,7 +46,10 @@ VIGNETTING_STRENGTH = 0.35
 EXPOSURE = 1.6
 GAMMA = 2.2
 # normalised (fx, fy, cx, cy): the SCARED average camera (the normalised K that AF-SfMLearner
-# and its successors use for all of SCARED: fx = 0.82 W, fy = 1.02 H, centred; square pixels)
+# and its successors use for all of SCARED: fx = 0.82 W, fy = 1.02 H, centred). At SCARED's
+# 5:4 frames its pixels are nearly square, not exactly: fy / fx = 1.02 H / (0.82 W) = 0.9951
+# (131.2 and 130.56 px at 128x160), which a square-pixel fit cannot reproduce (README, "The
+# aspect")
 BASE_INTRINSICS = (0.82, 1.02, 0.5, 0.5)
 INTRINSICS_MODES = ("fixed", "offcentre", "zoom")
 
