@@ -100,6 +100,10 @@ def main(argv: list[str] | None = None) -> None:
                 "focal_tolerance": report["focal_tolerance"],
                 "pair_spread": report["pair_spread"],
                 "determined": report["determined"],
+                # the calibration's own verdict (with --calibration-method tracks, the
+                # tracks' profile; the report above is the frame pairs')
+                "calibration_tolerance": intrinsics.get("calibration", {}).get("focal_tolerance"),
+                "calibration_determined": intrinsics.get("calibration", {}).get("determined"),
             }
             rows.append(row)
             print(json.dumps(row), flush=True)
