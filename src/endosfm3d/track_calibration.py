@@ -1035,7 +1035,8 @@ def calibrate_from_tracks(
             square pixels (the default until the benchmark's own camera, 0.5 % from square,
             was found to cost its colon videos' focal up to 3.5 %: README, "The aspect").
         template_motion: :func:`track_features`'s: ``"homography"`` follows a patch's
-            perspective too, but measured worse on the benchmark's colon (README, "The
+            perspective too; on the benchmark it was worse with square pixels and on every
+            zooming video, better on five of six fixed-K videos with the aspect (README, "The
             aspect").
         profile_options: keywords of :func:`focal_profile` (``search_octaves``, ...).
     """
