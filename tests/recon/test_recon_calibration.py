@@ -392,7 +392,7 @@ def test_a_track_fit_of_aspect_and_principal_point_gives_the_camera_its_whole_k(
 def test_use_calibration_sets_the_camera_to_the_fit_s_k():
     """The camera's parameters (a geometric-mean focal, a log aspect, offsets of the centre)
     reproduce a non-square, off-centre K at the size it was fitted at, and at another size
-    the same K in proportion."""
+    the same K in proportion; a K without positive focal lengths is refused."""
     from types import SimpleNamespace
 
     from endosfm3d.geometry import make_intrinsics
@@ -405,6 +405,10 @@ def test_use_calibration_sets_the_camera_to_the_fit_s_k():
     half = K.clone()
     half[:2] /= 2
     assert torch.allclose(predictor.camera_intrinsics(64, 80), half, atol=1e-4)
+    flat = K.clone()
+    flat[1, 1] = 0.0
+    with pytest.raises(ValueError, match="positive focal lengths, got fx=131.0, fy=0.0"):
+        predictor.model.camera.set_intrinsics(flat, 128, 160)
 
 
 def test_aspect_and_principal_point_fits_are_refused_without_the_track_calibration():

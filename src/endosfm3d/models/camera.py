@@ -106,6 +106,20 @@ class PinholeCamera(nn.Module):
         """Whether the camera must not change at optimiser step ``step``."""
         return step < self.freeze_steps
 
+    @torch.no_grad()
+    def set_intrinsics(self, K: Tensor, height: int, width: int) -> None:
+        """Every camera set to the (3, 3) ``K`` of an ``height`` x ``width`` image: the
+        parameterisation above, inverted (its aspect and principal point too, whether or not
+        they are learned)."""
+        fx, fy, cx, cy = (float(v) for v in (K[0, 0], K[1, 1], K[0, 2], K[1, 2]))
+        if not (fx > 0 and fy > 0):
+            raise ValueError(f"K must have positive focal lengths, got fx={fx}, fy={fy}")
+        # fx fy = (exp(log_focal) W)^2 and fx / fy = exp(log_aspect)
+        self.log_focal.fill_(0.5 * math.log(fx * fy) - math.log(width))
+        self.log_aspect.fill_(math.log(fx / fy))
+        self.principal_offset[:, 0] = cx / width - 0.5
+        self.principal_offset[:, 1] = cy / height - 0.5
+
     def forward(
         self,
         height: int,

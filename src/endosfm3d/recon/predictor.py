@@ -8,7 +8,6 @@ refinement additionally needs :meth:`NetworkPredictor.refining` and
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Protocol
@@ -18,7 +17,6 @@ from torch import Tensor, nn
 
 from endosfm3d.batch import Batch
 from endosfm3d.lit_module import SfMLitModule
-from endosfm3d.metrics import intrinsics_parameters
 
 
 class Predictor(Protocol):
@@ -156,15 +154,7 @@ class NetworkPredictor:
         ``height`` x ``width``: its focal lengths (their aspect too, where the track fit
         fitted one) and principal point (in memory only; :func:`~endosfm3d.recon.reconstruct`
         undoes it when the video is done, through :meth:`restoring`)."""
-        fx, fy, cx, cy = (float(v) for v in intrinsics_parameters(fit.K))
-        camera = self.model.camera
-        with torch.no_grad():
-            # the camera's parameterisation (endosfm3d.models.camera): fx fy = (exp(log_focal)
-            # W)^2, fx / fy = exp(log_aspect), c = (0.5 + principal_offset) (W, H)
-            camera.log_focal.fill_(0.5 * math.log(fx * fy) - math.log(width))
-            camera.log_aspect.fill_(math.log(fx / fy))
-            camera.principal_offset[:, 0] = cx / width - 0.5
-            camera.principal_offset[:, 1] = cy / height - 0.5
+        self.model.camera.set_intrinsics(fit.K, height, width)
 
     @contextmanager
     def restoring(self, refine: bool) -> Iterator[None]:
