@@ -41,10 +41,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from synthetic_bench import benchmark_data, scene_of  # noqa: E402
 from track_calibration import true_depths  # noqa: E402
 
-from endosfm3d.callbacks.images import to_uint8  # noqa: E402
 from endosfm3d.data.base import read_image  # noqa: E402
 from endosfm3d.data.synthetic.storage import frame_name  # noqa: E402
 from endosfm3d.track_calibration import (  # noqa: E402
+    DEFAULT_AFFINE_TEMPLATE_PX,
+    DEFAULT_MAX_TRACK_LENGTH,
     FeatureTracks,
     _align_template,
     _apply,
@@ -54,6 +55,7 @@ from endosfm3d.track_calibration import (  # noqa: E402
     initial_geometry,
     normalise_illumination,
     track_features,
+    tracking_images,
 )
 
 
@@ -183,13 +185,14 @@ def ideal_tracks(sequences: set[str] | None, square: bool, initial: float = 0.53
         poses = dataset.poses[0].double().numpy()[:n]
         root = dataset.roots[0]
         frames = torch.stack([read_image(root / "images" / frame_name(i)) for i in range(n)])
-        gray = [
-            normalise_illumination(cv2.cvtColor(to_uint8(f), cv2.COLOR_RGB2GRAY)) for f in frames
-        ]
+        gray = tracking_images(frames)
         depths = true_depths(dataset, n).double()
-        tracks = exact_observations(
-            track_features(gray, max_length=12, affine_template_px=15), depths, poses, K
+        tracked = track_features(
+            gray,
+            max_length=DEFAULT_MAX_TRACK_LENGTH,
+            affine_template_px=DEFAULT_AFFINE_TEMPLATE_PX,
         )
+        tracks = exact_observations(tracked, depths, poses, K)
         height, width = gray[0].shape
         centre = (width / 2 - 0.5, height / 2 - 0.5)
         for fit_aspect in (False, True):

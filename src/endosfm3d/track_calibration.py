@@ -135,6 +135,14 @@ def normalise_illumination(gray: np.ndarray, sigma: float = 5.0) -> np.ndarray:
     return np.clip((image - mean) / spread * 40 + 128, 0, 255).astype(np.uint8)
 
 
+def tracking_images(frames: Tensor) -> list[np.ndarray]:
+    """(N, 3, H, W) frames in [0, 1] as the tracker takes them: gray, uint8, illumination
+    normalised (:func:`normalise_illumination`)."""
+    from endosfm3d.callbacks.images import to_uint8
+
+    return [normalise_illumination(cv2.cvtColor(to_uint8(f), cv2.COLOR_RGB2GRAY)) for f in frames]
+
+
 def track_features(
     gray: list[np.ndarray],
     max_points: int = 300,
@@ -1065,9 +1073,7 @@ def calibrate_from_tracks(
     # frame 0's knot is the profile's focal: its column dropped
     zoom_basis = zoom_profile_basis(n, zoom_knots)[:, 1:].double() if zoom_knots else None
     centre = (width / 2 - 0.5, height / 2 - 0.5)  # OpenCV's pixel centres are at integers
-    from endosfm3d.callbacks.images import to_uint8
-
-    gray = [normalise_illumination(cv2.cvtColor(to_uint8(f), cv2.COLOR_RGB2GRAY)) for f in frames]
+    gray = tracking_images(frames)
     tracks = track_features(
         gray,
         max_points=max_points,
