@@ -191,20 +191,21 @@ def test_the_analytic_jacobians_match_central_differences():
     assert with_centre.shape[-1] == 17
     _, centre_only = observation_residuals(*inputs, FOCAL, CENTRE, True, centre_columns=True)
     assert centre_only.shape[-1] == 15 and torch.allclose(centre_only[..., :13], analytic)
+
+    def centre_derivative(axis: int, **options) -> torch.Tensor:
+        """The residuals' central difference in the principal point's ``axis``."""
+        plus, minus = (list(CENTRE), list(CENTRE))
+        plus[axis] += eps
+        minus[axis] -= eps
+        return (
+            observation_residuals(*inputs, FOCAL, tuple(plus), **options)
+            - observation_residuals(*inputs, FOCAL, tuple(minus), **options)
+        ) / (2 * eps)
+
     for i in range(2):
-        shifted = [list(CENTRE), list(CENTRE)]
-        shifted[0][i] += eps
-        shifted[1][i] -= eps
-        plus, minus = (
-            observation_residuals(
-                *inputs, FOCAL, tuple(c), log_zoom_obs=log_zoom_obs, log_zoom_ref=log_zoom_ref
-            )
-            for c in shifted
-        )
-        numeric = (plus - minus) / (2 * eps)
+        numeric = centre_derivative(i, log_zoom_obs=log_zoom_obs, log_zoom_ref=log_zoom_ref)
         assert torch.allclose(with_centre[..., 15 + i], numeric, atol=1e-5, rtol=1e-5), i
-        plus, minus = (observation_residuals(*inputs, FOCAL, tuple(c)) for c in shifted)
-        numeric = (plus - minus) / (2 * eps)
+        numeric = centre_derivative(i)
         assert torch.allclose(centre_only[..., 13 + i], numeric, atol=1e-5, rtol=1e-5), i
     # a non-square camera (vertical focal 3 % longer): the aspect's column comes last, after
     # the zoom's and the principal point's, and every other column holds at that aspect
@@ -251,23 +252,10 @@ def test_the_analytic_jacobians_match_central_differences():
         assert torch.allclose(with_aspect[..., i], (plus - minus) / (2 * eps), atol=1e-5, rtol=1e-5)
     # the principal point's columns at that aspect: its y moves the reference ray by 1 / fy
     for i in range(2):
-        shifted = [list(CENTRE), list(CENTRE)]
-        shifted[0][i] += eps
-        shifted[1][i] -= eps
-        plus, minus = (
-            observation_residuals(
-                *inputs,
-                FOCAL,
-                tuple(c),
-                log_zoom_obs=log_zoom_obs,
-                log_zoom_ref=log_zoom_ref,
-                log_aspect=log_aspect,
-            )
-            for c in shifted
+        numeric = centre_derivative(
+            i, log_zoom_obs=log_zoom_obs, log_zoom_ref=log_zoom_ref, log_aspect=log_aspect
         )
-        assert torch.allclose(
-            with_aspect[..., 15 + i], (plus - minus) / (2 * eps), atol=1e-5, rtol=1e-5
-        ), i
+        assert torch.allclose(with_aspect[..., 15 + i], numeric, atol=1e-5, rtol=1e-5), i
     # the zoom's columns at that aspect
     for i in range(2):
         delta = torch.zeros(2, dtype=torch.float64)
