@@ -30,12 +30,14 @@ eval:
   # or a number)
   calibration:
     initial_focal: learned
-    # "photometric" (calibrate_video: the frame pairs, the options below) or "tracks"
-    # (endosfm3d.track_calibration.calibrate_from_tracks: a bundle adjustment over feature
-    # tracks from the depth network's depth; of the options below only zoom_knots,
+    # "tracks" (endosfm3d.track_calibration.calibrate_from_tracks: a bundle adjustment over
+    # feature tracks from the depth network's depth; of the options below only zoom_knots,
     # fit_principal_point and fit_aspect apply, and zoom_knots=0 fits one focal without
-    # reading a zoom head; README, "Affine tracks")
-    method: photometric
+    # reading a zoom head; a video with too little texture falls back to the frame pairs) or
+    # "photometric" (calibrate_video: the frame pairs, the options below). The tracks met every
+    # focal target of the synthetic benchmark, the frame pairs only the rotating colon's
+    # (endosfm3d.calibration.DEFAULT_CALIBRATION_METHOD; README, "The aspect")
+    method: tracks
     # with method=tracks: also fit the principal point (one per video, from the image centre)
     fit_principal_point: false
     # with method=tracks: also fit the aspect fy / fx (one per video, from square pixels);

@@ -20,6 +20,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from endosfm3d.calibration import CALIBRATION_METHODS
 from endosfm3d.checkpoint import load_model
 from endosfm3d.data.synthetic.renderer import draw_intrinsics, render_frames
 from endosfm3d.data.synthetic.scenes import make_scene
@@ -66,8 +67,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seed", type=int, default=9000)
     parser.add_argument(
         "--calibration-method",
-        default="photometric",
-        help="reconstruct's calibration_method (photometric or tracks)",
+        default=ReconstructOptions().calibration_method,
+        choices=CALIBRATION_METHODS,
+        help="reconstruct's calibration_method (default: reconstruct's own)",
     )
     args = parser.parse_args(argv)
     model, config = load_model(str(args.ckpt))

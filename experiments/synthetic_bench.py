@@ -52,7 +52,7 @@ from pathlib import Path
 
 import torch
 
-from endosfm3d.calibration import focal_identifiability
+from endosfm3d.calibration import CALIBRATION_METHODS, focal_identifiability
 from endosfm3d.geometry import relative_pose
 from endosfm3d.metrics import focal_tracking
 from endosfm3d.table import recorded_overrides
@@ -195,14 +195,16 @@ def has_camera(run: Path) -> bool:
 
 
 def eval_commands(
-    out: Path, zoom_knots: int, unexplained: float | None = None
+    out: Path, zoom_knots: int, unexplained: float | None = None, method: str | None = None
 ) -> list[tuple[list[str], Path]]:
     """The ``endosfm3d.eval`` command lines still to run, each with the directory it writes:
     every run's test protocol (a learnable camera calibrated on each test video from the
     training's own wrong initial focal), and for a run with a camera, with ``zoom_knots`` > 0,
     the same with a fitted zoom profile, whose per-frame focal the table's zoom columns report
     (one focal per video has no correlation with the truth). ``unexplained``, when given, is
-    the calibration's ``eval.calibration.unexplained_fraction`` (else the eval's default).
+    the calibration's ``eval.calibration.unexplained_fraction`` (else the eval's default);
+    ``method`` its ``eval.calibration.method`` (else the eval's default, the tracks;
+    ``photometric`` reproduces the tables made before they were).
     Runs already evaluated are left out; with ``unexplained`` given, an eval of a row with a
     camera already scored with another fraction is refused (SystemExit naming it): its
     figures would be mixed into the same table."""
@@ -224,6 +226,8 @@ def eval_commands(
         ]
         if unexplained is not None:
             base.append(f"eval.calibration.unexplained_fraction={unexplained}")
+        if method:
+            base.append(f"eval.calibration.method={method}")
         if not (run / "eval" / "metrics.json").is_file():
             commands.append(([*base, f"hydra.run.dir='{run}/eval'"], run / "eval"))
         profiled = zoom_eval(run / "eval" / "metrics.json").is_file()
@@ -345,9 +349,15 @@ def run_summaries(out: Path) -> dict[str, list[dict]]:
             flat = summarise_run(json.loads(path.read_text()))
             # evals from before the option kept every pixel
             flat["unexplained_fraction"] = eval_setting(path.parent, "unexplained_fraction", 0.0)
+            # evals from before the option (and before the tracks were the default) fitted the
+            # frame pairs
+            flat["calibration_method"] = eval_setting(path.parent, "method", "photometric")
             if profiled:
                 flat["zoom_unexplained_fraction"] = eval_setting(
                     zoom_eval(path).parent, "unexplained_fraction", 0.0
+                )
+                flat["zoom_calibration_method"] = eval_setting(
+                    zoom_eval(path).parent, "method", "photometric"
                 )
                 zoom = summarise_run(json.loads(zoom_eval(path).read_text()))
                 flat = {k: v for k, v in flat.items() if "/zoom/" not in k}
@@ -357,11 +367,41 @@ def run_summaries(out: Path) -> dict[str, list[dict]]:
     return runs
 
 
+def _setting_note(values: dict[str, str], one: str, several: str) -> list[str]:
+    """The note on one setting of the learnable rows (``values``: each row label's, a comma
+    where its runs differ): ``one`` and the value where every row has the same, else
+    ``several`` and each row's; none without rows."""
+    if len(set(values.values())) == 1:
+        return [f"{one} {next(iter(values.values()))} (a comma: the runs differ)."]
+    if values:
+        return [several + "; ".join(f"{label}: {value}" for label, value in values.items()) + "."]
+    return []
+
+
 def setting_notes(runs: dict[str, list[dict]]) -> list[str]:
     """The lines under the intrinsics table that say how its learnable rows were calibrated at
-    test time: the zoom profile's knots of their zoom columns, and the fraction of pixels left
-    out of the fit (``eval.calibration.unexplained_fraction``; it changes every focal)."""
+    test time: the fit (``eval.calibration.method``), the zoom profile's knots of their zoom
+    columns, and for the frame pairs' fit the fraction of pixels left out of it
+    (``eval.calibration.unexplained_fraction``; it changes every focal)."""
     notes = []
+    methods = {}
+    for label, rs in sorted(runs.items()):
+        if label.split(",")[0] in CAMERA_ROWS:
+            methods[label] = ",".join(
+                sorted(
+                    {str(r.get("calibration_method", "photometric")) for r in rs}
+                    | {
+                        str(r.get("zoom_calibration_method", "photometric"))
+                        for r in rs
+                        if "zoom_knots" in r
+                    }
+                )
+            )
+    notes += _setting_note(
+        methods,
+        "Test-time calibration of the learnable rows by `eval.calibration.method`",
+        "Test-time calibration by different `eval.calibration.method`: ",
+    )
     knots = sorted(
         {str(r["zoom_knots"] or "?") for rs in runs.values() for r in rs if "zoom_knots" in r}
     )
@@ -377,24 +417,34 @@ def setting_notes(runs: dict[str, list[dict]]) -> list[str]:
     for label, rs in sorted(runs.items()):
         if label.split(",")[0] not in CAMERA_ROWS:
             continue
-        plain = sorted({str(r.get("unexplained_fraction")) for r in rs})
-        zoom = sorted({str(r["zoom_unexplained_fraction"]) for r in rs if "zoom_knots" in r})
+        # the fraction is the frame pairs' option: a track fit leaves no pixel out
+        plain = sorted(
+            {
+                str(r.get("unexplained_fraction"))
+                for r in rs
+                if r.get("calibration_method", "photometric") == "photometric"
+            }
+        )
+        zoom = sorted(
+            {
+                str(r["zoom_unexplained_fraction"])
+                for r in rs
+                if "zoom_knots" in r
+                and r.get("zoom_calibration_method", "photometric") == "photometric"
+            }
+        )
+        if not plain and not zoom:
+            continue
         fractions[label] = ",".join(plain) + (
             f" (zoom columns {','.join(zoom)})" if zoom and zoom != plain else ""
         )
-    if len(set(fractions.values())) == 1:
-        notes.append(
-            "Test-time calibration of the learnable rows with "
-            f"`eval.calibration.unexplained_fraction` {next(iter(fractions.values()))} (a comma: "
-            "the runs differ)."
-        )
-    elif fractions:
-        notes.append(
-            "Test-time calibration with different `eval.calibration.unexplained_fraction` "
-            "(a comma: the row's runs differ; None: an eval without its config): "
-            + "; ".join(f"{label}: {value}" for label, value in fractions.items())
-            + "."
-        )
+    notes += _setting_note(
+        fractions,
+        "The frame pairs' test-time calibration with `eval.calibration.unexplained_fraction`",
+        "The frame pairs' test-time calibration with different "
+        "`eval.calibration.unexplained_fraction` (a comma: the row's runs differ; None: an "
+        "eval without its config): ",
+    )
     return [line for note in notes for line in ("", note)]  # a paragraph each
 
 
@@ -627,6 +677,12 @@ def main(argv: list[str] | None = None) -> None:
         default=None,
         help="eval.calibration.unexplained_fraction of the evals (empty: the eval's default)",
     )
+    parser.add_argument(
+        "--calibration-method",
+        choices=("", *CALIBRATION_METHODS),
+        default="",
+        help="eval.calibration.method of the evals (empty: the eval's default, tracks)",
+    )
     args = parser.parse_args(argv)
     try:
         inits = [float(v) for v in args.inits.split(",") if v]
@@ -641,7 +697,10 @@ def main(argv: list[str] | None = None) -> None:
             parser.exit(2, f"{error}\n")
         print("\n".join(" ".join(training) for training in trainings))
     elif args.command == "evaluate":
-        run_evals(eval_commands(args.out, args.zoom_knots, args.unexplained_fraction), args.jobs)
+        commands = eval_commands(
+            args.out, args.zoom_knots, args.unexplained_fraction, args.calibration_method or None
+        )
+        run_evals(commands, args.jobs)
     elif args.command == "render":
         benchmark_data(args.experiment)[0].prepare_data()
     elif args.command == "colmap":

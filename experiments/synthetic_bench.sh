@@ -10,7 +10,10 @@
 # trainings, then 2 evals, side by side, one thread each), ROWS (uncalibrated,global,fixed,
 # predicted: which intrinsics rows to train), ZOOM_KNOTS (4: the learnable rows' second eval,
 # with a fitted zoom profile; 0 for none), UNEXPLAINED (the evals'
-# eval.calibration.unexplained_fraction; empty: the eval's default, 0.3), PYTHON (python).
+# eval.calibration.unexplained_fraction; empty: the eval's default, 0.3; the frame pairs' fit
+# only), METHOD (the evals' eval.calibration.method; empty: the eval's default, tracks;
+# photometric: the frame pairs, as the README's tables before "The tracks by default" were
+# scored), PYTHON (python).
 # A re-launch trains only what is missing (skip_finished=true) and resumes unfinished runs
 # (ckpt_path=auto); runs already evaluated are not evaluated again.
 set -euo pipefail
@@ -30,6 +33,7 @@ JOBS=${JOBS:-2}
 ROWS=${ROWS:-uncalibrated,global,fixed,predicted}
 ZOOM_KNOTS=${ZOOM_KNOTS:-4}
 UNEXPLAINED=${UNEXPLAINED:-}
+METHOD=${METHOD:-}
 PYTHON=${PYTHON:-python}
 # spinning OpenMP threads slow every step badly on shared cores
 export OMP_WAIT_POLICY=${OMP_WAIT_POLICY:-PASSIVE}
@@ -72,7 +76,7 @@ fi
 # the test protocol for every run not yet evaluated, and for a row with a camera the same with
 # a fitted zoom profile of ZOOM_KNOTS knots (see synthetic_bench.py evaluate), JOBS side by side
 bench evaluate "$OUT" --zoom-knots "$ZOOM_KNOTS" --jobs "$JOBS" \
-  --unexplained-fraction "$UNEXPLAINED"
+  --unexplained-fraction "$UNEXPLAINED" --calibration-method "$METHOD"
 
 bench colmap "$OUT" --experiment "$EXPERIMENT" --inits "$INITS"
 bench table "$OUT" --experiment "$EXPERIMENT"

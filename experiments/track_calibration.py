@@ -1,7 +1,7 @@
 """The focal length from feature tracks on the synthetic benchmark's fixed-K test videos.
 
 ``python experiments/track_calibration.py CKPT [--inits 0.533,1.025] [--out DIR]
-[--kinds fixed,zoom --zoom-knots 4] [--sequences A,B] [--fit JSON] [--true-depth]``
+[--kinds fixed,zoom --zoom-knots 4] [--sequences A,B] [--fit JSON] [--true-depth | --flat-depth]``
 
 For every fixed-K test sequence of ``+experiment=synthetic_bench`` (the colon, abdomen and
 rotating colon videos, 40 frames at 128x160) and every starting focal (f / W; the defaults are
@@ -9,7 +9,9 @@ rotating colon videos, 40 frames at 128x160) and every starting focal (f / W; th
 with the checkpoint's depth network as the start, and prints each fit's focal error, its
 reported tolerance and verdict, and per scene and start the mean absolute error: the
 counterpart of ``experiments/synthetic_bench.py colmap`` for our own tracks. ``--true-depth``
-starts from the renderer's depth instead of the network's (what the tracks alone give).
+starts from the renderer's depth instead of the network's (what the tracks alone give);
+``--flat-depth`` starts every point at one depth (what a training has before its depth net
+has learned anything).
 ``--kinds fixed,zoom --zoom-knots K`` adds the zooming test videos and fits a zoom profile of
 K knots on every video: each fit is then scored per frame (mean error, and the correlation r
 with the true focal, as the COLMAP row is). Writes ``DIR/track_calibration.json``.
@@ -52,7 +54,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--inits", default="0.533,1.025", help="starting f / W, comma-separated")
     parser.add_argument("--out", type=Path, default=Path("runs/track_calibration"))
     parser.add_argument("--experiment", default="synthetic_bench")
-    parser.add_argument("--true-depth", action="store_true")
+    start = parser.add_mutually_exclusive_group()
+    start.add_argument("--true-depth", action="store_true")
+    start.add_argument("--flat-depth", action="store_true")
     parser.add_argument(
         "--sequences", default=None, help="comma-separated test sequences (default: all fixed-K)"
     )
@@ -84,6 +88,8 @@ def main(argv: list[str] | None = None) -> None:
         frames = torch.stack([read_image(root / "images" / frame_name(i)) for i in range(n)])
         if args.true_depth:
             depths = true_depths(dataset, n)
+        elif args.flat_depth:
+            depths = torch.ones(n, *frames.shape[-2:])
         else:
             depths = frame_depths(model, frames, 8)
         width = frames.shape[-1]
@@ -168,6 +174,7 @@ def main(argv: list[str] | None = None) -> None:
             {
                 "checkpoint": str(args.ckpt),
                 "true_depth": args.true_depth,
+                "flat_depth": args.flat_depth,
                 "fit_options": fit_options,
                 "rows": rows,
                 "mean_abs_error": summary,

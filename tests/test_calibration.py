@@ -26,6 +26,7 @@ from kornia.geometry.conversions import rotation_matrix_to_axis_angle
 
 from endosfm3d.batch import Batch
 from endosfm3d.calibration import (
+    EVAL_CALIBRATION_METHOD,
     MOTION_REFINEMENT,
     TEST_TIME_UNEXPLAINED_FRACTION,
     IdentifiabilityReport,
@@ -948,6 +949,21 @@ def test_camera_calibration_refuses_unknown_update_rules():
         CameraCalibration(undetermined="guess")
     with pytest.raises(ValueError, match="max_change"):
         CameraCalibration(max_change=0.9)
+    with pytest.raises(ValueError, match="method"):
+        CameraCalibration(method="guess")
+    # before any training there is no depth or motion for the photometric fit
+    with pytest.raises(ValueError, match="before_training needs method=tracks"):
+        CameraCalibration(before_training=True)
+    with pytest.raises(ValueError, match="no round would run at all"):
+        CameraCalibration(method="tracks", start=None)
+    assert not CameraCalibration(method="tracks", start=None, before_training=True).due(1, 1)
+    with pytest.raises(ValueError, match=re.escape("unknown keys ['fit_aspekt']")):
+        CameraCalibration(method="tracks", track_options={"fit_aspekt": False})
+    CameraCalibration(method="tracks", track_options={"fit_aspect": False, "search_octaves": 1})
+    with pytest.raises(ValueError, match="track_options is for method=tracks"):
+        CameraCalibration(track_options={"fit_aspect": False})
+    with pytest.raises(ValueError, match="model.calibration.zoom_knots"):
+        CameraCalibration(method="tracks", track_options={"zoom_knots": 2})
     with pytest.raises(ValueError, match=re.escape("unexplained_fraction=1.5")):
         CameraCalibration(unexplained_fraction=1.5)
 
@@ -1052,6 +1068,7 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
         ev = OmegaConf.create(
             {
                 "calibration": {
+                    "method": "photometric",
                     "initial_focal": 0.7,
                     "zoom_knots": 0,
                     "fit_depth_contrast": contrast,
@@ -1085,6 +1102,10 @@ def test_eval_and_reconstruct_pass_their_calibration_options_to_the_fit(monkeypa
     defaults = OmegaConf.load(Path(CONF_DIR) / "eval.yaml").eval.calibration
     assert defaults.fit_depth_contrast is False and defaults.compose_motion is False
     assert defaults.gaps is None
+    # the feature tracks are the eval's test-time fit; reconstruct, for any video at any
+    # size, keeps the frame pairs
+    assert defaults.method == EVAL_CALIBRATION_METHOD == "tracks"
+    assert ReconstructOptions().calibration_method == "photometric"
     # the measured test-time default, one value for eval, its fallback and reconstruct
     assert defaults.unexplained_fraction == TEST_TIME_UNEXPLAINED_FRACTION == 0.3
     assert ReconstructOptions().calibration_unexplained_fraction == TEST_TIME_UNEXPLAINED_FRACTION
@@ -1200,3 +1221,111 @@ def test_a_diverged_or_unmeasured_zoom_profile_leaves_the_camera_s_zoom_as_it_wa
     assert "camera 0: its zoom profile diverged" in caplog.text
     torch.testing.assert_close(model.camera.frame_log_zoom[2], torch.full((4,), 0.05))
     assert "camera 2: its zoom profile kept as it was, its fit not a measurement" in caplog.text
+
+
+class _CountingDepth(GroundTruthDepth):
+    """The renderer's depth, counting the frames it was asked for."""
+
+    def __init__(self, sequence):
+        super().__init__(sequence)
+        self.frames_seen = 0
+
+    def forward(self, images):
+        self.frames_seen += len(images)
+        return super().forward(images)
+
+
+def test_a_tracks_round_fits_the_camera_before_training_from_one_depth_and_later_from_the_net(
+    tmp_path,
+):
+    """``method="tracks"``: a round before the first step (``before_training``) fits each
+    video's feature tracks with every point started at one depth, never asking the untrained
+    depth net; a round after an epoch starts at the net's depth. Both move the camera from
+    0.85x to the video's focal (16 rendered 128x160 frames of the colon: -1.9 % either way
+    here, its tolerance 5 %), and set its aspect fy / fx to the fit's."""
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    sequence = render_clean("colon", "default", seed=3, frames=16, size=(128, 160))
+    true = float(sequence.intrinsics[0, 0, 0]) / 160
+    start = 0.85 * true
+    depth_net = _CountingDepth(sequence)
+    model, trainer = _round_set_up(tmp_path, depth_net, sequence, start)
+    callback = CameraCalibration(
+        method="tracks", before_training=True, every_n_epochs=0, max_change=None
+    )
+    # a resumed training (its cameras in the checkpoint) runs no round before its first step
+    callback.on_train_start(trainer, model)
+    assert not (tmp_path / "calibration.json").exists()
+    trainer.global_step = 0
+    callback.on_train_start(trainer, model)
+    assert depth_net.frames_seen == 0
+    (entry,) = json.loads((tmp_path / "calibration.json").read_text())[0]["cameras"].values()
+    assert entry["method"] == "tracks" and entry["update"] == "measured"
+    assert entry["determined"] == [True] and entry["before"] == pytest.approx(start, rel=1e-5)
+    assert abs(entry["error_percent"]) < 3 < 100 * (1 - start / true), entry
+    # the camera holds the fit: fx = f exp(log_aspect / 2), fy / fx recorded
+    log_focal, log_aspect = float(model.camera.log_focal[0]), float(model.camera.log_aspect[0])
+    assert math.exp(log_focal) == pytest.approx(entry["after"], rel=1e-6)
+    assert entry["aspect"] == pytest.approx(math.exp(-log_aspect), rel=1e-6)
+    assert log_aspect != 0.0 and abs(log_aspect) < 0.05
+    fx = math.exp(log_focal + 0.5 * log_aspect)
+    assert entry["error_percent"] == pytest.approx(100 * (fx / true - 1), rel=1e-6)
+    # after an epoch (the first, start=0.4 of 1): from the net's depth, of every frame
+    model.camera.log_focal.data.fill_(math.log(start))
+    model.camera.log_aspect.data.zero_()
+    callback.on_train_epoch_end(trainer, model)
+    assert depth_net.frames_seen == len(sequence.images)
+    rounds = json.loads((tmp_path / "calibration.json").read_text())
+    assert [r["epoch"] for r in rounds] == [0, 1]
+    later = rounds[1]["cameras"]["0"]
+    assert later["update"] == "measured" and abs(later["error_percent"]) < 3, later
+    # every_n_epochs=0: no round after the first (of 4 epochs, after epoch ceil(0.4 * 4))
+    assert [callback.due(e, 4) for e in (1, 2, 3, 4)] == [False, True, False, False]
+
+
+def test_a_tracks_round_keeps_a_camera_whose_video_has_too_little_texture(tmp_path):
+    """A video the tracker finds no features in is no measurement: its camera is kept, the
+    round records why, and training goes on."""
+    from endosfm3d.callbacks.calibration import CameraCalibration
+
+    sequence = render_clean("colon", "default", seed=3, frames=8)
+    sequence.images = torch.full_like(sequence.images, 0.5)
+    model, trainer = _round_set_up(tmp_path, GroundTruthDepth(sequence), sequence, 0.7)
+    CameraCalibration(method="tracks", start=0.0).on_train_epoch_end(trainer, model)
+    (entry,) = json.loads((tmp_path / "calibration.json").read_text())[0]["cameras"].values()
+    assert entry["update"] == "kept" and entry["determined"] == [False]
+    assert entry["tolerance_percent"] == [None]
+    assert float(model.camera.log_focal[0].exp()) == pytest.approx(0.7, rel=1e-6)
+
+
+def test_the_eval_s_track_fit_falls_back_to_the_frame_pairs_on_a_textureless_trajectory(
+    monkeypatch, caplog
+):
+    """``eval.calibration.method=tracks`` (the default) on frames with nothing to track: the
+    trajectory is calibrated on its frame pairs instead, with a warning naming it."""
+    import logging
+
+    from omegaconf import OmegaConf
+
+    import endosfm3d.calibration as calibration_module
+    from endosfm3d.eval import calibrate_trajectory
+
+    calls = []
+
+    def recording_fit(model, frames, initial_focal, **options):
+        calls.append(initial_focal)
+        return "pairs' fit"
+
+    monkeypatch.setattr(calibration_module, "calibrate_video", recording_fit)
+    monkeypatch.setattr(
+        calibration_module,
+        "frame_depths",
+        lambda model, frames, batch: torch.ones(len(frames), *frames.shape[-2:]),
+    )
+    frames = torch.full((6, 3, 32, 40), 0.5)
+    ev = OmegaConf.create({"batch_size": 2, "calibration": {"initial_focal": 0.7}})
+    with caplog.at_level(logging.WARNING, logger="endosfm3d.eval"):
+        assert calibrate_trajectory(None, frames, ev, "test9_flat") == ("pairs' fit", 0.7)
+    assert calls == [0.7]
+    assert "test9_flat: only 0 feature tracks" in caplog.text
+    assert "calibrated on its frame pairs instead" in caplog.text

@@ -482,8 +482,11 @@ def test_trajectory_intrinsics_calibrated_scores_the_trajectory_at_the_reported_
     datamodule = instantiate(_external_cfg(checkpoint, tmp_path, []).data)
     datamodule.setup("test")
     (trajectory,) = datamodule.trajectories()
+    # at the fit's aspect fy / fx and principal point (the tracks fit the aspect)
+    fitted = info["calibration"]["K"]
     K = model.camera(64, 80).detach().expand(len(focal), 3, 3).clone()
-    K[:, 0, 0] = K[:, 1, 1] = focal
+    K[:, 0, 0], K[:, 1, 1] = focal, focal * (fitted["fy"] / fitted["fx"])
+    K[:, 0, 2], K[:, 1, 2] = fitted["cx"], fitted["cy"]
     rel, _ = predict_trajectory(model, trajectory, K_frames=K)
     metric = PoseMetrics(snippet_length=5)
     metric.update(rel, trajectory.gt_relative)

@@ -91,12 +91,19 @@ def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path
     assert (first["unexplained_fraction"], second["unexplained_fraction"]) == (0.3, 0.0)
     runs = run_summaries(tmp_path)
     (label,) = runs
+    assert (first["calibration_method"], first["zoom_calibration_method"]) == (
+        "photometric",
+        "photometric",
+    )
     assert synthetic_bench.setting_notes(runs) == [
+        "",
+        "Test-time calibration of the learnable rows by `eval.calibration.method` photometric "
+        "(a comma: the runs differ).",
         "",
         "Zoom columns of the learnable rows: the test-time calibration with a fitted zoom "
         "profile (`eval.calibration.zoom_knots=4`, each run's `eval_zoom`).",
         "",
-        "Test-time calibration of the learnable rows with "
+        "The frame pairs' test-time calibration with "
         "`eval.calibration.unexplained_fraction` 0.0,0.3 (zoom columns 0.0) (a comma: the runs "
         "differ).",
     ]
@@ -108,6 +115,17 @@ def test_a_learnable_row_s_zoom_columns_come_from_its_zoom_profile_eval(tmp_path
     assert notes[-1].endswith(
         "global, 0.533: 0.3; uncalibrated, 0.533: 0.0,0.3 (zoom columns 0.0)."
     )
+    # the tracks leave no pixel out: their rows are named by their method, with no fraction
+    tracked = [
+        {**r, "calibration_method": "tracks", "zoom_calibration_method": "tracks"}
+        for r in runs[label]
+    ]
+    notes = synthetic_bench.setting_notes({label: tracked})
+    assert "`eval.calibration.method` tracks (a comma" in notes[1]
+    assert not any("unexplained_fraction" in note for note in notes)
+    mixed = synthetic_bench.setting_notes({**runs, "global, 0.533": tracked})
+    assert "global, 0.533: tracks; uncalibrated, 0.533: photometric." in mixed[1]
+    assert "`eval.calibration.unexplained_fraction` 0.0,0.3 (zoom columns 0.0)" in mixed[-1]
     # a fixed-K row calibrates nothing at test time: no fraction noted
     fixed_notes = synthetic_bench.setting_notes({"fixed": runs.popitem()[1]})
     assert fixed_notes and not any("unexplained_fraction" in note for note in fixed_notes)
@@ -201,6 +219,10 @@ def test_every_run_is_evaluated_once_and_a_camera_row_again_with_a_zoom_profile(
     assert not any("unexplained_fraction" in part for part in plain + zoom)
     (named, _), *_ = synthetic_bench.eval_commands(tmp_path, 4, unexplained=0.0)
     assert named == [*plain[:-1], "eval.calibration.unexplained_fraction=0.0", plain[-1]]
+    # no method named: the eval's default (the tracks); one named: every eval gets it
+    assert not any("calibration.method" in part for part in plain + zoom)
+    (named, _), *_ = synthetic_bench.eval_commands(tmp_path, 4, method="photometric")
+    assert named == [*plain[:-1], "eval.calibration.method=photometric", plain[-1]]
     # an eval scored at another fraction than the one asked for is refused, with its name
     _eval(uncalibrated / "eval", {}, unexplained_fraction=0.3)
     try:

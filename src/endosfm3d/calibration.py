@@ -69,6 +69,15 @@ TEST_TIME_UNEXPLAINED_FRACTION = 0.3
 # The test-time tools' fits of a video's camera: "photometric" (calibrate_video, frame pairs)
 # or "tracks" (endosfm3d.track_calibration.calibrate_from_tracks, a bundle adjustment)
 CALIBRATION_METHODS = ("photometric", "tracks")
+# The eval's default: the tracks (reconstruct, for any video at any size, keeps the frame
+# pairs: see ReconstructOptions.calibration_method). On the synthetic benchmark's shipped row
+# (seeds 0 and 1, from 0.65x and 1.25x, 40 frames at 128x160) they reach the fixed-K colon to
+# 0.89 %, the abdomen to 0.43 % and the rotating colon to 0.54 % (aspect fitted), and every
+# zooming video to 1.9 % per frame with r >= 0.95; the frame pairs 20.1 / 24.0, 25.0 / 47.9 and
+# 2.1 / 3.8 %, their zoom profile 5.4-6.3 % off with r 0.1-0.3 (README, "The aspect", "Where it
+# stands"). A video with too little texture for the tracks (track_calibration.TooFewTracks)
+# falls back to the frame pairs, logged
+EVAL_CALIBRATION_METHOD = "tracks"
 
 
 @dataclass

@@ -259,15 +259,40 @@ def trajectory_frames(trajectory: Trajectory, device="cpu") -> tuple[torch.Tenso
     return frames.to(device), K
 
 
+def _track_fit(frames: torch.Tensor, depths: torch.Tensor, start: float, ev: DictConfig):
+    """The feature-track fit of ``eval.calibration``'s options from f / W ``start``."""
+    from endosfm3d.calibration import check_flag
+    from endosfm3d.track_calibration import calibrate_from_tracks
+
+    return calibrate_from_tracks(
+        frames,
+        depths,
+        start * frames.shape[-1],
+        zoom_knots=ev.calibration.get("zoom_knots", 0),
+        fit_principal_point=check_flag(
+            ev.calibration.get("fit_principal_point", False),
+            "eval.calibration.fit_principal_point",
+        ),
+        fit_aspect=check_flag(
+            ev.calibration.get("fit_aspect", True), "eval.calibration.fit_aspect"
+        ),
+    )
+
+
 def calibrate_trajectory(
-    model: SfMLitModule, frames: torch.Tensor, ev: DictConfig
+    model: SfMLitModule, frames: torch.Tensor, ev: DictConfig, name: str = "the trajectory"
 ) -> tuple[VideoCalibration | TrackCalibration, float]:
     """The test-time calibration of a learnable camera on one trajectory's frames
-    (:func:`trajectory_frames`), networks frozen (:func:`endosfm3d.calibration.calibrate_video`;
-    with ``eval.calibration.method=tracks``
-    :func:`endosfm3d.track_calibration.calibrate_from_tracks` on the depth network's depth),
-    and where it started (f / W, ``eval.calibration.initial_focal``)."""
+    (:func:`trajectory_frames`), networks frozen, and where it started (f / W,
+    ``eval.calibration.initial_focal``).
+
+    ``eval.calibration.method``: ``tracks`` (the default,
+    :func:`endosfm3d.track_calibration.calibrate_from_tracks` on the depth network's depth;
+    a trajectory with too little texture for it falls back to the frame pairs, with a
+    warning, its result's ``method`` saying which) or ``photometric``
+    (:func:`endosfm3d.calibration.calibrate_video`, frame pairs)."""
     from endosfm3d.calibration import (
+        EVAL_CALIBRATION_METHOD,
         MOTION_REFINEMENT,
         TEST_TIME_UNEXPLAINED_FRACTION,
         calibrate_video,
@@ -280,27 +305,20 @@ def calibrate_trajectory(
     )
 
     start = starting_focal(model, ev.calibration.initial_focal, "eval.calibration.initial_focal")
-    method = ev.calibration.get("method", "photometric")
+    method = ev.calibration.get("method", EVAL_CALIBRATION_METHOD)
     check_calibration_method(method)
     if method == "tracks":
-        from endosfm3d.track_calibration import calibrate_from_tracks
+        from endosfm3d.track_calibration import TooFewTracks
 
         depths = frame_depths(model, frames, ev.batch_size)
-        fit = calibrate_from_tracks(
-            frames,
-            depths,
-            start * frames.shape[-1],
-            zoom_knots=ev.calibration.get("zoom_knots", 0),
-            fit_principal_point=check_flag(
-                ev.calibration.get("fit_principal_point", False),
-                "eval.calibration.fit_principal_point",
-            ),
-            fit_aspect=check_flag(
-                ev.calibration.get("fit_aspect", True), "eval.calibration.fit_aspect"
-            ),
-        )
-        return fit, start
+        try:
+            return _track_fit(frames, depths, start, ev), start
+        except TooFewTracks as error:
+            # the frame pairs need no texture to follow: the fit falls back to them (its
+            # result's method says so in metrics.json)
+            log.warning("%s: %s; calibrated on its frame pairs instead", name, error)
     gaps = parse_gaps(ev.calibration.get("gaps"), "eval.calibration.gaps")
+
     unexplained = check_unexplained_fraction(
         ev.calibration.get("unexplained_fraction", TEST_TIME_UNEXPLAINED_FRACTION),
         "eval.calibration.unexplained_fraction",
@@ -519,7 +537,7 @@ def evaluate(cfg: DictConfig) -> dict:
             if model.intrinsics != "fixed" or trajectory_intrinsics == "truth":
                 views = trajectory_frames(trajectory, device)
             if model.intrinsics == "global":
-                calibration = calibrate_trajectory(model, views[0], ev)
+                calibration = calibrate_trajectory(model, views[0], ev, trajectory.name)
             K_frames = None
             if trajectory_intrinsics == "calibrated":
                 K_frames = calibrated_intrinsics(calibration[0])

@@ -89,6 +89,11 @@ MIN_TRACKS = 20
 DEFAULT_PROFILE_ITERATIONS = 100
 
 
+class TooFewTracks(ValueError):
+    """A video with fewer than :data:`MIN_TRACKS` feature tracks: too little texture for the
+    track calibration (the test-time tools fall back to the photometric fit)."""
+
+
 @dataclass
 class FeatureTracks:
     """Observations of tracked points: observation m is track ``track[m]`` seen in frame
@@ -1082,7 +1087,7 @@ def calibrate_from_tracks(
         template_motion=template_motion,
     )
     if tracks.num_tracks < MIN_TRACKS:
-        raise ValueError(
+        raise TooFewTracks(
             f"only {tracks.num_tracks} feature tracks of 3 frames or more in {n} frames "
             f"(at least {MIN_TRACKS} needed): too little texture for the track calibration"
         )

@@ -446,3 +446,42 @@ def test_the_colmap_check_of_a_track_calibration_uses_the_tracks_verdict(tmp_pat
 def test_an_unknown_calibration_method_is_refused_before_any_work(tmp_path):
     with pytest.raises(ValueError, match="calibration_method='bundle'"):
         check_options(_options(calibration_method="bundle"), (64, 80))
+
+
+def test_a_video_with_too_few_tracks_falls_back_to_the_frame_pairs_and_says_so(
+    forward_video, tmp_path, monkeypatch, caplog
+):
+    """``calibration_method=tracks`` on a video the tracker cannot follow: the frame pairs
+    calibrate it instead, the log warns with the file's name, and ``reconstruction.json`` records
+    which fit ran and why."""
+    from endosfm3d.track_calibration import TooFewTracks
+
+    sequence, path = forward_video
+    predictor = NetworkPredictor(_model(sequence, 0.8))
+    asked = []
+
+    def no_tracks(frames, *args, **kwargs):
+        asked.append(len(frames))
+        raise TooFewTracks("only 3 feature tracks of 3 frames or more in 16 frames")
+
+    monkeypatch.setattr(predictor, "calibrate_from_tracks", no_tracks)
+    with caplog.at_level(logging.WARNING, logger="endosfm3d.recon.pipeline"):
+        summary = reconstruct(
+            FrameSource(path), predictor, tmp_path / "out", _options(calibration_method="tracks")
+        )
+    assert asked == [len(sequence.images)]
+    assert summary["calibration"]["method"] == "photometric"
+    assert "only 3 feature tracks" in summary["calibration"]["fallback"]
+    assert f"{path}: only 3 feature tracks" in caplog.text
+    assert "calibrated on its frame pairs instead" in caplog.text
+    # the frame pairs' fit is what intrinsics.json holds
+    intrinsics = json.loads((tmp_path / "out" / "intrinsics.json").read_text())
+    assert intrinsics["calibration"]["method"] == "photometric (frame pairs)"
+    # other errors of the tracks are not hidden behind the fallback
+    monkeypatch.setattr(
+        predictor, "calibrate_from_tracks", lambda *a, **k: (_ for _ in ()).throw(KeyError("x"))
+    )
+    with pytest.raises(KeyError):
+        reconstruct(
+            FrameSource(path), predictor, tmp_path / "out2", _options(calibration_method="tracks")
+        )

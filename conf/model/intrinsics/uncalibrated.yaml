@@ -33,6 +33,15 @@ calibration:
   # against 28.6 % (README, "Self-calibration rounds: early and often"). With undetermined: keep
   # (seed 0) the 9 cameras no fit moved (8 abdomen) stayed 32.5 % off: val AbsRel 0.0861 at step
   # 912, test AbsRel 0.0819 against 0.0797 pooled
+  # photometric: each video's frame pairs at the frozen nets' depth and re-fitted motion;
+  # tracks: each video's feature tracks bundle adjusted, the nets' depth only starting the
+  # points (endosfm3d.track_calibration; README, "Tracks in training"), which can also run
+  # before the first step (before_training, every point started at one depth)
+  method: photometric
+  before_training: false
+  # a round moves a camera by at most this factor (null: no limit, for track rounds, which do
+  # not depend on how far the nets have come)
+  max_change: 1.25
   start: 0.25
   every_n_epochs: 1
   update: identifiable

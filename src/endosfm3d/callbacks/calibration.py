@@ -9,6 +9,10 @@ steps). :class:`CameraCalibration` instead alternates: the networks train with t
 held, and at chosen epoch ends every camera is re-fitted by
 :func:`endosfm3d.calibration.calibrate_video` on the videos it filmed, with the networks
 frozen and every frame pair's motion re-fitted, so that pose-net errors no longer pass into f.
+With ``method="tracks"`` a round fits each video's feature tracks instead
+(:func:`endosfm3d.track_calibration.calibrate_from_tracks`): the networks' depth only starts
+the bundle adjustment, so a round can also run before any training (``before_training``,
+every point started at one depth).
 
 The datamodule provides the videos: ``datamodule.camera_videos()`` -> ``{camera id: [frames
 (N, 3, H, W), ...]}`` (and optionally, on synthetic data, for logging the error:
@@ -22,10 +26,12 @@ the datamodule has it (else the videos of ``camera_videos()`` are counted).
 
 from __future__ import annotations
 
+import inspect
 import json
 import logging
 import math
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import lightning as L
@@ -37,29 +43,89 @@ from endosfm3d.calibration import (
     calibrate_video,
     check_unexplained_fraction,
     check_zoom_knots,
+    frame_depths,
 )
 from endosfm3d.metrics import intrinsics_parameters
+from endosfm3d.progress import progress_bar
+from endosfm3d.track_calibration import (
+    MIN_TRACKS,
+    TooFewTracks,
+    calibrate_from_tracks,
+    focal_profile,
+)
 
 log = logging.getLogger(__name__)
 
 UPDATES = ("determined", "identifiable")
 UNDETERMINED = ("keep", "pool")
+METHODS = ("photometric", "tracks")
+# frames per call of the depth net when a tracks round starts its points at the net's depth
+_DEPTH_BATCH = 8
+
+
+@dataclass
+class RoundFit:
+    """One video's fit in a round, whichever method made it.
+
+    ``focal`` is f / W (a zooming fit's geometric mean over the frames, which its zero-mean
+    ``log_zoom`` is relative to); ``log_aspect`` the camera's log(fx / fy) where the fit
+    measured it (else None: the camera's aspect stays); ``report`` answers ``determined``,
+    ``geometry_determines_focal``, ``focal_tolerance``, ``pair_spread``, ``pairs_at_edge``
+    and ``message``.
+    """
+
+    focal: float
+    report: object
+    log_zoom: torch.Tensor | None = None
+    log_aspect: float | None = None
+
+
+@dataclass
+class TrackReport:
+    """A track fit's verdict in the terms of
+    :class:`~endosfm3d.calibration.IdentifiabilityReport` that a round reads: the tracks' own
+    profile decides both whether the geometry fixes f and whether the fit measured it (there
+    are no frame pairs to disagree)."""
+
+    determined: bool
+    focal_tolerance: float
+    message: str
+    pairs_at_edge: int = 0
+    pair_spread: float = math.nan
+
+    @property
+    def geometry_determines_focal(self) -> bool:
+        return self.determined
 
 
 class CameraCalibration(L.Callback):
     """Re-fit every learnable camera at the end of chosen training epochs.
 
     Args:
-        start: the first round runs after this fraction of the training's epochs
-            (``trainer.max_epochs``), at least one: the networks need some training before
-            their depth and motion say anything about f.
-        every_n_epochs: later rounds every this many epochs.
+        method: ``"photometric"`` (each video's frame pairs, at the frozen networks' depth
+            and re-fitted motion) or ``"tracks"`` (each video's feature tracks, bundle
+            adjusted; the networks' depth only starts the points).
+        start: the first round after an epoch runs after this fraction of the training's
+            epochs (``trainer.max_epochs``), at least one: the networks need some training
+            before their depth and motion say anything about f. None: no round after an
+            epoch (with ``before_training``, the cameras are fitted once, before the first
+            step).
+        every_n_epochs: later rounds every this many epochs; 0: no later rounds.
+        before_training: with ``method="tracks"``, also a round before the first training
+            step, every point started at one depth (an untrained depth net's says nothing);
+            a resumed training skips it (its cameras come from the checkpoint).
+        track_options: keywords of
+            :func:`~endosfm3d.track_calibration.calibrate_from_tracks` for
+            ``method="tracks"`` (``fit_aspect``, ``max_track_length``, ...); ``zoom_knots``
+            is this callback's. A video with fewer than its minimum of tracks keeps its
+            camera (logged, recorded as not determined).
         search: focal factors of each round's profile search around the current focal.
         max_pairs, motion_steps, search_steps, steps, fit_depth_contrast,
         unexplained_fraction: see
             :func:`~endosfm3d.calibration.calibrate_video`.
         max_change: a round changes a camera's focal by at most this factor (either way),
-            so that one poor fit early in training cannot throw the camera far off.
+            so that one poor fit early in training cannot throw the camera far off; None: no
+            limit (for track fits, which do not depend on how far the networks have come).
         dirpath: where ``calibration.json`` goes (None: the trainer's log folder).
         zoom_knots: 0 (the cameras do not zoom), or the knots of each video's zoom profile
             (see :func:`~endosfm3d.calibration.calibrate_video`): every round then also sets
@@ -85,8 +151,11 @@ class CameraCalibration(L.Callback):
 
     def __init__(
         self,
-        start: float = 0.4,
+        start: float | None = 0.4,
         every_n_epochs: int = 1,
+        method: str = "photometric",
+        before_training: bool = False,
+        track_options: dict | None = None,
         search: tuple[float, ...] = (0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.4),
         max_pairs: int = 16,
         motion_steps: int = 20,
@@ -94,21 +163,70 @@ class CameraCalibration(L.Callback):
         steps: int = 30,
         fit_depth_contrast: bool = False,
         unexplained_fraction: float = 0.0,
-        max_change: float = 1.25,
+        max_change: float | None = 1.25,
         update: str = "determined",
         undetermined: str = "keep",
         dirpath: str | None = None,
         zoom_knots: int = 0,
     ):
-        if not 0 <= start < 1 or every_n_epochs < 1:
+        if (start is not None and not 0 <= start < 1) or every_n_epochs < 0:
             raise ValueError(
-                f"need 0 <= start < 1 and every_n_epochs >= 1, got {start}, {every_n_epochs}"
+                f"need 0 <= start < 1 and every_n_epochs >= 0, got {start}, {every_n_epochs}"
             )
-        if update not in UPDATES or undetermined not in UNDETERMINED or max_change < 1:
+        if method not in METHODS:
+            raise ValueError(f"model.calibration.method must be one of {METHODS}, got {method!r}")
+        if before_training and method != "tracks":
             raise ValueError(
-                f"need update in {UPDATES}, undetermined in {UNDETERMINED} and max_change >= 1, "
-                f"got {update!r}, {undetermined!r}, {max_change}"
+                "model.calibration.before_training needs method=tracks: the photometric fit "
+                "uses the networks' depth and motion, which say nothing before they are trained"
             )
+        if start is None and not before_training:
+            raise ValueError(
+                "model.calibration.start=null runs no round after an epoch; without "
+                "before_training no round would run at all"
+            )
+        if track_options and method != "tracks":
+            raise ValueError("model.calibration.track_options is for method=tracks")
+        # calibrate_from_tracks' own keywords and those of focal_profile it passes on (not the
+        # ones it sets itself)
+        allowed = (
+            set(inspect.signature(calibrate_from_tracks).parameters)
+            | set(inspect.signature(focal_profile).parameters)
+        ) - {
+            "frames",
+            "depths",
+            "profile_options",
+            "tracks",
+            "start",
+            "initial_focal",
+            "centre",
+            "num_outliers",
+            "zoom_basis",
+            "fit_centre",
+        }
+        unknown = sorted(set(track_options or {}) - allowed - {"zoom_knots"})
+        if unknown:
+            # refused here, not after the first epoch's training
+            raise ValueError(
+                f"model.calibration.track_options: unknown keys {unknown}; keywords of "
+                "endosfm3d.track_calibration.calibrate_from_tracks"
+            )
+        if track_options and "zoom_knots" in track_options:
+            raise ValueError(
+                "model.calibration.track_options.zoom_knots: set model.calibration.zoom_knots"
+            )
+        if (
+            update not in UPDATES
+            or undetermined not in UNDETERMINED
+            or (max_change is not None and max_change < 1)
+        ):
+            raise ValueError(
+                f"need update in {UPDATES}, undetermined in {UNDETERMINED} and max_change >= 1 "
+                f"or None, got {update!r}, {undetermined!r}, {max_change}"
+            )
+        self.method = method
+        self.before_training = before_training
+        self.track_options = dict(track_options or {})
         self.update, self.undetermined = update, undetermined
         self.start, self.every_n_epochs = start, every_n_epochs
         self.options = dict(
@@ -131,8 +249,16 @@ class CameraCalibration(L.Callback):
 
     def due(self, epochs_done: int, max_epochs: int) -> bool:
         """Whether a round runs after ``epochs_done`` of ``max_epochs`` epochs."""
+        if self.start is None:
+            return False
         first = max(1, math.ceil(self.start * max_epochs))
-        return epochs_done >= first and (epochs_done - first) % self.every_n_epochs == 0
+        if epochs_done == first:
+            return True
+        return (
+            self.every_n_epochs > 0
+            and epochs_done > first
+            and (epochs_done - first) % self.every_n_epochs == 0
+        )
 
     def decide(
         self, current: dict[int, float], fits: dict[int, list[tuple[float, IdentifiabilityReport]]]
@@ -149,7 +275,7 @@ class CameraCalibration(L.Callback):
             to the median of its usable fits (see ``update``), a pooled one to the median of
             the measured cameras' new focals, each move held to ``max_change``.
         """
-        limit = math.log(self.max_change)
+        limit = math.inf if self.max_change is None else math.log(self.max_change)
 
         def moved(before: float, target_log: float) -> float:
             step = max(-limit, min(limit, target_log - math.log(before)))
@@ -250,10 +376,62 @@ class CameraCalibration(L.Callback):
                 camera, {c: [len(clip) for clip in clips] for c, clips in videos.items()}
             )
 
+    def on_train_start(self, trainer, pl_module) -> None:
+        # a resumed training has its cameras from the checkpoint, fitted when it began
+        if self.before_training and trainer.global_step == 0:
+            self.run_round(trainer, pl_module, 0)
+
     def on_train_epoch_end(self, trainer, pl_module) -> None:
-        camera = getattr(pl_module, "camera", None)
         epochs_done = trainer.current_epoch + 1
-        if camera is None or not self.due(epochs_done, max(1, trainer.max_epochs or 1)):
+        if self.due(epochs_done, max(1, trainer.max_epochs or 1)):
+            self.run_round(trainer, pl_module, epochs_done)
+
+    def fit_video(self, pl_module, clip: torch.Tensor, focal: float, trained: bool) -> RoundFit:
+        """One video's fit from the camera's f / W ``focal`` (fx / W with an aspect).
+        ``trained``: the networks have trained (a tracks round then starts its points at the
+        depth net's depth, else at one depth)."""
+        height, width = clip.shape[-2:]
+        if self.method == "photometric":
+            fit = calibrate_video(pl_module, clip.to(pl_module.device), focal, **self.options)
+            log_zoom = None
+            if self.zoom_knots:
+                log_zoom = (fit.focal_per_frame.double() / float(fit.K[0, 0])).log()
+            return RoundFit(
+                float(intrinsics_parameters(fit.K)[0]) / width, fit.identifiability, log_zoom
+            )
+        if trained:
+            with torch.no_grad():
+                depths = frame_depths(pl_module, clip.to(pl_module.device), _DEPTH_BATCH).cpu()
+        else:
+            depths = torch.ones(len(clip), height, width)
+        try:
+            fit = calibrate_from_tracks(
+                clip.cpu(), depths, focal * width, zoom_knots=self.zoom_knots, **self.track_options
+            )
+        except TooFewTracks as error:
+            # too little texture to track: the camera is kept, as for a fit that is no
+            # measurement
+            return RoundFit(
+                math.nan, TrackReport(False, math.inf, f"{error} (fewer than {MIN_TRACKS} tracks)")
+            )
+        # the camera's one focal: the geometric mean over the frames (and of fx and fy), which
+        # the zoom profile and the aspect are relative to
+        log_fx = fit.focal_per_frame.double().log()
+        log_aspect = fit.log_aspect  # log(fy / fx)
+        geometric = float(log_fx.mean()) + 0.5 * (log_aspect or 0.0)
+        log_zoom = (log_fx - log_fx.mean()) if self.zoom_knots else None
+        return RoundFit(
+            math.exp(geometric) / width,
+            TrackReport(fit.determined, fit.focal_tolerance, fit.message),
+            log_zoom,
+            # the camera's log(fx / fy)
+            None if log_aspect is None else -float(log_aspect),
+        )
+
+    def run_round(self, trainer, pl_module, epochs_done: int) -> None:
+        """Re-fit every camera on its videos (``epochs_done``: the epochs trained so far)."""
+        camera = getattr(pl_module, "camera", None)
+        if camera is None:
             return
         datamodule = trainer.datamodule
         if not hasattr(datamodule, "camera_videos"):
@@ -283,16 +461,20 @@ class CameraCalibration(L.Callback):
         fits = {}
         # each zooming camera's fitted per-frame log zoom (N,), zero mean
         profiles = {}
+        # each camera's fitted log(fx / fy), where its fits measured one
+        aspects = {}
+        progress = _round_progress(trainer, len(videos), self.method, epochs_done)
         for camera_id, clips in videos.items():
             fits[camera_id] = []
+            # the fit starts from the camera's fx
+            fx = current[camera_id] * math.exp(0.5 * float(camera.log_aspect[camera_id]))
             for clip in clips:
-                fit = calibrate_video(
-                    pl_module, clip.to(pl_module.device), current[camera_id], **self.options
-                )
-                focal = float(intrinsics_parameters(fit.K)[0]) / width
-                fits[camera_id].append((focal, fit.identifiability))
-                if self.zoom_knots:
-                    log_zoom = (fit.focal_per_frame.double() / float(fit.K[0, 0])).log()
+                fit = self.fit_video(pl_module, clip, fx, trained=epochs_done > 0)
+                fits[camera_id].append((fit.focal, fit.report))
+                if fit.log_aspect is not None and fit.report.determined:
+                    aspects.setdefault(camera_id, []).append(fit.log_aspect)
+                if fit.log_zoom is not None:
+                    log_zoom = fit.log_zoom
                     # a fit that diverged leaves the camera's profile as it was, like its focal
                     if bool(torch.isfinite(log_zoom).all()):
                         profiles[camera_id] = (log_zoom - log_zoom.mean()).float()
@@ -300,6 +482,10 @@ class CameraCalibration(L.Callback):
                         log.warning(
                             "camera %s: its zoom profile diverged, kept as it was", camera_id
                         )
+            if progress is not None:
+                progress.update(1)
+        if progress is not None:
+            progress.close()
         decisions = self.decide(current, fits)
         num_measured = sum(how == "measured" for _, how in decisions.values())
         entries = {}
@@ -307,12 +493,22 @@ class CameraCalibration(L.Callback):
             if how != "kept":
                 with torch.no_grad():
                     camera.log_focal[camera_id] = math.log(target)
+                    # the aspect follows only the camera's own measured fits
+                    if how == "measured" and camera_id in aspects:
+                        camera.log_aspect[camera_id] = float(
+                            torch.tensor(aspects[camera_id]).median()
+                        )
             after = float(camera.log_focal[camera_id].exp())
+            # the camera's fx / W: what the truth's fx is scored against
+            after_fx = after * math.exp(0.5 * float(camera.log_aspect[camera_id]))
             reports = [report for _, report in fits[camera_id]]
             tolerances = [r.focal_tolerance for r in reports]
             entry = {
+                "method": self.method,
                 "before": current[camera_id],
                 "after": after,
+                # fy / fx (1: square pixels)
+                "aspect": math.exp(-float(camera.log_aspect[camera_id])),
                 # "measured" (moved by its own fits), "pooled" (the median of the measured
                 # cameras) or "kept"
                 "update": how,
@@ -321,6 +517,7 @@ class CameraCalibration(L.Callback):
                 "tolerance_percent": [t if math.isfinite(t) else None for t in tolerances],
                 # how far the video's frame pairs disagree on f (%); over the limit the fit
                 # is not a measurement (a depth net that is still wrong), see with_pair_fits
+                # (NaN: a track fit, which has no frame pairs)
                 "pair_spread_percent": [r.pair_spread for r in reports],
                 "pairs_at_edge": [r.pairs_at_edge for r in reports],
                 "determined": [r.determined for r in reports],
@@ -365,7 +562,7 @@ class CameraCalibration(L.Callback):
                 true = None
             if true is not None:
                 entry["true"] = true
-                entry["error_percent"] = 100.0 * (entry["after"] / true - 1.0)
+                entry["error_percent"] = 100.0 * (after_fx / true - 1.0)
             # the profile follows its fit's focal: one that is not a measurement (kept or
             # pooled) leaves the camera's zoom as it was, as it leaves its focal
             if camera_id in profiles and how != "measured":
@@ -404,8 +601,9 @@ class CameraCalibration(L.Callback):
                 else "",
             )
         log.info(
-            "calibration round after epoch %d: %d cameras in %.0f s%s",
-            epochs_done,
+            "calibration round (%s) %s: %d cameras in %.0f s%s",
+            self.method,
+            f"after epoch {epochs_done}" if epochs_done else "before training",
             len(entries),
             seconds,
             f", mean |focal error| {sum(errors) / len(errors):.2f} %" if errors else "",
@@ -423,6 +621,15 @@ class CameraCalibration(L.Callback):
             }
         )
         path.write_text(json.dumps(rounds, indent=2) + "\n")
+
+
+def _round_progress(trainer, total: int, method: str, epochs_done: int):
+    """A progress bar over a round's cameras (a tracks round takes minutes), where the trainer
+    shows one; else None."""
+    if not getattr(trainer, "progress_bar_callback", None) or total < 2:
+        return None
+    label = f"calibration ({method}) " + (f"after epoch {epochs_done}" if epochs_done else "start")
+    return progress_bar(total=total, desc=label, unit="camera", leave=False)
 
 
 def profile_scores(log_zoom: torch.Tensor, true_focal: torch.Tensor) -> dict[str, float]:

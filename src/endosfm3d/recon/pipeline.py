@@ -104,6 +104,7 @@ from endosfm3d.recon.source import (
     select_frames,
 )
 from endosfm3d.recon.trajectory import consistent_relative_poses
+from endosfm3d.track_calibration import TooFewTracks, TrackCalibration
 
 log = logging.getLogger(__name__)
 
@@ -177,13 +178,18 @@ class ReconstructOptions:
             the fit (``calibrate_video(refinement=MOTION_REFINEMENT)``).
         calibration_passes: run the fit this many times, each from the focal the one before
             ended at (``calibrate_video(passes=)``): a result that does not depend on the start.
-        calibration_method: "photometric" (:func:`endosfm3d.calibration.calibrate_video`,
-            frame pairs, the options above) or "tracks"
-            (:func:`endosfm3d.track_calibration.calibrate_from_tracks`: a bundle adjustment
-            over feature tracks, the network's depth as its start; its own identifiability
-            verdict decides whether the fit is used). The tracks reach what frame pairs
-            cannot (README, "Feature tracks"); the options above that name the photometric
-            fit's stages do not apply to it.
+        calibration_method: "photometric" (the default,
+            :func:`endosfm3d.calibration.calibrate_video`, frame pairs, the options above) or
+            "tracks" (:func:`endosfm3d.track_calibration.calibrate_from_tracks`: a bundle
+            adjustment over feature tracks, the network's depth as its start; its own
+            identifiability verdict decides whether the fit is used; a video with too little
+            texture for it falls back to the frame pairs, with a warning, ``reconstruction.json``
+            saying why). The tracks reach what frame pairs cannot on the benchmark's 40-frame
+            128x160 videos (README, "Feature tracks", "The aspect", and the eval's default);
+            on a 16-frame 64x80 decoded video they were 11 % off with the aspect fitted where
+            the frame pairs were within 3 % (README, "The tracks by default"), so reconstruct,
+            which takes any video at any size, keeps the frame pairs by default. The options
+            above that name the photometric fit's stages do not apply to the tracks.
         calibration_fit_aspect: with ``calibration_method=tracks``, fit the aspect fy / fx
             too (one for the video; ``calibrate_from_tracks(fit_aspect=)``); None (the
             default) fits it with the tracks, false holds square pixels. The photometric fit
@@ -480,19 +486,26 @@ def reconstruct(
         if options.K is None and options.calibrate and learns_camera:
             started = time.perf_counter()
             frames = torch.stack([read(p) for p in range(first, first + count)]).to(device)
-            if options.calibration_method == "tracks":
-                calibration = predictor.calibrate_from_tracks(
-                    frames,
-                    options.calibration_initial_focal,
-                    options.batch_size,
-                    zoom_knots=options.calibration_zoom_knots,
-                    fit_aspect=options.calibration_fit_aspect is not False,
-                    fit_principal_point=options.calibration_fit_principal_point,
-                )
-                (log.info if calibration.determined else log.warning)(
-                    "%s: %s", source.path, calibration.message
-                )
-            else:
+            method, fallback = options.calibration_method, None
+            if method == "tracks":
+                try:
+                    calibration = predictor.calibrate_from_tracks(
+                        frames,
+                        options.calibration_initial_focal,
+                        options.batch_size,
+                        zoom_knots=options.calibration_zoom_knots,
+                        fit_aspect=options.calibration_fit_aspect is not False,
+                        fit_principal_point=options.calibration_fit_principal_point,
+                    )
+                    (log.info if calibration.determined else log.warning)(
+                        "%s: %s", source.path, calibration.message
+                    )
+                except TooFewTracks as error:
+                    # the frame pairs need no texture to follow
+                    fallback = str(error)
+                    method = "photometric"
+                    log.warning("%s: %s; calibrated on its frame pairs instead", source.path, error)
+            if method == "photometric":
                 calibration = predictor.calibrate(
                     frames,
                     options.calibration_initial_focal,
@@ -523,7 +536,9 @@ def reconstruct(
                 )
                 K_origin = "model camera (calibration not determined)"
             summary["calibration"] = {
-                "method": options.calibration_method,
+                # the fit that ran ("photometric" where the tracks fell back, "fallback" why)
+                "method": method,
+                "fallback": fallback,
                 "frames": [indices[first], indices[first + count - 1]],
                 "seconds": time.perf_counter() - started,
                 "used": used,
@@ -590,11 +605,7 @@ def reconstruct(
         if options.colmap_check:
             # COLMAP is compared with the verdict that decided the focal: the tracks' own where
             # they fitted it (its determined and focal_tolerance), else the frame pairs' report
-            verdict = (
-                report
-                if options.calibration_method != "tracks" or calibration is None
-                else calibration
-            )
+            verdict = calibration if isinstance(calibration, TrackCalibration) else report
             intrinsics["colmap"] = _colmap_check(
                 source, indices[first : first + count], start_fx, K_native, verdict
             )
